@@ -1,0 +1,188 @@
+"""`tandem`: the command line. Thin: it parses, calls the packages, and prints tables or JSON.
+
+Bad input gets one line on stderr naming the problem, and exit status 2.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from typing import Annotated
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.table import Table
+
+app = typer.Typer(no_args_is_help=True, add_completion=False, help="tandem: two arms carrying one object.")
+models_app = typer.Typer(no_args_is_help=True, help="The arm and cell models.")
+bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks that write reports.")
+run_app = typer.Typer(no_args_is_help=True, help="Run a task on the simulated cell.")
+app.add_typer(models_app, name="models")
+app.add_typer(bench_app, name="bench")
+app.add_typer(run_app, name="run")
+
+console = Console()
+
+
+def fail(message: str) -> None:
+    """One line on stderr, exit status 2."""
+    print(f"tandem: {message}", file=sys.stderr)
+    raise typer.Exit(code=2)
+
+
+def parse_angles(values: list[str], count: int) -> np.ndarray:
+    """Joint angles [rad] from command-line words: exactly `count` finite numbers."""
+    if len(values) != count:
+        fail(f"expected {count} joint angles in rad, got {len(values)}")
+    out = []
+    for i, word in enumerate(values, start=1):
+        try:
+            value = float(word)
+        except ValueError:
+            fail(f"Q{i} must be a number in rad, got {word!r}")
+        if not math.isfinite(value):
+            fail(f"Q{i} must be a finite number in rad, got {word!r}")
+        out.append(value)
+    return np.array(out)
+
+
+@models_app.command("fk", context_settings={"ignore_unknown_options": True, "allow_extra_args": False})
+def models_fk(
+    arm: Annotated[str, typer.Argument(help="up6 or sv3x")],
+    q: Annotated[list[str], typer.Argument(help="six joint angles Q1..Q6 [rad] (DH variables)")],
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+) -> None:
+    """The flange pose (DH frame 6) in the arm's base frame (mounting plate), for joint angles in rad."""
+    from models.arms import ARMS
+    from models.dh import forward_kinematics
+
+    if "--json" in q:  # ignore_unknown_options lets the flag land among the angles
+        q = [w for w in q if w != "--json"]
+        as_json = True
+    name = arm.lower()
+    if name not in ARMS:
+        fail(f"unknown arm {arm!r}: expected one of {', '.join(ARMS)}")
+    spec = ARMS[name]
+    angles = parse_angles(q, spec.dof)
+    pose = forward_kinematics(spec.dh, angles)
+    pose[2, 3] += spec.base_height
+    position = pose[:3, 3].tolist()
+    rotation = pose[:3, :3].tolist()
+    if as_json:
+        print(json.dumps({"arm": name, "position": position, "rotation": rotation}))
+        return
+    table = Table(title=f"{name} flange pose in the base frame")
+    table.add_column("")
+    table.add_column("x")
+    table.add_column("y")
+    table.add_column("z")
+    table.add_row("position [m]", *(f"{v:+.6f}" for v in position))
+    for i, row in enumerate(rotation):
+        table.add_row(f"rotation row {i + 1}", *(f"{v:+.6f}" for v in row))
+    console.print(table)
+
+
+@models_app.command("check")
+def models_check(
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+) -> None:
+    """Run the model checks (compilation, MuJoCo vs Pinocchio vs DH, Jacobians, holding, statics, friction, workspace)."""
+    from clients.model_checks import ALL_CHECKS
+
+    results = []
+    with console.status("checking models...") as status:
+        for check in ALL_CHECKS:
+            status.update(f"{check.__doc__.splitlines()[0]}")
+            results.extend(check())
+    passed = all(r.passed for r in results)
+    if as_json:
+        print(json.dumps({"passed": passed, "checks": [r.as_dict() for r in results]}))
+    else:
+        table = Table(title="model checks")
+        for col in ("check", "measured", "limit", "unit", "result"):
+            table.add_column(col)
+        for r in results:
+            mark = "[green]pass[/green]" if r.passed else "[red]FAIL[/red]"
+            table.add_row(r.name + (f" ({r.detail})" if r.detail else ""), f"{r.value:.3g}", f"{r.limit:.3g}", r.unit, mark)
+        console.print(table)
+    if not passed:
+        raise typer.Exit(code=1)
+
+
+@bench_app.command("plant")
+def bench_plant(
+    seconds: Annotated[float, typer.Option(help="simulated time to step [s]", min=0.1, max=600.0)] = 5.0,
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    out: Annotated[str | None, typer.Option(help="also write the JSON report to this file")] = None,
+) -> None:
+    """Wall time of one 1 ms control step of the whole cell (physics substeps, sensors)."""
+    from clients.bench_plant import bench_plant as run
+
+    report = run(seconds)
+    if out:
+        with open(out, "w") as f:
+            json.dump(report, f, indent=2)
+    if as_json:
+        print(json.dumps(report))
+        return
+    table = Table(title=f"plant step, {report['steps']} steps of {report['control_period_s'] * 1e3:g} ms")
+    for col in ("median [us]", "p99 [us]", "max [us]", "goal median [us]", "substeps"):
+        table.add_column(col)
+    table.add_row(
+        f"{report['median_us']:.1f}",
+        f"{report['p99_us']:.1f}",
+        f"{report['max_us']:.1f}",
+        f"{report['goal_median_us']:.0f}",
+        str(report["substeps"]),
+    )
+    console.print(table)
+
+
+@run_app.command("hold")
+def run_hold_cmd(
+    seconds: Annotated[float, typer.Option(help="how long to hold [s]", min=0.01, max=600.0)] = 3.0,
+    noise: Annotated[bool, typer.Option(help="sensor noise, bias and quantization on")] = True,
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+) -> None:
+    """Hold the box still under gravity compensation and report what was measured."""
+    from clients.plant.plant import Plant, PlantConfig
+    from clients.plant.sensors import SensorConfig
+    from clients.robot.gravity_hold import GravityHold, run_hold
+
+    plant = Plant(PlantConfig(sensors=SensorConfig() if noise else SensorConfig.exact()))
+    with console.status(f"holding the box for {seconds:g} s of simulated time..."):
+        report = run_hold(plant, GravityHold(plant), seconds)
+    weight = plant.cell.box.mass * 9.81
+    summary = {
+        "task": "hold",
+        "cycles": report.cycles,
+        "duration_s": report.duration,
+        "box_drift_mm": report.box_drift * 1e3,
+        "grasp_drift_mm": report.grasp_drift * 1e3,
+        "sensor_vertical_force_sum_N": report.vertical_force_sum,
+        "box_weight_N": weight,
+        "max_torque_ratio": report.max_torque_ratio,
+        "sensor_noise": noise,
+    }
+    if as_json:
+        print(json.dumps(summary))
+        return
+    table = Table(title="hold under gravity compensation")
+    table.add_column("quantity")
+    table.add_column("value")
+    table.add_row("cycles (1 ms)", str(report.cycles))
+    table.add_row("box drift [mm]", f"{summary['box_drift_mm']:.4f}")
+    table.add_row("grasp-frame drift [mm]", f"{summary['grasp_drift_mm']:.4f}")
+    table.add_row("sensors' vertical force sum [N]", f"{report.vertical_force_sum:.3f} (box weight {weight:.3f})")
+    table.add_row("largest torque / limit", f"{report.max_torque_ratio:.3f}")
+    console.print(table)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

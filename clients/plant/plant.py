@@ -1,0 +1,199 @@
+"""The plant: the MuJoCo cell stepped one control period at a time, read through its sensors.
+
+`Plant.step(torques)` applies each arm's joint torques for one control period
+T (an integer number of physics substeps, checked when configured), and
+returns the SensorFrame. The true state (box pose, true wrenches, wall force)
+is available separately for logging and evaluation; controllers only see
+sensor frames.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from clients.plant.sensors import SensorConfig, SensorFrame, SensorModel
+from models.cell import Cell, CellConfig
+from models.errors import ModelError
+
+
+class PlantConfig(BaseModel):
+    """The simulated cell and how it is stepped."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    control_period: float = Field(default=0.001, gt=0.0, le=0.1, description="[s] T, one step() call")
+    physics_timestep: float = Field(default=0.0005, gt=0.0, le=0.01, description="[s] MuJoCo timestep")
+    cell: CellConfig = CellConfig()
+    sensors: SensorConfig = SensorConfig()
+
+    @model_validator(mode="after")
+    def _substeps_integer(self) -> "PlantConfig":
+        ratio = self.control_period / self.physics_timestep
+        if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
+            raise ValueError(
+                f"physics_timestep {self.physics_timestep} s must divide control_period {self.control_period} s "
+                f"a whole number of times (got {ratio:.6g} substeps); try {self.control_period / max(1, round(ratio)):.6g} s"
+            )
+        return self
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per control period."""
+        return int(round(self.control_period / self.physics_timestep))
+
+
+@dataclass(frozen=True)
+class TrueState:
+    """The simulation's exact state, for logs and evaluation only.
+
+    box_position [m] and box_rotation (3x3) in the world; box_twist [m/s; rad/s]
+    (world); wrench_sensor (n_arms, 6) exact sensor wrenches; wall_force [N]
+    the wall's normal push on the box.
+    """
+
+    time: float
+    box_position: np.ndarray
+    box_rotation: np.ndarray
+    box_twist: np.ndarray
+    wrench_sensor: np.ndarray
+    wall_force: float
+
+
+class Plant:
+    """The MuJoCo cell with sensors. One step() is one control period."""
+
+    def __init__(self, config: PlantConfig | None = None):
+        self.config = config or PlantConfig()
+        self.cell = Cell(self.config.cell)
+        self.model = mujoco.MjModel.from_xml_string(self.cell.mjcf(self.config.physics_timestep))
+        self.data = mujoco.MjData(self.model)
+        self.n_arms = len(self.cell.specs)
+        self.dof = self.cell.specs[0].dof
+        m = self.model
+        self.qpos_adr = np.array(
+            [[m.jnt_qposadr[m.joint(f"{p}j{i}").id] for i in range(1, self.dof + 1)] for p in self.cell.prefixes]
+        )
+        self.dof_adr = np.array(
+            [[m.jnt_dofadr[m.joint(f"{p}j{i}").id] for i in range(1, self.dof + 1)] for p in self.cell.prefixes]
+        )
+        self._ctrl_adr = np.array(
+            [[m.actuator(f"{p}motor{i}").id for i in range(1, self.dof + 1)] for p in self.cell.prefixes]
+        )
+        self._ft_adr = np.array(
+            [
+                np.r_[
+                    m.sensor_adr[m.sensor(f"{p}ft_force").id] + np.arange(3),
+                    m.sensor_adr[m.sensor(f"{p}ft_torque").id] + np.arange(3),
+                ]
+                for p in self.cell.prefixes
+            ]
+        )
+        self.torque_limits = np.array([s.torque_limits for s in self.cell.specs])
+        self._box_body = m.body("box").id
+        box_joint = m.joint("box/free").id
+        self._box_qpos = m.jnt_qposadr[box_joint]
+        self._box_dof = m.jnt_dofadr[box_joint]
+        self._wall = self.config.cell.wall
+        if self._wall is not None:
+            h = self.cell.box.half
+            self._corners = np.array([[sx, sy, sz] for sx in (-h, h) for sy in (-h, h) for sz in (-h, h)])
+            self._wall_normal = np.array(self._wall.normal)
+            self._wall_point = np.array(self._wall.point)
+        self.sensors = SensorModel(self.config.sensors, self.n_arms, self.dof)
+        self.tick = 0
+        self._wall_force = 0.0
+        self.reset()
+
+    @property
+    def time(self) -> float:
+        """Simulated time [s]."""
+        return float(self.data.time)
+
+    def reset(self, q: Sequence[np.ndarray] | None = None) -> SensorFrame:
+        """Arms at `q` (default: holding the box at its nominal pose), all at rest; sensors re-seeded."""
+        mujoco.mj_resetData(self.model, self.data)
+        q = self.cell.q_nominal if q is None else q
+        for k in range(self.n_arms):
+            self.data.qpos[self.qpos_adr[k]] = q[k]
+        self.data.qpos[self._box_qpos : self._box_qpos + 3] = self.cell.config.box_center
+        self.data.qpos[self._box_qpos + 3 : self._box_qpos + 7] = [1.0, 0.0, 0.0, 0.0]
+        mujoco.mj_forward(self.model, self.data)
+        self.tick = 0
+        self._wall_force = 0.0
+        self.sensors.reset()
+        return self._read()
+
+    def step(self, torques: Sequence[np.ndarray] | np.ndarray) -> SensorFrame:
+        """Apply joint torques [N m] (n_arms x dof, clipped to the limits) for one control period."""
+        tau = np.asarray(torques, dtype=float)
+        if tau.shape != (self.n_arms, self.dof):
+            raise ModelError(f"torques must have shape ({self.n_arms}, {self.dof}), got {tau.shape}")
+        if not np.all(np.isfinite(tau)):
+            raise ModelError("torques must be finite numbers")
+        self.data.ctrl[self._ctrl_adr] = np.clip(tau, -self.torque_limits, self.torque_limits)
+        for _ in range(self.config.substeps):
+            if self._wall is not None:
+                self._apply_wall()
+            mujoco.mj_step(self.model, self.data)
+        self.tick += 1
+        return self._read()
+
+    def _read(self) -> SensorFrame:
+        d = self.data
+        wrench = self._sensor_wrench()
+        wall = self._wall_force if self._wall is not None else None
+        return self.sensors.read(self.tick, d.time, d.qpos[self.qpos_adr], d.qvel[self.dof_adr], wrench, wall)
+
+    def _sensor_wrench(self) -> np.ndarray:
+        # MuJoCo's force/torque sensors give the wrench the parent (link 6) exerts
+        # on the child (the claw); the sensor reports the claw's load on the flange.
+        return -self.data.sensordata[self._ft_adr]
+
+    def _apply_wall(self) -> None:
+        """Spring-damper plane: F = k_e * depth + b * depth rate, along the normal, at the deepest corners."""
+        d = self.data
+        wall = self._wall
+        rot = d.xmat[self._box_body].reshape(3, 3)
+        center = d.xpos[self._box_body]
+        corners = center + self._corners @ rot.T
+        depth = -(corners - self._wall_point) @ self._wall_normal
+        touching = depth > 0.0
+        force = np.zeros(6)
+        normal_force = 0.0
+        if np.any(touching):
+            weights = depth[touching]
+            point = (weights @ corners[touching]) / weights.sum()
+            v_lin = d.qvel[self._box_dof : self._box_dof + 3]
+            w_world = rot @ d.qvel[self._box_dof + 3 : self._box_dof + 6]
+            v_point = v_lin + np.cross(w_world, point - center)
+            depth_rate = -(v_point @ self._wall_normal)
+            normal_force = max(0.0, wall.stiffness * depth.max() + wall.damping * depth_rate)
+            f = normal_force * self._wall_normal
+            if wall.friction > 0.0:
+                v_t = v_point - (v_point @ self._wall_normal) * self._wall_normal
+                speed = np.linalg.norm(v_t)
+                f = f - wall.friction * normal_force * np.tanh(speed / 1e-3) * v_t / max(speed, 1e-12)
+            force[:3] = f
+            force[3:] = np.cross(point - center, f)
+        d.xfrc_applied[self._box_body] = force
+        self._wall_force = normal_force
+
+    def true_state(self) -> TrueState:
+        """The exact state now (not what the sensors read)."""
+        d = self.data
+        rot = d.xmat[self._box_body].reshape(3, 3).copy()
+        qv = d.qvel[self._box_dof : self._box_dof + 6]
+        twist = np.concatenate([qv[:3], rot @ qv[3:]])
+        return TrueState(
+            time=float(d.time),
+            box_position=d.xpos[self._box_body].copy(),
+            box_rotation=rot,
+            box_twist=twist,
+            wrench_sensor=self._sensor_wrench(),
+            wall_force=self._wall_force,
+        )

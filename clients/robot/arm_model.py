@@ -1,0 +1,120 @@
+"""The robot controller's model of its arm: Pinocchio on the same MJCF the plant simulates.
+
+From q and dq it gives, in the world frame, the grasp-frame pose and twist,
+the grasp Jacobian and Jdot*dq, the joint-space mass matrix and bias, and the
+operational-space inertia and bias at the grasp frame (the M_i and C_i of the
+paper's eq. 15). It also turns the wrist sensor's reading into the wrench the
+claw applies to the object, compensating the claw's own weight.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+
+import numpy as np
+import pinocchio as pin
+from scipy.linalg import cho_factor, cho_solve
+
+from models.arms import GRAVITY, ArmSpec
+from models.errors import ModelError
+from models.mjcf import arm_mjcf
+
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+
+def load_pinocchio(spec: ArmSpec) -> pin.Model:
+    """Pinocchio model of `spec` from its generated MJCF (Pinocchio reads MJCF from a file)."""
+    fd, path = tempfile.mkstemp(suffix=".xml", prefix=f"tandem_{spec.name}_")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(arm_mjcf(spec))
+        return pin.buildModelFromMJCF(path)
+    finally:
+        os.unlink(path)
+
+
+class ArmModel:
+    """Pinocchio model of one arm, mounted at `world_T_base` (4x4); outputs in the world frame.
+
+    Call `update(q, dq)` once per cycle; the properties then hold that state's
+    quantities. Units: m, rad, s, kg, N, N m; twists [linear; angular],
+    wrenches [force; torque].
+    """
+
+    def __init__(self, spec: ArmSpec, world_T_base: np.ndarray, claw_length: float | None = None):
+        self.spec = spec
+        self.model = load_pinocchio(spec)
+        self.data = self.model.createData()
+        self.world_T_base = np.array(world_T_base, dtype=float)
+        self._rot = self.world_T_base[:3, :3]
+        self._rot6 = np.kron(np.eye(2), self._rot)
+        self.model.gravity.linear = self._rot.T @ np.array([0.0, 0.0, -GRAVITY])
+        prefix = f"{spec.name}/"
+        self.grasp_frame = self.model.getFrameId(f"{prefix}grasp")
+        self.flange_frame = self.model.getFrameId(f"{prefix}flange")
+        self.torque_limits = np.array(self.model.effortLimit, dtype=float)
+        self.lower, self.upper = self.model.lowerPositionLimit.copy(), self.model.upperPositionLimit.copy()
+        self.claw_mass = spec.claw.mass
+        self.claw_com_flange = np.array([0.0, 0.0, 0.5 * spec.claw.length])
+        self.grasp_in_flange = np.array([0.0, 0.0, spec.claw.length if claw_length is None else claw_length])
+        self.q = np.zeros(self.model.nq)
+        self.dq = np.zeros(self.model.nv)
+
+    def update(self, q: np.ndarray, dq: np.ndarray) -> None:
+        """Compute everything for joint angles q [rad] and rates dq [rad/s]."""
+        q = np.asarray(q, dtype=float)
+        dq = np.asarray(dq, dtype=float)
+        if q.shape != (self.model.nq,) or dq.shape != (self.model.nv,):
+            raise ModelError(f"q and dq must have {self.model.nq} entries each")
+        self.q, self.dq = q, dq
+        m, d = self.model, self.data
+        pin.forwardKinematics(m, d, q, dq, np.zeros(m.nv))
+        pin.computeJointJacobians(m, d, q)
+        pin.updateFramePlacements(m, d)
+        pin.crba(m, d, q)
+        pin.nonLinearEffects(m, d, q, dq)
+        mass = np.triu(d.M)
+        self.mass_matrix = mass + np.triu(mass, 1).T
+        self.bias = d.nle.copy()
+        jac_base = pin.getFrameJacobian(m, d, self.grasp_frame, _LWA)
+        self.jacobian = self._rot6 @ jac_base
+        acc = pin.getFrameClassicalAcceleration(m, d, self.grasp_frame, _LWA)
+        self.jdot_dq = self._rot6 @ np.concatenate([acc.linear, acc.angular])
+        self.twist = self.jacobian @ dq
+        oMf = d.oMf[self.grasp_frame]
+        self.pose = self.world_T_base @ oMf.homogeneous
+        self.flange_pose = self.world_T_base @ d.oMf[self.flange_frame].homogeneous
+        self._chol = cho_factor(self.mass_matrix)
+        minv_jt = cho_solve(self._chol, self.jacobian.T)
+        self.op_inertia = np.linalg.inv(self.jacobian @ minv_jt)
+        self.op_bias = self.op_inertia @ (minv_jt.T @ self.bias - self.jdot_dq)
+
+    @property
+    def position(self) -> np.ndarray:
+        """Grasp-frame origin in the world [m]."""
+        return self.pose[:3, 3]
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """Grasp-frame orientation in the world (3x3)."""
+        return self.pose[:3, :3]
+
+    def grasp_wrench_from_sensor(self, wrench_sensor: np.ndarray) -> np.ndarray:
+        """Wrench [N; N m] the claw applies to the object, at the grasp point, world axes.
+
+        wrench_sensor is the claw's load on the flange in the sensor (flange)
+        frame. The claw is taken as static: its weight is removed, its inertial
+        forces are neglected (0.4-0.6 kg at the accelerations of this task).
+        """
+        rot = self.flange_pose[:3, :3]
+        gravity_flange = rot.T @ np.array([0.0, 0.0, -GRAVITY * self.claw_mass])
+        claw_weight = np.concatenate([gravity_flange, np.cross(self.claw_com_flange, gravity_flange)])
+        on_object = claw_weight - np.asarray(wrench_sensor, dtype=float)
+        force, torque_flange = on_object[:3], on_object[3:]
+        torque_grasp = torque_flange + np.cross(-self.grasp_in_flange, force)
+        return np.concatenate([rot @ force, rot @ torque_grasp])
+
+    def torques_for_wrench(self, wrench_world: np.ndarray) -> np.ndarray:
+        """Joint torques [N m] that apply `wrench_world` at the grasp frame: J^T F."""
+        return self.jacobian.T @ wrench_world
