@@ -188,7 +188,9 @@ class Cell:
         actuators = "\n".join(arm_actuators(spec, prefix) for spec, prefix in zip(self.specs, self.prefixes))
         return f"""<mujoco model="tandem_cell">
 <compiler angle="radian" autolimits="true"/>
-<option timestep="{fmt(timestep)}" gravity="0 0 {fmt(-GRAVITY)}" integrator="implicitfast" cone="elliptic" impratio="10"/>
+<option timestep="{fmt(timestep)}" gravity="0 0 {fmt(-GRAVITY)}" integrator="implicitfast" cone="elliptic" impratio="10">
+<flag island="disable"{'' if frictional else ' contact="disable"'}/>
+</option>
 <default>{defaults}</default>
 <worldbody>
 <light pos="0 0 3" dir="0 0 -1"/>

@@ -150,7 +150,7 @@ def arm_actuators(spec: ArmSpec, prefix: str) -> str:
 
 
 def arm_sensors(spec: ArmSpec, prefix: str) -> str:
-    """Encoders (position, velocity) per joint and the wrist force/torque sensor."""
+    """Encoders (position, velocity) per joint, then the wrist force/torque sensor: one block per arm."""
     lines = [f'<jointpos name="{prefix}q{i}" joint="{prefix}j{i}"/>' for i in range(1, spec.dof + 1)]
     lines += [f'<jointvel name="{prefix}dq{i}" joint="{prefix}j{i}"/>' for i in range(1, spec.dof + 1)]
     lines += [

@@ -9,6 +9,7 @@ sensor frames.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -27,7 +28,7 @@ class PlantConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     control_period: float = Field(default=0.001, gt=0.0, le=0.1, description="[s] T, one step() call")
-    physics_timestep: float = Field(default=0.0005, gt=0.0, le=0.01, description="[s] MuJoCo timestep")
+    physics_timestep: float = Field(default=0.001, gt=0.0, le=0.01, description="[s] MuJoCo timestep")
     cell: CellConfig = CellConfig()
     sensors: SensorConfig = SensorConfig()
 
@@ -81,18 +82,15 @@ class Plant:
         self.dof_adr = np.array(
             [[m.jnt_dofadr[m.joint(f"{p}j{i}").id] for i in range(1, self.dof + 1)] for p in self.cell.prefixes]
         )
-        self._ctrl_adr = np.array(
-            [[m.actuator(f"{p}motor{i}").id for i in range(1, self.dof + 1)] for p in self.cell.prefixes]
-        )
-        self._ft_adr = np.array(
-            [
-                np.r_[
-                    m.sensor_adr[m.sensor(f"{p}ft_force").id] + np.arange(3),
-                    m.sensor_adr[m.sensor(f"{p}ft_torque").id] + np.arange(3),
-                ]
-                for p in self.cell.prefixes
-            ]
-        )
+        self._check_layout()
+        n, dof = self.n_arms, self.dof
+        width = 2 * dof + 6
+        self._raw = self.data.sensordata[: n * width].reshape(n, width)  # a view into MuJoCo's buffer
+        # MuJoCo's force/torque sensors give link 6's wrench on the claw; the
+        # sensor reports the claw's load on the flange: the opposite sign
+        raw_sign = np.ones(width)
+        raw_sign[2 * dof :] = -1.0
+        self._ctrl = self.data.ctrl[: n * dof].reshape(n, dof)
         self.torque_limits = np.array([s.torque_limits for s in self.cell.specs])
         self._box_body = m.body("box").id
         box_joint = m.joint("box/free").id
@@ -104,7 +102,8 @@ class Plant:
             self._corners = np.array([[sx, sy, sz] for sx in (-h, h) for sy in (-h, h) for sz in (-h, h)])
             self._wall_normal = np.array(self._wall.normal)
             self._wall_point = np.array(self._wall.point)
-        self.sensors = SensorModel(self.config.sensors, self.n_arms, self.dof)
+        self._substeps = self.config.substeps
+        self.sensors = SensorModel(self.config.sensors, self.n_arms, self.dof, raw_sign)
         self.tick = 0
         self._wall_force = 0.0
         self.reset()
@@ -131,28 +130,43 @@ class Plant:
     def step(self, torques: Sequence[np.ndarray] | np.ndarray) -> SensorFrame:
         """Apply joint torques [N m] (n_arms x dof, clipped to the limits) for one control period."""
         tau = np.asarray(torques, dtype=float)
-        if tau.shape != (self.n_arms, self.dof):
-            raise ModelError(f"torques must have shape ({self.n_arms}, {self.dof}), got {tau.shape}")
-        if not np.all(np.isfinite(tau)):
+        if tau.shape != self._ctrl.shape:
+            raise ModelError(f"torques must have shape {self._ctrl.shape}, got {tau.shape}")
+        if not math.isfinite(tau.sum()):  # one reduction: NaN and infinity both propagate
             raise ModelError("torques must be finite numbers")
-        self.data.ctrl[self._ctrl_adr] = np.clip(tau, -self.torque_limits, self.torque_limits)
-        for _ in range(self.config.substeps):
+        self._ctrl[...] = tau  # MuJoCo clamps each motor to its ctrlrange, the joint's torque limit
+        # mj_step2 then mj_step1: the encoders (position and velocity stage) are
+        # sampled at the end of the period; the force/torque sensors (acceleration
+        # stage) give the wrench that acted during the period just simulated.
+        for _ in range(self._substeps):
             if self._wall is not None:
                 self._apply_wall()
-            mujoco.mj_step(self.model, self.data)
+            mujoco.mj_step2(self.model, self.data)
+            mujoco.mj_step1(self.model, self.data)
         self.tick += 1
         return self._read()
 
+    def _check_layout(self) -> None:
+        """The fast paths rely on this order: actuators, then sensors (q, dq, force, torque) arm by arm."""
+        m, n, dof = self.model, self.n_arms, self.dof
+        names = []
+        for p in self.cell.prefixes:
+            names += [f"{p}q{i}" for i in range(1, dof + 1)] + [f"{p}dq{i}" for i in range(1, dof + 1)]
+            names += [f"{p}ft_force", f"{p}ft_torque"]
+        ctrl = [m.actuator(f"{p}motor{i}").id for p in self.cell.prefixes for i in range(1, dof + 1)]
+        if (
+            [m.sensor(i).name for i in range(len(names))] != names
+            or int(m.sensor_adr[len(names) - 1]) + 3 != n * (2 * dof + 6)
+            or ctrl != list(range(n * dof))
+        ):
+            raise ModelError("the cell's joints, actuators or sensors are not laid out arm by arm as the plant expects")
+
     def _read(self) -> SensorFrame:
-        d = self.data
-        wrench = self._sensor_wrench()
         wall = self._wall_force if self._wall is not None else None
-        return self.sensors.read(self.tick, d.time, d.qpos[self.qpos_adr], d.qvel[self.dof_adr], wrench, wall)
+        return self.sensors.read(self.tick, self.data.time, self._raw, wall)
 
     def _sensor_wrench(self) -> np.ndarray:
-        # MuJoCo's force/torque sensors give the wrench the parent (link 6) exerts
-        # on the child (the claw); the sensor reports the claw's load on the flange.
-        return -self.data.sensordata[self._ft_adr]
+        return -self._raw[:, 2 * self.dof :]
 
     def _apply_wall(self) -> None:
         """Spring-damper plane: F = k_e * depth + b * depth rate, along the normal, at the deepest corners."""

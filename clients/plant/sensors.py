@@ -7,7 +7,7 @@ seeded generator. Disabled, the readings are exact.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -36,14 +36,14 @@ class SensorConfig(BaseModel):
         return cls(enabled=False)
 
 
-@dataclass(frozen=True)
-class SensorFrame:
+class SensorFrame(NamedTuple):
     """What the plant's sensors report after one control period.
 
     q [rad], dq [rad/s]: (n_arms, dof). wrench_sensor: (n_arms, 6) the wrench
     [N; N m] that the claw exerts on the flange, in the sensor frame (DH frame 6),
-    at its origin. contact_force [N]: the wall's normal push on the box (0 off
-    the wall or without a wall).
+    at its origin. contact_force [N]: the wall's normal push on the box, as a
+    load cell reads it (noise around 0 off the wall; exactly 0 without a wall).
+    A NamedTuple: immutable and cheap to make once per millisecond.
     """
 
     tick: int
@@ -54,50 +54,77 @@ class SensorFrame:
     contact_force: float
 
 
-def _quantize(x: np.ndarray, step: float) -> np.ndarray:
-    return np.round(x / step) * step if step > 0 else x
+NOISE_BATCH = 256
+"""Ticks of noise drawn at once: one generator call per quarter second, not one per tick."""
+
+FINEST_STEP = 1e-12
+"""Resolution of a channel configured without quantization (step 0) [its unit].
+
+Every channel is rounded in one vector operation; 1e-12 is far below any
+precision that matters and well within float64's exact range for these values.
+"""
 
 
 class SensorModel:
-    """Turns true values into readings; owns the seeded generator and the per-run biases."""
+    """Turns true values into readings; owns the seeded generator and the per-run biases.
 
-    def __init__(self, config: SensorConfig, n_arms: int, dof: int):
+    Works on the arms' raw blocks [q (dof) | dq (dof) | wrench (6)] stacked as
+    (n_arms, 2*dof + 6). Noise, with the bias folded in, is drawn NOISE_BATCH
+    ticks at a time, so a reading is four vector operations; it runs every
+    millisecond.
+    """
+
+    def __init__(self, config: SensorConfig, n_arms: int, dof: int, raw_sign: np.ndarray | None = None):
         self.config = config
         self.n_arms, self.dof = n_arms, dof
+        c = config
+        width = 2 * dof + 6
+        force, torque = slice(2 * dof, 2 * dof + 3), slice(2 * dof + 3, width)
+        self._std = np.zeros(width)
+        self._std[dof : 2 * dof] = c.velocity_noise
+        self._std[force], self._std[torque] = c.force_noise, c.torque_noise
+        self._bias_std = np.zeros(width)
+        self._bias_std[force], self._bias_std[torque] = c.force_bias, c.torque_bias
+        step = np.full(width, FINEST_STEP)
+        step[:dof] = c.encoder_step or FINEST_STEP
+        step[force] = c.force_step or FINEST_STEP
+        step[torque] = c.torque_step or FINEST_STEP
+        self._step = step
+        # raw_sign flips channels whose raw value has the opposite sign convention
+        self._sign = np.ones(width) if raw_sign is None else np.asarray(raw_sign, dtype=float)
+        self._signed_inv_step = self._sign / step
         self.reset()
 
     def reset(self) -> None:
         """New generator from the seed and new biases: a run's readings repeat exactly."""
-        c = self.config
-        self.rng = np.random.default_rng(c.seed)
-        bias_scale = np.array([c.force_bias] * 3 + [c.torque_bias] * 3)
-        self.wrench_bias = self.rng.standard_normal((self.n_arms, 6)) * bias_scale if c.enabled else np.zeros((self.n_arms, 6))
-        self._wrench_noise = np.array([c.force_noise] * 3 + [c.torque_noise] * 3)
+        self.rng = np.random.default_rng(self.config.seed)
+        self.bias = self.rng.standard_normal((self.n_arms, self._std.size)) * self._bias_std
+        self._next = NOISE_BATCH
 
-    def read(
-        self,
-        tick: int,
-        time: float,
-        q: np.ndarray,
-        dq: np.ndarray,
-        wrench: np.ndarray,
-        contact_force: float | None,
-    ) -> SensorFrame:
-        """A SensorFrame from true q, dq, sensor wrenches and wall force (None: no wall sensor).
+    def _refill(self) -> None:
+        shape = (NOISE_BATCH, self.n_arms, self._std.size)
+        # noise and bias are drawn in reading convention; stored in raw convention
+        self._noise = (self.bias + self._std * self.rng.standard_normal(shape)) * self._sign
+        self._contact_noise = self.config.contact_noise * self.rng.standard_normal(NOISE_BATCH)
+        self._next = 0
 
-        Arrays are copied: a frame never changes after it is made.
+    def read(self, tick: int, time: float, raw: np.ndarray, contact_force: float | None) -> SensorFrame:
+        """A SensorFrame from the true raw blocks (n_arms, 2*dof + 6) and wall force (None: no wall).
+
+        The frame owns its arrays: it never changes after it is made.
         """
-        c = self.config
-        has_wall = contact_force is not None
-        contact_force = 0.0 if contact_force is None else contact_force
-        if not c.enabled:
-            return SensorFrame(tick, time, q.copy(), dq.copy(), wrench.copy(), float(contact_force))
-        noise = self.rng.standard_normal(self.n_arms * (self.dof + 6) + 1)
-        n_dq = self.n_arms * self.dof
-        q_read = _quantize(q, c.encoder_step)
-        dq_read = dq + c.velocity_noise * noise[:n_dq].reshape(dq.shape)
-        w = wrench + self.wrench_bias + self._wrench_noise * noise[n_dq:-1].reshape(wrench.shape)
-        w[:, :3] = _quantize(w[:, :3], c.force_step)
-        w[:, 3:] = _quantize(w[:, 3:], c.torque_step)
-        contact = contact_force + c.contact_noise * noise[-1] if has_wall else 0.0
-        return SensorFrame(tick, time, q_read, dq_read, w, contact)
+        dof = self.dof
+        if not self.config.enabled:
+            y = raw * self._sign
+            contact = 0.0 if contact_force is None else float(contact_force)
+        else:
+            if self._next == NOISE_BATCH:
+                self._refill()
+            i = self._next
+            self._next += 1
+            y = raw + self._noise[i]
+            y *= self._signed_inv_step
+            np.rint(y, out=y)
+            y *= self._step
+            contact = 0.0 if contact_force is None else float(contact_force + self._contact_noise[i])
+        return SensorFrame(tick, time, y[:, :dof], y[:, dof : 2 * dof], y[:, 2 * dof :], contact)
