@@ -197,30 +197,36 @@ def check_hold(duration: float = 2.0) -> list[CheckResult]:
     ]
 
 
-def frictional_slip(squeeze: float, duration: float, position_gain: float = 2000.0) -> float:
-    """Drop [m] of the box relative to the claws after `duration` [s] of squeezing with `squeeze` [N].
+def frictional_slip(squeeze: float, duration: float, ramp: float = 0.05, settle: float = 0.1) -> float:
+    """Drop [m] of the box relative to the claws over `duration` [s] while squeezed with `squeeze` [N].
 
     Frictional cell, exact sensors. Each arm: gravity compensation with its
-    share of the box, a joint-space PD hold of its start posture (gain
-    `position_gain` [N m/rad]), and J^T of `squeeze` along its grasp frame's z
-    (into the box).
+    share of the box, a joint-space PD hold of its start posture (gains scaled
+    by the mass matrix's diagonal: 30 rad/s, critically damped, so that the
+    light wrist joints stay stable at T = 1 ms), and J^T of the squeeze along
+    its grasp frame's z (into the box), ramped up over `ramp` [s]. The drop is
+    measured after `settle` [s] more, so the contacts' initial compression does
+    not count as slip.
     """
     plant = Plant(PlantConfig(cell=CellConfig(grasp="frictional"), sensors=SensorConfig.exact()))
     hold = GravityHold(plant)
     frame = plant.reset()
     q_start = frame.q.copy()
-    box_start = plant.true_state().box_position[2]
-    hold.torques(frame)
-    claws_start = np.mean([arm.position[2] for arm in hold.arms])
-    damping = 2.0 * np.sqrt(position_gain)
-    for _ in range(int(round(duration / plant.config.control_period))):
+    omega = 30.0
+    period = plant.config.control_period
+    start_tick = int(round((ramp + settle) / period))
+    box_start = claws_start = 0.0
+    for tick in range(start_tick + int(round(duration / period))):
+        if tick == start_tick:
+            box_start = plant.true_state().box_position[2]
+            claws_start = float(np.mean([arm.position[2] for arm in hold.arms]))
         tau = hold.torques(frame)
+        push = squeeze * min(1.0, tick * period / ramp)
         for k, arm in enumerate(hold.arms):
-            push = squeeze * arm.rotation[:, 2]
-            tau[k] += arm.torques_for_wrench(np.r_[push, 0.0, 0.0, 0.0])
-            tau[k] += position_gain * (q_start[k] - frame.q[k]) - damping * frame.dq[k]
+            tau[k] += arm.torques_for_wrench(np.r_[push * arm.rotation[:, 2], 0.0, 0.0, 0.0])
+            tau[k] += np.diag(arm.mass_matrix) * (omega**2 * (q_start[k] - frame.q[k]) - 2.0 * omega * frame.dq[k])
         frame = plant.step(tau)
-    claws = np.mean([arm.position[2] for arm in hold.arms])
+    claws = float(np.mean([arm.position[2] for arm in hold.arms]))
     return float((claws - claws_start) - (plant.true_state().box_position[2] - box_start))
 
 
@@ -246,6 +252,35 @@ def check_frictional_grasp(duration: float = 0.5) -> list[CheckResult]:
             "box drop relative to the claws; must exceed the limit",
         ),
         _at_most(f"frictional: squeeze {firm:.1f} N (2 x needed) holds", slip_firm, 5e-4, "m"),
+    ]
+
+
+def check_wall(depths: tuple[float, ...] = (0.0005, 0.001, 0.002)) -> list[CheckResult]:
+    """The wall is a plane of stiffness k_e: the box pressed `depth` [m] into it at rest is pushed back k_e * depth.
+
+    The box is placed at each depth with zero velocity (kinematics only), the
+    plant's wall law evaluated, and one control step taken so the contact
+    sensor (exact) reports it: within 1 %, as the box starts to move in that step.
+    """
+    box = CellConfig().box
+    centre = CellConfig().box_center
+    surface = centre[2] - box.half
+    wall = WallConfig(normal=(0.0, 0.0, 1.0), point=(0.0, 0.0, surface), stiffness=5000.0, damping=300.0)
+    plant = Plant(PlantConfig(cell=CellConfig(wall=wall), sensors=SensorConfig.exact()))
+    worst_law, worst_sensor = 0.0, 0.0
+    for depth in depths:
+        plant.reset()
+        plant.data.qpos[plant.box_qpos_adr + 2] = centre[2] - depth
+        plant.data.qvel[:] = 0.0
+        mujoco.mj_forward(plant.model, plant.data)
+        expected = wall.stiffness * depth
+        plant.apply_wall()
+        worst_law = max(worst_law, abs(plant.true_state().wall_force - expected) / expected)
+        frame = plant.step(np.zeros((plant.n_arms, plant.dof)))
+        worst_sensor = max(worst_sensor, abs(frame.contact_force - expected) / expected)
+    return [
+        _at_most(f"wall: force = k_e x depth at {len(depths)} depths", worst_law, 1e-9, "relative"),
+        _at_most("wall: contact sensor (exact) one step later reads k_e x depth", worst_sensor, 0.01, "relative"),
     ]
 
 
@@ -275,5 +310,6 @@ ALL_CHECKS = (
     check_jacobians_fd,
     check_hold,
     check_frictional_grasp,
+    check_wall,
     check_workspace,
 )

@@ -51,7 +51,7 @@ class WallConfig(_Strict):
     """
 
     normal: Vector3 = (0.0, 0.0, 1.0)
-    point: Vector3 = (0.0, 0.0, 0.585)
+    point: Vector3 = (0.0, 0.0, 0.355)  # a table touching the nominal box's bottom face
     stiffness: float = Field(default=5000.0, gt=0.0, le=1e6)
     damping: float = Field(default=20.0, ge=0.0, le=1e4)
     friction: float = Field(default=0.0, ge=0.0, le=2.0)
@@ -188,7 +188,7 @@ class Cell:
         actuators = "\n".join(arm_actuators(spec, prefix) for spec, prefix in zip(self.specs, self.prefixes))
         return f"""<mujoco model="tandem_cell">
 <compiler angle="radian" autolimits="true"/>
-<option timestep="{fmt(timestep)}" gravity="0 0 {fmt(-GRAVITY)}" integrator="implicitfast" cone="elliptic" impratio="10">
+<option timestep="{fmt(timestep)}" gravity="0 0 {fmt(-GRAVITY)}" integrator="implicitfast" cone="elliptic" impratio="10"{' noslip_iterations="10"' if frictional else ''}>
 <flag island="disable"{'' if frictional else ' contact="disable"'}/>
 </option>
 <default>{defaults}</default>

@@ -134,7 +134,7 @@ def arm_defaults(prefix: str, pad_friction: float = 0.6) -> str:
         f'<default class="{prefix}visual"><geom contype="0" conaffinity="0" density="0" group="1" '
         f'rgba="0.9 0.5 0.1 1"/></default>'
         f'<default class="{prefix}pad"><geom contype="2" conaffinity="1" density="0" condim="4" '
-        f'friction="{fmt(pad_friction)} 0.01 0.0001" rgba="0.2 0.2 0.2 1"/></default>'
+        f'friction="{fmt(pad_friction)} 0.01 0.0001" solref="0.004 1" rgba="0.2 0.2 0.2 1"/></default>'
     )
 
 

@@ -94,7 +94,7 @@ class Plant:
         self.torque_limits = np.array([s.torque_limits for s in self.cell.specs])
         self._box_body = m.body("box").id
         box_joint = m.joint("box/free").id
-        self._box_qpos = m.jnt_qposadr[box_joint]
+        self.box_qpos_adr = m.jnt_qposadr[box_joint]
         self._box_dof = m.jnt_dofadr[box_joint]
         self._wall = self.config.cell.wall
         if self._wall is not None:
@@ -119,8 +119,8 @@ class Plant:
         q = self.cell.q_nominal if q is None else q
         for k in range(self.n_arms):
             self.data.qpos[self.qpos_adr[k]] = q[k]
-        self.data.qpos[self._box_qpos : self._box_qpos + 3] = self.cell.config.box_center
-        self.data.qpos[self._box_qpos + 3 : self._box_qpos + 7] = [1.0, 0.0, 0.0, 0.0]
+        self.data.qpos[self.box_qpos_adr : self.box_qpos_adr + 3] = self.cell.config.box_center
+        self.data.qpos[self.box_qpos_adr + 3 : self.box_qpos_adr + 7] = [1.0, 0.0, 0.0, 0.0]
         mujoco.mj_forward(self.model, self.data)
         self.tick = 0
         self._wall_force = 0.0
@@ -140,7 +140,7 @@ class Plant:
         # stage) give the wrench that acted during the period just simulated.
         for _ in range(self._substeps):
             if self._wall is not None:
-                self._apply_wall()
+                self.apply_wall()
             mujoco.mj_step2(self.model, self.data)
             mujoco.mj_step1(self.model, self.data)
         self.tick += 1
@@ -168,7 +168,7 @@ class Plant:
     def _sensor_wrench(self) -> np.ndarray:
         return -self._raw[:, 2 * self.dof :]
 
-    def _apply_wall(self) -> None:
+    def apply_wall(self) -> None:
         """Spring-damper plane: F = k_e * depth + b * depth rate, along the normal, at the deepest corners."""
         d = self.data
         wall = self._wall
