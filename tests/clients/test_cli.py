@@ -1,0 +1,55 @@
+"""The command line: `tandem models fk`, bad input, `tandem run hold --json`."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from models.arms import ARMS
+from models.dh import forward_kinematics
+
+
+def tandem(*args):
+    return subprocess.run([sys.executable, "-m", "clients.cli.main", *args], capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.parametrize("arm", ["up6", "sv3x"])
+def test_fk_json_is_one_object_with_the_dh_pose(arm):
+    q = [0.1, -0.5, 0.3, 1.0, -0.7, 2.0]
+    result = tandem("models", "fk", arm, *map(str, q), "--json")
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)  # exactly one object: json.loads refuses trailing text
+    assert set(out) == {"arm", "position", "rotation"} and out["arm"] == arm
+    pose = forward_kinematics(ARMS[arm].dh, np.array(q))
+    np.testing.assert_allclose(out["position"], pose[:3, 3] + [0, 0, ARMS[arm].base_height], atol=1e-12)
+    np.testing.assert_allclose(out["rotation"], pose[:3, :3], atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["ur5", "0", "0", "0", "0", "0", "0"], "unknown arm 'ur5'"),
+        (["up6", "0", "0", "0"], "expected 6 joint angles"),
+        (["up6", "0", "0", "0", "0", "0", "0", "0"], "expected 6 joint angles"),
+        (["up6", "0", "0", "zero", "0", "0", "0"], "Q3 must be a number"),
+        (["sv3x", "0", "0", "0", "inf", "0", "0"], "Q4 must be a finite number"),
+        (["sv3x", "0", "0", "0", "0", "nan", "0"], "Q5 must be a finite number"),
+    ],
+)
+def test_bad_fk_input_gets_one_line_and_status_2(args, words):
+    result = tandem("models", "fk", *args)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and words in lines[0], result.stderr
+    assert result.stdout == ""
+
+
+def test_run_hold_json_reports_what_it_measured():
+    result = tandem("run", "hold", "--seconds", "0.5", "--json")
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)
+    assert out["cycles"] == 500
+    assert out["box_drift_mm"] < 0.1
+    assert out["sensor_vertical_force_sum_N"] == pytest.approx(out["box_weight_N"], rel=0.02)

@@ -1,0 +1,105 @@
+"""The plant: timestep checks, refused torques, seeded sensors, holding still, statics, friction, the wall."""
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from clients.model_checks import check_frictional_grasp, check_wall
+from clients.plant.plant import Plant, PlantConfig
+from clients.plant.sensors import SensorConfig
+from clients.robot.gravity_hold import GravityHold, run_hold
+from models.arms import GRAVITY
+from models.errors import ModelError
+
+
+@pytest.fixture(scope="module")
+def exact_plant():
+    return Plant(PlantConfig(sensors=SensorConfig.exact()))
+
+
+def test_timestep_must_divide_the_control_period():
+    with pytest.raises(ValidationError, match="physics_timestep 0.0003 s must divide control_period 0.001 s"):
+        PlantConfig(physics_timestep=0.0003)
+    assert PlantConfig(physics_timestep=0.00025).substeps == 4
+
+
+@pytest.mark.parametrize("bad", [np.zeros((2, 5)), np.full((2, 6), np.nan), np.full((2, 6), np.inf)])
+def test_bad_torques_are_refused_and_nothing_is_stepped(exact_plant, bad):
+    exact_plant.reset()
+    t0 = exact_plant.time
+    with pytest.raises(ModelError):
+        exact_plant.step(bad)
+    assert exact_plant.time == t0
+
+
+def test_exact_sensors_read_the_true_state(exact_plant):
+    frame = exact_plant.reset()
+    np.testing.assert_array_equal(frame.q, np.array(exact_plant.cell.q_nominal))
+    frame = exact_plant.step(np.zeros((2, 6)))
+    np.testing.assert_array_equal(frame.q, exact_plant.data.qpos[:12].reshape(2, 6))
+    np.testing.assert_array_equal(frame.wrench_sensor, exact_plant.true_state().wrench_sensor)
+
+
+def test_sensor_frames_do_not_change_after_they_are_made(exact_plant):
+    frame = exact_plant.reset()
+    q = frame.q.copy()
+    exact_plant.step(np.zeros((2, 6)))
+    np.testing.assert_array_equal(frame.q, q)
+
+
+def _readings(seed, steps=300):
+    plant = Plant(PlantConfig(sensors=SensorConfig(seed=seed)))
+    hold = GravityHold(plant)
+    frame = plant.reset()
+    out = []
+    for _ in range(steps):
+        frame = plant.step(hold.torques(frame))
+        out.append(np.concatenate([frame.q.ravel(), frame.dq.ravel(), frame.wrench_sensor.ravel()]))
+    return np.array(out)
+
+
+def test_noise_is_seeded_repeatable_and_quantized():
+    a, b, c = _readings(3), _readings(3), _readings(4)
+    np.testing.assert_array_equal(a, b)
+    assert np.max(np.abs(a - c)) > 1e-3
+    step = SensorConfig().encoder_step
+    q = a[:, :12]
+    np.testing.assert_allclose(q / step, np.rint(q / step), atol=1e-6)
+    force_step = SensorConfig().force_step
+    forces = a[:, 24:].reshape(-1, 2, 6)[:, :, :3]
+    np.testing.assert_allclose(forces / force_step, np.rint(forces / force_step), atol=1e-6)
+
+
+def test_sensor_noise_has_the_configured_spread():
+    config = SensorConfig(seed=9, force_bias=0.0, force_step=0.0, torque_step=0.0)
+    plant = Plant(PlantConfig(sensors=config))
+    frame = plant.reset()
+    forces = []
+    for _ in range(2000):
+        frame = plant.step(np.zeros((2, 6)))
+        forces.append(frame.wrench_sensor[:, 0] - plant.true_state().wrench_sensor[:, 0])
+    assert np.std(forces) == pytest.approx(config.force_noise, rel=0.1)
+
+
+def test_holding_still_drifts_less_than_a_tenth_of_a_millimetre(exact_plant):
+    report = run_hold(exact_plant, GravityHold(exact_plant), duration=2.0)
+    assert report.box_drift < 1e-4
+    assert report.grasp_drift < 1e-4
+
+
+def test_statics_wrist_sensors_carry_the_box_weight(exact_plant):
+    report = run_hold(exact_plant, GravityHold(exact_plant), duration=0.3)
+    weight = exact_plant.cell.box.mass * GRAVITY
+    assert weight == pytest.approx(12.75, abs=0.01)
+    assert report.vertical_force_sum == pytest.approx(weight, rel=0.01)
+
+
+def test_frictional_grasp_slips_when_squeezed_too_little_and_holds_when_enough():
+    light, firm = check_frictional_grasp()
+    assert light.passed, light
+    assert firm.passed, firm
+
+
+def test_wall_is_a_spring_of_the_chosen_stiffness():
+    for result in check_wall():
+        assert result.passed, result
