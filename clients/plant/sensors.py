@@ -20,7 +20,9 @@ class SensorConfig(BaseModel):
 
     enabled: bool = Field(default=True, description="off: every reading is exact")
     seed: int = Field(default=0, ge=0, description="seed of the sensors' random generator")
-    encoder_step: float = Field(default=2 * np.pi / 2**17, ge=0.0, le=0.01, description="[rad] 17-bit encoder")
+    encoder_step: float = Field(
+        default=2 * np.pi / 2**17 / 100, ge=0.0, le=0.01, description="[rad] 17-bit motor encoder through 100:1 gearing"
+    )
     velocity_noise: float = Field(default=2e-4, ge=0.0, le=0.1, description="[rad/s] std")
     force_noise: float = Field(default=0.05, ge=0.0, le=5.0, description="[N] std")
     torque_noise: float = Field(default=0.002, ge=0.0, le=0.5, description="[N m] std")
