@@ -65,6 +65,22 @@ class WallConfig(_Strict):
         return tuple(float(x) for x in np.asarray(v) / n)
 
 
+class MismatchConfig(_Strict):
+    """How the simulated arms differ from the controllers' models (the models stay nominal).
+
+    link_mass_scale: every link's mass and inertia times this; friction_share:
+    Coulomb joint friction as this share of each joint's torque limit.
+    """
+
+    link_mass_scale: float = Field(default=1.0, ge=0.5, le=2.0)
+    friction_share: float = Field(default=0.0, ge=0.0, le=0.1)
+
+    @classmethod
+    def nominal(cls) -> "MismatchConfig":
+        """The nominal run's mismatch: links 10 % heavier, friction 1 % of the torque limits."""
+        return cls(link_mass_scale=1.10, friction_share=0.01)
+
+
 class CellConfig(_Strict):
     """The cell's layout and grasp. Defaults are the reference cell (see models/README.md)."""
 
@@ -82,8 +98,7 @@ class CellConfig(_Strict):
     grasp_timeconst: float = Field(default=0.004, ge=0.001, le=0.1)
     pad_friction: float = Field(default=0.6, gt=0.0, le=2.0)
     wall: WallConfig | None = None
-
-    model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True)
+    mismatch: MismatchConfig = MismatchConfig()
 
     @model_validator(mode="after")
     def _arm0_on_minus_x(self) -> "CellConfig":
@@ -158,8 +173,10 @@ class Cell:
         """The whole cell as one MJCF document, physics step `timestep` [s]."""
         cfg = self.config
         frictional = cfg.grasp == "frictional"
+        mm = cfg.mismatch
         arms = "\n".join(
-            arm_body(spec, prefix, np.array(p.base_position), p.base_yaw, frictional_pads=frictional)
+            arm_body(spec, prefix, np.array(p.base_position), p.base_yaw, frictional_pads=frictional,
+                     mass_scale=mm.link_mass_scale, friction_torque=mm.friction_share * spec.torque_limits)
             for spec, prefix, p in zip(self.specs, self.prefixes, cfg.arms)
         )
         defaults = "".join(arm_defaults(prefix, cfg.pad_friction) for prefix in self.prefixes)

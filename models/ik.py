@@ -11,6 +11,7 @@ from scipy.optimize import least_squares
 
 from models.dh import DHRow, forward_kinematics, geometric_jacobian
 from models.errors import ModelError
+from models.so3 import rotation_error
 
 
 def pose_error(target: np.ndarray, current: np.ndarray) -> np.ndarray:
@@ -18,20 +19,7 @@ def pose_error(target: np.ndarray, current: np.ndarray) -> np.ndarray:
 
     The rotation part is the log map of R_target R_current^T, in frame-0 axes.
     """
-    rot = target[:3, :3] @ current[:3, :3].T
-    cos = np.clip(0.5 * (np.trace(rot) - 1.0), -1.0, 1.0)
-    angle = np.arccos(cos)
-    axis_vec = np.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]])
-    if angle < 1e-9:
-        w = 0.5 * axis_vec
-    elif np.pi - angle < 1e-6:
-        # near pi the skew part vanishes: take the axis from the symmetric part
-        col = np.argmax(np.diag(rot))
-        axis = (rot[:, col] + np.eye(3)[:, col]) / np.sqrt(2.0 * (1.0 + rot[col, col]))
-        w = angle * axis
-    else:
-        w = angle / (2.0 * np.sin(angle)) * axis_vec
-    return np.concatenate([target[:3, 3] - current[:3, 3], w])
+    return np.concatenate([target[:3, 3] - current[:3, 3], rotation_error(target[:3, :3], current[:3, :3])])
 
 
 def solve_ik(

@@ -35,8 +35,11 @@ def _aligned_frame(direction: np.ndarray) -> np.ndarray:
     return np.column_stack([x, np.cross(z, x), z])
 
 
-def link_inertial(spec: ArmSpec, i: int) -> str:
-    """<inertial> of link i (1-based): a hollow cylinder along its segment, full inertia in frame i."""
+def link_inertial(spec: ArmSpec, i: int, mass_scale: float = 1.0) -> str:
+    """<inertial> of link i (1-based): a hollow cylinder along its segment, full inertia in frame i.
+
+    mass_scale multiplies mass and inertia (the plant's deliberate mismatch).
+    """
     link = spec.links[i - 1]
     segment = spec.link_segment(i)
     length = np.linalg.norm(segment)
@@ -45,10 +48,10 @@ def link_inertial(spec: ArmSpec, i: int) -> str:
         length = link.min_length
     else:
         rot = _aligned_frame(segment)
-    principal = hollow_cylinder_inertia(link.mass, link.radius, link.wall, length)
+    principal = mass_scale * hollow_cylinder_inertia(link.mass, link.radius, link.wall, length)
     full = rot @ np.diag(principal) @ rot.T
     full_attr = fmt([full[0, 0], full[1, 1], full[2, 2], full[0, 1], full[0, 2], full[1, 2]])
-    return f'<inertial pos="{fmt(spec.link_com(i))}" mass="{fmt(link.mass)}" fullinertia="{full_attr}"/>'
+    return f'<inertial pos="{fmt(spec.link_com(i))}" mass="{fmt(mass_scale * link.mass)}" fullinertia="{full_attr}"/>'
 
 
 def _link_visual(spec: ArmSpec, i: int, prefix: str) -> str:
@@ -71,8 +74,14 @@ def arm_body(
     base_pos: np.ndarray,
     base_yaw: float,
     frictional_pads: bool = False,
+    mass_scale: float = 1.0,
+    friction_torque: np.ndarray | None = None,
 ) -> str:
     """The arm's body tree as MJCF text: base plate, links 1..6, flange site, claw, grasp site.
+
+    mass_scale (links only) and friction_torque [N m] per joint (Coulomb,
+    MuJoCo's frictionloss) are the plant's mismatch against the controllers'
+    models; the defaults are the nominal arm.
 
     The claw is welded to link 6 (no joint); the force/torque sensor site sits at
     the flange, on the claw body, so MuJoCo's force and torque sensors read the
@@ -96,8 +105,9 @@ def arm_body(
             f'<body name="{prefix}link{i}" pos="{fmt(position)}" quat="{fmt(quat_wxyz(rotation))}">',
             f'<joint name="{prefix}j{i}" type="hinge" axis="0 0 1" range="{fmt(lo)} {fmt(hi)}" limited="true" '
             f'armature="{fmt(spec.armature[i - 1])}" damping="{fmt(spec.damping[i - 1])}" '
+            f'frictionloss="{fmt(0.0 if friction_torque is None else friction_torque[i - 1])}" '
             f'actuatorfrcrange="{fmt(-tau)} {fmt(tau)}" actuatorfrclimited="true"/>',
-            link_inertial(spec, i),
+            link_inertial(spec, i, mass_scale),
             _link_visual(spec, i, prefix),
         ]
     claw = spec.claw

@@ -20,6 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from clients.plant.sensors import SensorConfig, SensorFrame, SensorModel
 from models.cell import Cell, CellConfig
 from models.errors import ModelError
+from models.so3 import cross
 
 
 class PlantConfig(BaseModel):
@@ -184,7 +185,7 @@ class Plant:
             point = (weights @ corners[touching]) / weights.sum()
             v_lin = d.qvel[self._box_dof : self._box_dof + 3]
             w_world = rot @ d.qvel[self._box_dof + 3 : self._box_dof + 6]
-            v_point = v_lin + np.cross(w_world, point - center)
+            v_point = v_lin + cross(w_world, point - center)
             depth_rate = -(v_point @ self._wall_normal)
             normal_force = max(0.0, wall.stiffness * depth.max() + wall.damping * depth_rate)
             f = normal_force * self._wall_normal
@@ -193,7 +194,7 @@ class Plant:
                 speed = np.linalg.norm(v_t)
                 f = f - wall.friction * normal_force * np.tanh(speed / 1e-3) * v_t / max(speed, 1e-12)
             force[:3] = f
-            force[3:] = np.cross(point - center, f)
+            force[3:] = cross(point - center, f)
         d.xfrc_applied[self._box_body] = force
         self._wall_force = normal_force
 

@@ -19,6 +19,7 @@ from scipy.linalg import cho_factor, cho_solve
 from models.arms import GRAVITY, ArmSpec
 from models.errors import ModelError
 from models.mjcf import arm_mjcf
+from models.so3 import cross
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
@@ -109,10 +110,10 @@ class ArmModel:
         """
         rot = self.flange_pose[:3, :3]
         gravity_flange = rot.T @ np.array([0.0, 0.0, -GRAVITY * self.claw_mass])
-        claw_weight = np.concatenate([gravity_flange, np.cross(self.claw_com_flange, gravity_flange)])
+        claw_weight = np.concatenate([gravity_flange, cross(self.claw_com_flange, gravity_flange)])
         on_object = claw_weight - np.asarray(wrench_sensor, dtype=float)
         force, torque_flange = on_object[:3], on_object[3:]
-        torque_grasp = torque_flange + np.cross(-self.grasp_in_flange, force)
+        torque_grasp = torque_flange + cross(-self.grasp_in_flange, force)
         return np.concatenate([rot @ force, rot @ torque_grasp])
 
     def torques_for_wrench(self, wrench_world: np.ndarray) -> np.ndarray:

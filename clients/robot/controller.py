@@ -1,0 +1,69 @@
+"""The single-robot layer: each arm's controller, the paper's eqs. (14)-(15), on the Pinocchio arm model.
+
+    F'_mi = ddr_i^s + k_v (dr_i^s - dr_i) + k_p (r_i^s - r_i) + k_i integral(r_i^s - r_i)     (14, plus I)
+    F_i   = M_i F'_mi + C_i + F_Ci^d                                                           (15)
+    tau_i = J_i^T F_i, clipped to the torque limits
+
+M_i and C_i are the operational-space inertia and bias at the grasp frame;
+F_Ci^d (the paper's F_Ei^d + F_Hi^d) is the load distributor's grasp wrench.
+The integral term removes the steady error that the model mismatch leaves
+(link masses, unmodelled joint friction); it acts on the object's common
+motion only, because the decomposer hands each arm the object's error.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from clients.plant.sensors import SensorFrame
+from clients.robot.arm_model import ArmModel
+from models.so3 import rotation_error
+from service.messages import ArmSetpoint, ArmState
+
+
+class RobotController:
+    """One arm: sensor frame -> ArmState for the service; ArmSetpoint -> joint torques [N m]."""
+
+    def __init__(self, index: int, model: ArmModel, period: float, kp: float, kv: float, ki: float,
+                 integral_limit: float = 0.002):
+        self.index = index
+        self.model = model
+        self.period = period
+        self.kp, self.kv, self.ki = kp, kv, ki
+        self.integral_limit = integral_limit  # [m or rad] of accumulated error, against windup
+        self.integral = np.zeros(6)
+        self._motion_torque = np.zeros(model.model.nv)
+        self.saturated = 0  # cycles whose torques were clipped
+
+    def reset(self) -> None:
+        self.integral[:] = 0.0
+        self._motion_torque[:] = 0.0
+        self.saturated = 0
+
+    def state(self, frame: SensorFrame) -> ArmState:
+        """Update the model from the sensors and report the arm's state (world frame)."""
+        k, arm = self.index, self.model
+        arm.update(frame.q[k], frame.dq[k])
+        limits = arm.torque_limits
+        return ArmState(
+            pose=arm.pose.copy(),
+            twist=arm.twist.copy(),
+            wrench=arm.grasp_wrench_from_sensor(frame.wrench_sensor[k]),
+            torque_map=arm.jacobian.T.copy(),
+            torque_low=-limits - self._motion_torque,
+            torque_high=limits - self._motion_torque,
+        )
+
+    def command(self, setpoint: ArmSetpoint) -> np.ndarray:
+        """Joint torques for this cycle from eqs. (14)-(15); the model was updated by state()."""
+        arm = self.model
+        error = np.concatenate([setpoint.pose[:3, 3] - arm.position, rotation_error(setpoint.pose[:3, :3], arm.rotation)])
+        self.integral = np.clip(self.integral + self.period * error, -self.integral_limit, self.integral_limit)
+        f_prime = setpoint.acceleration + self.kv * (setpoint.twist - arm.twist) + self.kp * error + self.ki * self.integral
+        motion = arm.op_inertia @ f_prime + arm.op_bias
+        self._motion_torque = arm.jacobian.T @ motion
+        tau = self._motion_torque + arm.jacobian.T @ setpoint.wrench
+        clipped = np.clip(tau, -arm.torque_limits, arm.torque_limits)
+        if np.any(clipped != tau):
+            self.saturated += 1
+        return clipped

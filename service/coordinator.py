@@ -1,0 +1,195 @@
+"""The coordination service: one control cycle of the paper's two-robot coordination layer.
+
+Each cycle (DESIGN.md, step 3): movement and force synthesizers -> planner
+reference -> F_e estimate -> HIC (eqs. 3-4, 8) -> internal-force PI -> load
+distributor (QP) -> movement decomposer -> one setpoint per arm. The
+supervisor picks the phase and watches the errors. The service knows no
+joints: it sees arm states and sends setpoints, all in task space.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from models.box import BoxSpec
+from models.so3 import rotation_error
+from service.decomposer import decompose
+from service.distributor import FrictionSpec, LoadDistributor
+from service.force_estimation import make_estimator
+from service.hic import HybridImpedanceController
+from service.internal_force import InternalForceController, measured_internal
+from service.messages import ArmSetpoint, ArmState
+from service.planner import PathPlanner, rectangle_moves, waypoint_moves
+from service.supervisor import Supervisor
+from service.synthesizers import synthesize_forces, synthesize_motion
+from service.task import TaskConfig
+from solvers.backends import make_backend
+
+BLEND_TIME = 0.05
+"""[s] over which a change of priority mode blends the commanded wrenches, so that they never jump."""
+
+SLIP_RATIO = 0.7
+"""Switched priority: internal force first when a pad's tangential/normal force passes this share of mu."""
+
+
+@dataclass
+class CycleRecord:
+    """What one cycle decided and measured, for logs (world frame, SI units)."""
+
+    phase: str
+    mode: str
+    ref_position: np.ndarray
+    ref_rotation: np.ndarray
+    object_position: np.ndarray
+    object_rotation: np.ndarray
+    env_estimate: np.ndarray
+    env_command: np.ndarray
+    wrench_command: np.ndarray  # F_o^d
+    grasp_command: np.ndarray  # (n, 6) F_Ci^d
+    grasp_measured: np.ndarray  # (n, 6)
+    squeeze_desired: float
+    squeeze_measured: float
+    qp_status: str
+    qp_iterations: int
+    qp_time_us: float
+    fallback: bool
+
+
+class CoordinationService:
+    """The coordination layer for one task, fed arm states and returning arm setpoints."""
+
+    def __init__(self, task: TaskConfig, box: BoxSpec, box_T_grasps: list[np.ndarray], capacities_kg: list[float],
+                 period: float, friction: FrictionSpec | None = None):
+        self.task = task
+        self.box = box
+        self.box_T_grasps = box_T_grasps
+        self.period = period
+        self.n = len(box_T_grasps)
+        imp = task.impedance
+        self.hic = HybridImpedanceController(period, task.S, imp.mass, imp.damping, imp.stiffness,
+                                             box.mass, np.diag(box.inertia))
+        self.estimator = make_estimator(task.estimator, period, box.mass, np.diag(box.inertia))
+        self.internal = InternalForceController(period, task.gains.internal_kp, task.gains.internal_ki, 4 * (self.n - 1))
+        self.distributor = LoadDistributor(capacities_kg, make_backend(task.backend), friction)
+        self.friction = friction
+        self.planner: PathPlanner | None = None
+        self.supervisor: Supervisor | None = None
+        self.mode = task.priority if task.priority != "switched" else "hic_first"
+        self._blend_from: str | None = None
+        self._blend_start = 0.0
+        self._hold_pose: np.ndarray | None = None
+        self.t0 = 0.0
+
+    def start(self, t: float, states: list[ArmState]) -> None:
+        """Begin the task at time t [s] from the arms' current states."""
+        pose, twist = synthesize_motion([s.pose for s in states], self.box_T_grasps, [s.twist for s in states])
+        path = self.task.path
+        if path.kind == "rectangle":
+            moves = rectangle_moves(path.width, path.height, path.peak_speed, path.corner_blend, path.laps)
+        else:
+            moves = waypoint_moves(path.points)
+        self.planner = PathPlanner(pose[:3, 3], moves, pose[:3, :3], self.box.mass, np.array(self.task.env_force))
+        self.supervisor = Supervisor(self.task, self.planner.duration)
+        self.hic.reset(pose)
+        self.estimator.reset()
+        self.internal.reset()
+        self.t0 = t
+
+    @property
+    def done(self) -> bool:
+        return self.supervisor is not None and self.supervisor.phase(self._elapsed) == "done"
+
+    _elapsed = 0.0
+
+    def _reference(self, phase: str, elapsed: float, pose: np.ndarray):
+        sup = self.supervisor
+        if phase == "stopped":
+            if self._hold_pose is None:
+                self._hold_pose = pose.copy()
+            ref = self.planner.reference(0.0)
+            return type(ref)(self._hold_pose[:3, 3].copy(), np.zeros(3), np.zeros(3), self._hold_pose[:3, :3].copy(),
+                             np.zeros(3), np.zeros(3), ref.wrench_ff, ref.env_force)
+        return self.planner.reference(sup.path_time(elapsed))
+
+    def _choose_mode(self, states: list[ArmState], elapsed: float) -> str:
+        """The priority mode this cycle; for 'switched' the supervisor's choice from the grasp state."""
+        if self.task.priority != "switched":
+            return self.task.priority
+        wanted = "hic_first"
+        if self.friction is not None:
+            for s in states:
+                r = s.pose[:3, :3]
+                f = s.wrench[:3]
+                normal = f @ r[:, 2]
+                tangential = np.hypot(f @ r[:, 0], f @ r[:, 1])
+                if normal <= 0 or tangential > SLIP_RATIO * self.friction.mu * normal:
+                    wanted = "internal_first"
+        if self.supervisor.phase(elapsed) in ("hold", "squeeze"):
+            wanted = "internal_first"
+        if wanted != self.mode:
+            self._blend_from, self._blend_start, self.mode = self.mode, elapsed, wanted
+        return self.mode
+
+    def cycle(self, t: float, states: list[ArmState]) -> tuple[list[ArmSetpoint], CycleRecord]:
+        """One control cycle at time t [s]."""
+        elapsed = t - self.t0
+        self._elapsed = elapsed
+        sup = self.supervisor
+        grasp_poses = [s.pose for s in states]
+        pose, twist = synthesize_motion(grasp_poses, self.box_T_grasps, [s.twist for s in states])
+        points = np.array([p[:3, 3] for p in grasp_poses])
+        measured = np.array([s.wrench for s in states])
+        object_wrench, internal, squeezes = synthesize_forces(points, pose[:3, 3], measured)
+        pose6 = np.concatenate([pose[:3, 3], rotation_error(pose[:3, :3], self.planner.rotation)])
+        env_estimate = self.estimator.update(pose6, twist, pose[:3, :3], object_wrench)
+
+        phase = sup.phase(elapsed)
+        ramp = sup.ramp(elapsed)
+        ref = self._reference(phase, elapsed, pose)
+        env_command = ramp * ref.env_force
+        ref = type(ref)(ref.position, ref.velocity, ref.acceleration, ref.rotation, ref.angular_velocity,
+                        ref.angular_acceleration, ref.wrench_ff, env_command)
+        hic = self.hic.update(ref, pose, twist, env_estimate)
+
+        squeeze_desired = ramp * self.task.internal_force
+        desired_internal = np.zeros(4 * (self.n - 1))
+        desired_internal[0::4] = squeeze_desired
+        internal_target = self.internal.command(desired_internal, measured_internal(internal, squeezes))
+
+        mode = self._choose_mode(states, elapsed)
+        weights = (self.task.weight_hic, self.task.weight_internal)
+        wrenches, result, fallback = self.distributor.distribute(states, pose[:3, 3], hic.wrench, internal_target,
+                                                                 mode, weights)
+        if self._blend_from is not None:
+            alpha = (elapsed - self._blend_start) / BLEND_TIME
+            if alpha >= 1.0:
+                self._blend_from = None
+            else:
+                old, _, _ = self.distributor.distribute(states, pose[:3, 3], hic.wrench, internal_target,
+                                                        self._blend_from, weights)
+                wrenches = (1.0 - alpha) * old + alpha * wrenches
+
+        setpoints = [
+            ArmSetpoint(p, v, a, w)
+            for (p, v, a), w in zip(
+                decompose(hic.pose, hic.twist, hic.acceleration, pose, twist, grasp_poses, [s.twist for s in states]),
+                wrenches,
+            )
+        ]
+        pos_err = float(np.linalg.norm(ref.position - pose[:3, 3]))
+        rot_err = float(np.linalg.norm(rotation_error(ref.rotation, pose[:3, :3])))
+        sup.watch(elapsed, pos_err, rot_err, float(np.max(np.abs(squeezes - squeeze_desired))))
+        record = CycleRecord(
+            phase=phase, mode=mode, ref_position=ref.position, ref_rotation=ref.rotation,
+            object_position=pose[:3, 3].copy(), object_rotation=pose[:3, :3].copy(),
+            env_estimate=env_estimate, env_command=env_command, wrench_command=hic.wrench,
+            grasp_command=wrenches, grasp_measured=measured,
+            squeeze_desired=squeeze_desired, squeeze_measured=float(squeezes[0]),
+            qp_status=result.status if result is not None else "error",
+            qp_iterations=result.iterations if result is not None else 0,
+            qp_time_us=result.solve_time_us if result is not None else 0.0,
+            fallback=fallback,
+        )
+        return setpoints, record

@@ -1,0 +1,163 @@
+"""Load distributor: the grasp wrenches F_Ci^d from F_o^d and the internal force, within every arm's limits.
+
+Poses the QP of solvers.distribution each cycle from the arms' states:
+capacity boxes (the rated payload's weight per force axis, a tenth of a metre
+of it per torque axis), the arms' joint-torque headroom, and for a frictional
+grasp the friction pyramid with a minimum normal force. The controlled
+internal components of each grasp pair are its squeeze (along the line
+between the grasps) and its three internal moments; the remaining shear is
+the load share, left to the capacity-weighted regulariser.
+
+Fallbacks, each flagged and counted: a failed second stage keeps the first
+stage's answer (it honours the higher priority within the limits); a failed
+first stage repeats the last good answer for at most FALLBACK_HOLD cycles,
+then the equality solution clipped to the capacity boxes. Nothing non-finite
+ever leaves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from models.arms import GRAVITY
+from models.grasp import grasp_matrix, squeeze_directions
+from service.messages import ArmState
+from solvers.distribution import DistributionData, DistributionResult, equality_solution, solve_distribution
+from solvers.errors import SolverError
+
+FALLBACK_HOLD = 50
+"""Cycles the last good answer may stand in for failed solves."""
+
+TORQUE_LEVER = 0.1
+"""[m] capacity torque per newton of capacity force, and the regulariser's torque scale."""
+
+
+@dataclass(frozen=True)
+class FrictionSpec:
+    """A frictional grasp's pads: Coulomb mu, torsional coefficient [m], pad half-size [m], minimum normal force [N]."""
+
+    mu: float
+    torsion: float
+    pad_half_size: float
+    min_normal: float
+
+
+@dataclass
+class DistributorCounters:
+    solves: int = 0
+    fast: int = 0
+    failures: int = 0
+    fallbacks: int = 0
+
+
+class LoadDistributor:
+    """Builds and solves the distribution QP each cycle; owns the fallback and the counters."""
+
+    def __init__(self, capacities_kg: list[float], backend, friction: FrictionSpec | None = None,
+                 allow_fast_path: bool = True):
+        self.n = len(capacities_kg)
+        self.capacity_force = np.array(capacities_kg) * GRAVITY
+        self.backend = backend
+        self.friction = friction
+        self.allow_fast_path = allow_fast_path
+        q = []
+        for c in capacities_kg:
+            q += [1.0 / c] * 3 + [1.0 / (c * TORQUE_LEVER**2)] * 3
+        self.Q = np.array(q)
+        self.counters = DistributorCounters()
+        self.last_good: np.ndarray | None = None
+        self._since_good = 0
+        self.last_result: DistributionResult | None = None
+
+    def internal_rows(self, grasp_points: np.ndarray) -> np.ndarray:
+        """A_int: per neighbouring pair, its squeeze row then its three internal-moment rows."""
+        e = squeeze_directions(grasp_points)
+        rows = []
+        for k in range(self.n - 1):
+            squeeze = np.zeros(6 * self.n)
+            squeeze[6 * k : 6 * k + 3] = 0.5 * e[k]
+            squeeze[6 * k + 6 : 6 * k + 9] = -0.5 * e[k]
+            rows.append(squeeze)
+            for j in range(3):
+                m = np.zeros(6 * self.n)
+                m[6 * k + 3 + j] = 0.5
+                m[6 * k + 9 + j] = -0.5
+                rows.append(m)
+        return np.array(rows)
+
+    def limits(self, states: list[ArmState]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """C, l, u of every arm: capacity box, torque headroom, and the friction pyramid if frictional."""
+        blocks, lows, highs = [], [], []
+        n6 = 6 * self.n
+        for i, state in enumerate(states):
+            cols = slice(6 * i, 6 * i + 6)
+            box = np.zeros((6, n6))
+            box[:, cols] = np.eye(6)
+            cap = np.r_[[self.capacity_force[i]] * 3, [self.capacity_force[i] * TORQUE_LEVER] * 3]
+            blocks.append(box), lows.append(-cap), highs.append(cap)
+            torque = np.zeros((6, n6))
+            torque[:, cols] = state.torque_map
+            blocks.append(torque), lows.append(state.torque_low), highs.append(state.torque_high)
+            if self.friction is not None:
+                c, lo, hi = self._friction_rows(state.pose[:3, :3])
+                rows = np.zeros((len(c), n6))
+                rows[:, cols] = c
+                blocks.append(rows), lows.append(lo), highs.append(hi)
+        return np.vstack(blocks), np.concatenate(lows), np.concatenate(highs)
+
+    def _friction_rows(self, rotation: np.ndarray):
+        """Inner friction pyramid in the grasp frame (z the pad's normal into the object)."""
+        f = self.friction
+        t1, t2, nrm = rotation[:, 0], rotation[:, 1], rotation[:, 2]
+        mu = f.mu / np.sqrt(2.0)
+        zero = np.zeros(3)
+        rows = [np.r_[nrm, zero]]
+        lo, hi = [f.min_normal], [np.inf]
+        for t in (t1, t2):
+            rows += [np.r_[t - mu * nrm, zero], np.r_[t + mu * nrm, zero]]
+            lo += [-np.inf, 0.0]
+            hi += [0.0, np.inf]
+        for axis, coef in ((nrm, f.torsion), (t1, f.pad_half_size), (t2, f.pad_half_size)):
+            rows += [np.r_[-coef * nrm, axis], np.r_[coef * nrm, axis]]
+            lo += [-np.inf, 0.0]
+            hi += [0.0, np.inf]
+        return np.array(rows), np.array(lo), np.array(hi)
+
+    def distribute(self, states: list[ArmState], center: np.ndarray, wrench_target: np.ndarray,
+                   internal_target: np.ndarray, mode: str, weights: tuple[float, float] = (1.0, 1.0)
+                   ) -> tuple[np.ndarray, DistributionResult | None, bool]:
+        """Grasp wrenches (n x 6) for this cycle, the result behind them, and whether a fallback was used."""
+        points = np.array([s.pose[:3, 3] for s in states])
+        c, lo, hi = self.limits(states)
+        data = DistributionData(
+            W=grasp_matrix(points, center), wrench_target=wrench_target,
+            A_int=self.internal_rows(points), internal_target=internal_target,
+            Q=self.Q, C=c, l=lo, u=hi, mode=mode, weight_hic=weights[0], weight_internal=weights[1],
+        )
+        self.counters.solves += 1
+        try:
+            result = solve_distribution(data, self.backend, allow_fast_path=self.allow_fast_path)
+        except SolverError:
+            result = None
+        self.last_result = result
+        if result is not None and result.ok:
+            self.counters.fast += int(result.fast_path)
+            return self._good(result.x), result, False
+        self.counters.failures += 1
+        self.counters.fallbacks += 1
+        if result is not None and result.status.startswith("stage2_") and np.all(np.isfinite(result.x)):
+            return self._good(result.x), result, True
+        self._since_good += 1
+        if self.last_good is not None and self._since_good <= FALLBACK_HOLD:
+            return self.last_good.reshape(self.n, 6).copy(), result, True
+        x = equality_solution(data)
+        cap = np.concatenate([np.r_[[f] * 3, [f * TORQUE_LEVER] * 3] for f in self.capacity_force])
+        x = np.clip(np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0), -cap, cap)
+        return x.reshape(self.n, 6), result, True
+
+    def _good(self, x: np.ndarray) -> np.ndarray:
+        self.last_good = x.copy()
+        self._since_good = 0
+        return x.reshape(self.n, 6).copy()

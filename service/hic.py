@@ -1,0 +1,78 @@
+"""Object hybrid impedance controller: the paper's eqs. (3), (4) and (8).
+
+Each cycle, from the reference (r_o^d and its rates, F_d), the object's
+synthesized state and the estimate of F_e, eq. (4) gives the expected
+acceleration
+
+    ddr_o^s = S ddr_o^d + (M^d)^-1 [ (I - S) F_d - F_e + B^d (S dr_o^d - dr_o) + K^d S (r_o^d - r_o) ],
+
+integrated once and twice into dr_o^s and r_o^s (orientation on SO(3)), and
+eq. (8) the driving wrench F_o^d = M_o ddr_o^s + C_o - F_e. Position errors
+in the rotational directions are log(R_d R^T) (world axes). With S = I this is
+eq. (1), with S = 0 eq. (2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from models.so3 import exp, rotation_error
+from service.force_estimation import object_bias, object_mass_matrix
+from service.planner import Reference
+
+
+@dataclass(frozen=True)
+class HICOutput:
+    """The expected motion (pose 4x4, twist, acceleration) and the driving wrench F_o^d [N; N m]."""
+
+    pose: np.ndarray
+    twist: np.ndarray
+    acceleration: np.ndarray
+    wrench: np.ndarray
+
+
+def expected_acceleration(S: np.ndarray, mass: np.ndarray, damping: np.ndarray, stiffness: np.ndarray,
+                          ref_acc: np.ndarray, ref_twist: np.ndarray, pose_error: np.ndarray, twist: np.ndarray,
+                          env_command: np.ndarray, env_estimate: np.ndarray) -> np.ndarray:
+    """Eq. (4). mass, damping, stiffness: the diagonals of M^d, B^d, K^d; pose_error = r_o^d - r_o (6)."""
+    identity = np.eye(6)
+    drive = (identity - S) @ env_command - env_estimate + damping * (S @ ref_twist - twist) + stiffness * (S @ pose_error)
+    return S @ ref_acc + drive / mass
+
+
+class HybridImpedanceController:
+    """Eqs. (3), (4), (8) for a rigid object of `mass` [kg] and body inertia `inertia_body` [kg m^2]."""
+
+    def __init__(self, period: float, S: np.ndarray, target_mass, target_damping, target_stiffness,
+                 mass: float, inertia_body: np.ndarray):
+        self.period = period
+        self.S = np.asarray(S, dtype=float)
+        self.m_d = np.asarray(target_mass, dtype=float)
+        self.b_d = np.asarray(target_damping, dtype=float)
+        self.k_d = np.asarray(target_stiffness, dtype=float)
+        self.mass = mass
+        self.inertia_body = np.asarray(inertia_body, dtype=float)
+        self.pose_s = np.eye(4)
+        self.twist_s = np.zeros(6)
+
+    def reset(self, pose: np.ndarray, twist: np.ndarray | None = None) -> None:
+        """Start the expected motion at the object's current state."""
+        self.pose_s = np.array(pose, dtype=float)
+        self.twist_s = np.zeros(6) if twist is None else np.array(twist, dtype=float)
+
+    def update(self, ref: Reference, pose: np.ndarray, twist: np.ndarray, env_estimate: np.ndarray) -> HICOutput:
+        """One cycle: eq. (4), its integration, and eq. (8)."""
+        error = np.concatenate([ref.position - pose[:3, 3], rotation_error(ref.rotation, pose[:3, :3])])
+        acc = expected_acceleration(self.S, self.m_d, self.b_d, self.k_d, ref.accel6, ref.twist, error, twist,
+                                    ref.env_force, env_estimate)
+        dt = self.period
+        self.twist_s = self.twist_s + dt * acc
+        pose_s = self.pose_s.copy()
+        pose_s[:3, 3] += dt * self.twist_s[:3]
+        pose_s[:3, :3] = exp(dt * self.twist_s[3:]) @ pose_s[:3, :3]
+        self.pose_s = pose_s
+        inertia = pose[:3, :3] @ self.inertia_body @ pose[:3, :3].T
+        wrench = object_mass_matrix(self.mass, inertia) @ acc + object_bias(self.mass, inertia, twist[3:]) - env_estimate
+        return HICOutput(pose_s, self.twist_s.copy(), acc, wrench)

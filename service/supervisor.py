@@ -1,0 +1,78 @@
+"""The supervisor: runs a task through its phases and stops it safely when an error passes its limit.
+
+Phases: hold -> squeeze (internal force and environment command ramp up) ->
+move (the path) -> settle -> final_hold -> done. A safe stop holds the box
+where it is (the reference freezes at the measured pose, the internal force is
+kept) and records why; the task then ends after the final hold.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from service.task import TaskConfig
+
+PHASES = ("hold", "squeeze", "move", "settle", "final_hold", "done", "stopped")
+
+
+def smooth_ramp(x: float) -> float:
+    """0 -> 1 with zero slope at both ends (min-jerk), x clipped to [0, 1]."""
+    x = min(max(x, 0.0), 1.0)
+    return x**3 * (10.0 - 15.0 * x + 6.0 * x**2)
+
+
+@dataclass
+class Supervisor:
+    """Phase clock and safety watch for one task."""
+
+    task: TaskConfig
+    path_duration: float
+    stop_reason: str | None = None
+    stopped_at: float | None = None
+    boundaries: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        p = self.task.phases
+        t = 0.0
+        for name, length in (("hold", p.hold), ("squeeze", p.squeeze), ("move", self.path_duration),
+                             ("settle", p.settle), ("final_hold", p.final_hold)):
+            self.boundaries[name] = (t, t + length)
+            t += length
+        self.total = t
+
+    def phase(self, t: float) -> str:
+        if self.stop_reason is not None:
+            return "stopped" if t < self.stopped_at + self.task.phases.final_hold else "done"
+        for name, (a, b) in self.boundaries.items():
+            if a <= t < b:
+                return name
+        return "done"
+
+    def path_time(self, t: float) -> float:
+        """Time along the path [s] (0 before the move, its end after)."""
+        a, b = self.boundaries["move"]
+        return min(max(t - a, 0.0), b - a)
+
+    def ramp(self, t: float) -> float:
+        """0 -> 1 over the squeeze phase: scales the internal force and the environment command."""
+        a, b = self.boundaries["squeeze"]
+        return smooth_ramp((t - a) / (b - a))
+
+    def watch(self, t: float, position_error: float, orientation_error: float, internal_error: float) -> None:
+        """Stop safely the first time an error passes its limit (measured values)."""
+        if self.stop_reason is not None:
+            return
+        lim = self.task.limits
+        checks = [
+            (position_error, lim.position_error, "object position error", "m"),
+            (orientation_error, lim.orientation_error, "object orientation error", "rad"),
+        ]
+        if self.phase(t) in ("move", "settle", "final_hold"):
+            checks.append((internal_error, lim.internal_force_error, "internal force error", "N"))
+        for value, limit, what, unit in checks:
+            if not np.isfinite(value) or value > limit:
+                self.stop_reason = f"{what} {value:.4g} {unit} passed its limit {limit:g} {unit} at t = {t:.3f} s"
+                self.stopped_at = t
+                return
