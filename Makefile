@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml requirements.lock
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/tandem run hold
+	$(BIN)/tandem run rectangle
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

@@ -44,6 +44,8 @@ class CycleRecord:
     ref_rotation: np.ndarray
     object_position: np.ndarray
     object_rotation: np.ndarray
+    object_twist: np.ndarray
+    object_wrench: np.ndarray  # W F_C from the sensors
     env_estimate: np.ndarray
     env_command: np.ndarray
     wrench_command: np.ndarray  # F_o^d
@@ -184,6 +186,7 @@ class CoordinationService:
         record = CycleRecord(
             phase=phase, mode=mode, ref_position=ref.position, ref_rotation=ref.rotation,
             object_position=pose[:3, 3].copy(), object_rotation=pose[:3, :3].copy(),
+            object_twist=twist, object_wrench=object_wrench,
             env_estimate=env_estimate, env_command=env_command, wrench_command=hic.wrench,
             grasp_command=wrenches, grasp_measured=measured,
             squeeze_desired=squeeze_desired, squeeze_measured=float(squeezes[0]),

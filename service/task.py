@@ -109,9 +109,9 @@ class Gains(_Strict):
 
     kp: float = Field(default=1600.0, gt=0.0, le=1e5)
     kv: float = Field(default=80.0, gt=0.0, le=1e3)
-    ki: float = Field(default=8000.0, ge=0.0, le=1e6)
-    internal_kp: float = Field(default=0.3, ge=0.0, le=2.0)
-    internal_ki: float = Field(default=30.0, ge=0.0, le=1e3)
+    ki: float = Field(default=0.0, ge=0.0, le=1e6)
+    internal_kp: float = Field(default=0.3, ge=0.0, le=1.0)
+    internal_ki: float = Field(default=800.0, ge=0.0, le=1500.0)
 
 
 class TaskConfig(_Strict):

@@ -106,7 +106,7 @@ class OSQPBackend:
                 solver.setup(
                     pattern_p, problem.g, pattern_a, lo, hi,
                     eps_abs=self.settings["eps_abs"], eps_rel=self.settings["eps_rel"], max_iter=self.max_iter,
-                    polishing=True, verbose=False, warm_starting=True,
+                    polishing=False, verbose=False, warm_starting=True,
                 )
                 self._solvers[key] = solver
             px = sparse.triu(np.ones_like(problem.H), format="csc")
@@ -114,7 +114,7 @@ class OSQPBackend:
             ax = sparse.csc_matrix(np.ones_like(a))
             ax.data[:] = a.T.ravel()
             solver.update(Px=px.data, q=problem.g, Ax=ax.data, l=lo, u=hi)
-            result = solver.solve()
+            result = solver.solve(raise_error=False)
         except Exception as err:
             raise BackendError(f"osqp failed on {problem.name}: {err}") from err
         elapsed = (time.perf_counter() - t0) * 1e6

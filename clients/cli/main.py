@@ -13,15 +13,14 @@ from typing import Annotated
 import numpy as np
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help="tandem: two arms carrying one object.")
 models_app = typer.Typer(no_args_is_help=True, help="The arm and cell models.")
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks that write reports.")
-run_app = typer.Typer(no_args_is_help=True, help="Run a task on the simulated cell.")
 app.add_typer(models_app, name="models")
 app.add_typer(bench_app, name="bench")
-app.add_typer(run_app, name="run")
 
 console = Console()
 
@@ -140,21 +139,16 @@ def bench_plant(
     console.print(table)
 
 
-@run_app.command("hold")
-def run_hold_cmd(
-    seconds: Annotated[float, typer.Option(help="how long to hold [s]", min=0.01, max=600.0)] = 3.0,
-    noise: Annotated[bool, typer.Option(help="sensor noise, bias and quantization on")] = True,
-    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
-) -> None:
-    """Hold the box still under gravity compensation and report what was measured."""
+def _run_hold(seconds: float, noise: bool, as_json: bool) -> None:
     from clients.plant.plant import Plant, PlantConfig
     from clients.plant.sensors import SensorConfig
     from clients.robot.gravity_hold import GravityHold, run_hold
+    from models.arms import GRAVITY
 
     plant = Plant(PlantConfig(sensors=SensorConfig() if noise else SensorConfig.exact()))
     with console.status(f"holding the box for {seconds:g} s of simulated time..."):
         report = run_hold(plant, GravityHold(plant), seconds)
-    weight = plant.cell.box.mass * 9.81
+    weight = plant.cell.box.mass * GRAVITY
     summary = {
         "task": "hold",
         "cycles": report.cycles,
@@ -173,11 +167,89 @@ def run_hold_cmd(
     table.add_column("quantity")
     table.add_column("value")
     table.add_row("cycles (1 ms)", str(report.cycles))
-    table.add_row("box drift [mm]", f"{summary['box_drift_mm']:.4f}")
-    table.add_row("grasp-frame drift [mm]", f"{summary['grasp_drift_mm']:.4f}")
-    table.add_row("sensors' vertical force sum [N]", f"{report.vertical_force_sum:.3f} (box weight {weight:.3f})")
+    table.add_row(escape("box drift [mm]"), f"{summary['box_drift_mm']:.4f}")
+    table.add_row(escape("grasp-frame drift [mm]"), f"{summary['grasp_drift_mm']:.4f}")
+    table.add_row(escape("sensors' vertical force sum [N]"), f"{report.vertical_force_sum:.3f} (box weight {weight:.3f})")
     table.add_row("largest torque / limit", f"{report.max_torque_ratio:.3f}")
     console.print(table)
+
+
+def _task(name: str):
+    from models.errors import ConfigError
+    from service.task import builtin_task, load_task
+
+    try:
+        if name in ("rectangle", "wall"):
+            return builtin_task(name)
+        return load_task(name)
+    except ConfigError as err:
+        fail(str(err))
+
+
+def print_summary(summary: dict) -> None:
+    """The run summary as a table."""
+    table = Table(title=f"task {summary['task']}: {summary['cycles']} cycles, motion phase, true values")
+    table.add_column("quantity")
+    table.add_column("max")
+    table.add_column("rms")
+    for axis, stats in summary["position_error_mm"].items():
+        table.add_row(escape(f"position error {axis} [mm]"), f"{stats['max']:.4f}", f"{stats['rms']:.4f}")
+    o = summary["orientation_error_mrad"]
+    table.add_row(escape("orientation error [mrad]"), f"{o['max']:.4f}", f"{o['rms']:.4f}")
+    i = summary["internal_force_error_N"]
+    table.add_row(escape("internal force error [N]"), f"{i['max']:.4f}", f"{i['rms']:.4f}")
+    if "external_force_error_N" in summary:
+        e = summary["external_force_error_N"]
+        table.add_row(escape("external force error, steady sliding [N]"), f"{e['max']:.4f}", f"{e['rms']:.4f}")
+    for kind, stats in summary.get("estimators_force_z_error_N", {}).items():
+        table.add_row(escape(f"F_e estimate {kind}, error along z [N]"), f"{stats['max']:.4f}", f"{stats['rms']:.4f}")
+    console.print(table)
+    qp = summary["qp"]
+    console.print(
+        f"QP: {qp['solves']} solves, {qp['fast_path']} on the fast path, {qp['failures']} failures, "
+        f"{qp['fallbacks']} fallbacks; stop: {summary['stop_reason'] or 'none (completed)'}"
+    )
+    console.print(f"run folder: {summary['run_dir']}")
+
+
+@app.command("run")
+def run_cmd(
+    task: Annotated[str, typer.Argument(help="rectangle, wall, hold, or a task file (.toml, .yaml)")] = "rectangle",
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    out: Annotated[str, typer.Option(help="folder under which the run folder is written")] = "runs",
+    noise: Annotated[bool, typer.Option(help="sensor noise, bias and quantization")] = True,
+    mismatch: Annotated[bool, typer.Option(help="plant differs from the controllers' models (10 % mass, friction)")] = True,
+    seed: Annotated[int, typer.Option(help="seed of the sensors' noise", min=0)] = 0,
+    seconds: Annotated[float, typer.Option(help="hold only: how long [s]", min=0.01, max=600.0)] = 3.0,
+) -> None:
+    """Run a task on the simulated cell in one process; write the run folder and print the summary."""
+    if task == "hold":
+        _run_hold(seconds, noise, as_json)
+        return
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from clients.report import write_run
+    from clients.runner import InProcessCell, plant_config_for
+
+    config = _task(task)
+    cell = InProcessCell(config, plant_config_for(config, noise=noise, mismatch=mismatch, seed=seed))
+    if as_json:
+        result = cell.run()
+    else:
+        with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[phase]}"),
+                      TimeElapsedColumn(), console=console) as progress:
+            bar = progress.add_task(f"task {config.name} (simulated s)", total=cell.service.supervisor.total
+                                    if cell.service.supervisor else None, phase="")
+
+            def update(t: float, total: float, phase: str) -> None:
+                progress.update(bar, completed=t, total=total, phase=phase)
+
+            result = cell.run(progress=update)
+    run_dir, summary = write_run(result, out)
+    if as_json:
+        print(json.dumps(summary))
+    else:
+        print_summary(summary)
 
 
 def main() -> None:

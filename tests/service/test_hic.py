@@ -1,0 +1,88 @@
+"""The HIC's equations in their limiting cases, and the F_e estimators of eqs. (5)-(7)."""
+
+import numpy as np
+import pytest
+
+from service.force_estimation import FiniteDifference, FilteredFiniteDifference, MomentumObserver, object_bias
+from service.hic import HybridImpedanceController, expected_acceleration
+from service.planner import Reference
+
+M = np.array([10.0, 10, 10, 0.2, 0.2, 0.2])
+B = np.array([600.0, 600, 600, 12, 12, 12])
+K = np.array([9000.0, 9000, 9000, 180, 180, 180])
+
+
+def _random(rng, n=6):
+    return rng.normal(size=n)
+
+
+def test_selection_identity_gives_eq1():
+    rng = np.random.default_rng(1)
+    a_d, v_d, e, v, f_d, f_e = (_random(rng) for _ in range(6))
+    acc = expected_acceleration(np.eye(6), M, B, K, a_d, v_d, e, v, f_d, f_e)
+    # eq. (1): M (a_d - a) + B (v_d - v) + K (r_d - r) = F_e, with a the expected acceleration
+    np.testing.assert_allclose(M * (a_d - acc) + B * (v_d - v) + K * e, f_e, atol=1e-10)
+
+
+def test_selection_zero_gives_eq2():
+    rng = np.random.default_rng(2)
+    a_d, v_d, e, v, f_d, f_e = (_random(rng) for _ in range(6))
+    acc = expected_acceleration(np.zeros((6, 6)), M, B, K, a_d, v_d, e, v, f_d, f_e)
+    # eq. (2): M a + B v = F_d - F_e; the reference and the position error play no part
+    np.testing.assert_allclose(M * acc + B * v, f_d - f_e, atol=1e-10)
+
+
+def test_mixed_selection_splits_the_directions():
+    rng = np.random.default_rng(3)
+    S = np.diag([1, 1, 0, 1, 1, 1.0])
+    a_d, v_d, e, v, f_d, f_e = (_random(rng) for _ in range(6))
+    acc = expected_acceleration(S, M, B, K, a_d, v_d, e, v, f_d, f_e)
+    full = expected_acceleration(np.eye(6), M, B, K, a_d, v_d, e, v, f_d, f_e)
+    force = expected_acceleration(np.zeros((6, 6)), M, B, K, a_d, v_d, e, v, f_d, f_e)
+    np.testing.assert_allclose(acc[[0, 1, 3, 4, 5]], full[[0, 1, 3, 4, 5]])
+    assert acc[2] == pytest.approx(force[2])
+
+
+def test_driving_wrench_is_eq8():
+    hic = HybridImpedanceController(0.001, np.eye(6), M, B, K, 1.3, np.diag([5e-3] * 3))
+    pose = np.eye(4)
+    hic.reset(pose)
+    ref = Reference(np.array([0.001, 0, 0]), np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3),
+                    np.zeros(6), np.zeros(6))
+    f_e = np.array([0.5, 0, 0, 0, 0, 0])
+    out = hic.update(ref, pose, np.zeros(6), f_e)
+    expected = np.r_[1.3 * out.acceleration[:3], 5e-3 * out.acceleration[3:]] + object_bias(1.3, np.eye(3) * 5e-3,
+                                                                                            np.zeros(3)) - f_e
+    np.testing.assert_allclose(out.wrench, expected, atol=1e-12)
+    # the expected motion is the integral of the expected acceleration
+    np.testing.assert_allclose(out.twist, 0.001 * out.acceleration)
+
+
+def _object_run(estimator, f_e_true, steps=400, dt=0.001):
+    """Integrate a rigid object under a known W F_C and F_e; feed the estimator the exact states."""
+    mass, inertia = 1.3, np.diag([5.6e-3] * 3)
+    p, v = np.zeros(3), np.zeros(3)
+    out = None
+    for k in range(steps):
+        applied = np.array([0.3 * np.sin(3 * k * dt), 0.0, mass * 9.81 + 0.2, 0, 0, 0])  # W F_C
+        acc = (applied[:3] + f_e_true[:3] - np.array([0, 0, mass * 9.81])) / mass
+        v_next = v + dt * acc
+        p_next = p + dt * v_next
+        out = estimator.update(np.r_[p_next, 0, 0, 0], np.r_[v_next, 0, 0, 0], np.eye(3), applied)
+        p, v = p_next, v_next
+    return out
+
+
+@pytest.mark.parametrize("variant", ["eq5", "eq6"])
+def test_eq7_recovers_a_known_applied_wrench(variant):
+    f_e = np.array([0.0, 1.5, -2.0, 0, 0, 0])
+    est = FiniteDifference(0.001, 1.3, np.diag([5.6e-3] * 3), variant)
+    # eq. (7) with exact finite differences of a semi-implicit Euler trajectory: within a cycle's change
+    np.testing.assert_allclose(_object_run(est, f_e)[:3], f_e[:3], atol=0.01)
+
+
+def test_observer_and_filter_converge_to_the_applied_wrench():
+    f_e = np.array([0.0, 1.5, -2.0, 0, 0, 0])
+    for est in (MomentumObserver(0.001, 1.3, np.diag([5.6e-3] * 3)),
+                FilteredFiniteDifference(0.001, 1.3, np.diag([5.6e-3] * 3))):
+        np.testing.assert_allclose(_object_run(est, f_e)[:3], f_e[:3], atol=0.02)

@@ -1,0 +1,147 @@
+"""The load-distribution QP: objectives met when no limit binds, no squeeze under rigid-body motion,
+strict priorities when limits bind, KKT residuals, and ProxSuite and OSQP agreeing."""
+
+import numpy as np
+import pytest
+
+from models.grasp import grasp_matrix, internal_map, squeeze_directions
+from service.distributor import LoadDistributor
+from service.messages import ArmState
+from solvers.backends import OSQPBackend, ProxSuiteBackend, make_backend
+from solvers.distribution import DistributionData, solve_distribution
+from solvers.errors import BackendError
+from solvers.problem import kkt_residuals
+
+POINTS = np.array([[-0.065, 0.0, 0.42], [0.065, 0.0, 0.42]])
+CENTER = np.array([0.0, 0.0, 0.42])
+BACKENDS = [ProxSuiteBackend, OSQPBackend]
+
+
+def _states(points=POINTS, headroom=500.0):
+    out = []
+    for p in points:
+        pose = np.eye(4)
+        pose[:3, 3] = p
+        out.append(ArmState(pose, np.zeros(6), np.zeros(6), np.eye(6), -headroom * np.ones(6), headroom * np.ones(6)))
+    return out
+
+
+def _distributor(backend_cls=ProxSuiteBackend, capacities=(3.0, 6.0), fast=True):
+    return LoadDistributor(list(capacities), backend_cls(), allow_fast_path=fast)
+
+
+def _internal(x):
+    e = squeeze_directions(POINTS)[0]
+    internal = internal_map(2) @ x.ravel()
+    return np.r_[internal[:3] @ e, internal[3:6]]
+
+
+@pytest.mark.parametrize("backend_cls", BACKENDS)
+@pytest.mark.parametrize("fast", [True, False])
+def test_objectives_met_when_no_limit_binds(backend_cls, fast):
+    dist = _distributor(backend_cls, fast=fast)
+    wrench = np.array([0.5, -1.0, 13.0, 0.02, -0.01, 0.03])
+    target = np.array([10.0, 0.0, 0.0, 0.0])
+    for mode in ("hic_first", "internal_first", "weighted"):
+        x, result, fallback = dist.distribute(_states(), CENTER, wrench, target, mode)
+        assert not fallback and result.ok
+        np.testing.assert_allclose(grasp_matrix(POINTS, CENTER) @ x.ravel(), wrench, atol=1e-4)
+        np.testing.assert_allclose(_internal(x), target, atol=1e-4)
+
+
+def test_rigid_body_motion_squeezes_nothing_and_load_follows_capacity():
+    dist = _distributor()
+    # the box accelerating along every axis: no internal force commanded
+    for accel in np.eye(3):
+        wrench = np.r_[1.3 * accel + [0, 0, 1.3 * 9.81], 0, 0, 0]
+        x, result, _ = dist.distribute(_states(), CENTER, wrench, np.zeros(4), "hic_first")
+        np.testing.assert_allclose(_internal(x), 0.0, atol=1e-9)
+    # the shear left free is shared by capacity: the UP6 (6 kg) lifts more than the SV3X (3 kg); not
+    # twice as much, since unequal lifts at symmetric grasps cost grasp torques, which the regulariser weighs too
+    x, _, _ = dist.distribute(_states(), CENTER, np.r_[0, 0, 12.753, 0, 0, 0], np.zeros(4), "hic_first")
+    assert x[:, 2].sum() == pytest.approx(12.753)
+    assert 1.4 * x[0, 2] < x[1, 2] < 2.0 * x[0, 2]
+    equal = _distributor(capacities=(3.0, 3.0))
+    x_equal, _, _ = equal.distribute(_states(), CENTER, np.r_[0, 0, 12.753, 0, 0, 0], np.zeros(4), "hic_first")
+    assert x_equal[0, 2] == pytest.approx(x_equal[1, 2])
+
+
+def _conflict(mode):
+    """Neither objective attainable, and each taking what the other needs.
+
+    Capacity boxes of 1 kg (9.81 N a force axis) and a torque headroom that
+    couples lift and squeeze (|f_x| + f_z <= 10 N per arm): a 25 N lift and a
+    30 N squeeze are each out of reach, and lifting leaves no room to squeeze.
+    """
+    coupling = np.eye(6)
+    coupling[0] = [1, 0, 1, 0, 0, 0]
+    coupling[2] = [-1, 0, 1, 0, 0, 0]
+    states = [ArmState(s.pose, s.twist, s.wrench, coupling, np.full(6, -500.0), np.r_[10.0, 500, 10.0, 500, 500, 500])
+              for s in _states()]
+    dist = LoadDistributor([1.0, 1.0], ProxSuiteBackend())
+    c, lo, hi = dist.limits(states)
+    return DistributionData(W=grasp_matrix(POINTS, CENTER), wrench_target=np.r_[0, 0, 25.0, 0, 0, 0],
+                            A_int=dist.internal_rows(POINTS), internal_target=np.r_[30.0, 0, 0, 0], Q=dist.Q,
+                            C=c, l=lo, u=hi, mode=mode)
+
+
+@pytest.mark.parametrize("backend_cls", BACKENDS)
+def test_strict_priority_keeps_the_higher_objective_as_if_alone(backend_cls):
+    for mode, higher in (("hic_first", "hic"), ("internal_first", "internal")):
+        data = _conflict(mode)
+        both = solve_distribution(data, backend_cls())
+        assert both.ok and not both.fast_path
+        # the higher objective solved alone, within the same limits
+        alone = _conflict(mode)
+        if higher == "hic":
+            alone.A_int, alone.internal_target = alone.A_int[:0], alone.internal_target[:0]
+        else:
+            alone.W, alone.wrench_target = alone.W[:0], alone.wrench_target[:0]
+        single = solve_distribution(alone, backend_cls(), allow_fast_path=False)
+        res_both = both.hic_residual if higher == "hic" else both.internal_residual
+        res_alone = single.hic_residual if higher == "hic" else single.internal_residual
+        assert res_both == pytest.approx(res_alone, abs=1e-4)
+        assert res_alone > 1.0  # the problem really conflicts
+        # and the lower objective is worse than when it comes first
+        other = solve_distribution(_conflict("internal_first" if mode == "hic_first" else "hic_first"), backend_cls())
+        lower_here = both.internal_residual if higher == "hic" else both.hic_residual
+        lower_there = other.internal_residual if higher == "hic" else other.hic_residual
+        assert lower_here > lower_there + 1.0
+
+
+@pytest.mark.parametrize("mode", ["hic_first", "internal_first", "weighted"])
+def test_kkt_residuals_and_backends_agree(mode):
+    data = _conflict(mode)
+    answers = []
+    for backend_cls in BACKENDS:
+        result = solve_distribution(data, backend_cls())
+        assert result.ok
+        for residuals in result.kkt():
+            assert residuals["primal"] < 1e-6 and residuals["dual"] < 1e-5, residuals
+        answers.append(result.x)
+    np.testing.assert_allclose(answers[0], answers[1], atol=2e-3)
+
+
+def test_infeasible_problem_falls_back_flagged_counted_and_finite():
+    dist = _distributor()
+    states = _states()
+    x_good, _, _ = dist.distribute(states, CENTER, np.r_[0, 0, 12.75, 0, 0, 0], np.r_[10.0, 0, 0, 0], "hic_first")
+    # an arm whose torque headroom excludes zero: no wrench satisfies it
+    bad = [ArmState(s.pose, s.twist, s.wrench, s.torque_map, np.full(6, 5.0), np.full(6, -5.0)) for s in states]
+    x, result, fallback = dist.distribute(bad, CENTER, np.r_[0, 0, 12.75, 0, 0, 0], np.r_[10.0, 0, 0, 0], "hic_first")
+    assert fallback and dist.counters.fallbacks == 1 and dist.counters.failures == 1
+    np.testing.assert_allclose(x, x_good)  # the last good answer, within its hold time
+    assert np.all(np.isfinite(x))
+
+
+def test_unknown_backend_is_refused():
+    with pytest.raises(BackendError, match="unknown QP backend 'cplex'"):
+        make_backend("cplex")
+
+
+def test_kkt_residuals_detect_a_wrong_answer():
+    data = _conflict("hic_first")
+    result = solve_distribution(data, ProxSuiteBackend())
+    sol = result.stages[0]
+    sol.x = sol.x + 0.1
+    assert kkt_residuals(result.problems[0], sol)["dual"] > 1e-3
