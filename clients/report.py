@@ -52,10 +52,12 @@ def summarize(result: RunResult, run_dir: str | None) -> dict:
     err = (log["true_position"] - log["ref_position"])[move] * 1e3
     rot = np.linalg.norm(log["ref_rotation_error"][move], axis=1) * 1e3
     internal = (log["squeeze_true"] - log["squeeze_desired"])[move]
+    position_axes = [i for i in range(3) if result.task.selection[i] == 1]
     summary = {
         "task": result.task.name,
         "cycles": int(result.cycles),
-        "position_error_mm": {axis: _stats(err[:, i]) for i, axis in enumerate(AXES)},
+        # force-controlled axes have no position target: their entry is null
+        "position_error_mm": {axis: (_stats(err[:, i]) if i in position_axes else None) for i, axis in enumerate(AXES)},
         "orientation_error_mrad": _stats(rot),
         "internal_force_error_N": _stats(internal),
         "qp": {

@@ -180,8 +180,9 @@ class CoordinationService:
                 wrenches,
             )
         ]
-        pos_err = float(np.linalg.norm(ref.position - pose[:3, 3]))
-        rot_err = float(np.linalg.norm(rotation_error(ref.rotation, pose[:3, :3])))
+        selected = np.diag(self.task.S)
+        pos_err = float(np.linalg.norm(selected[:3] * (ref.position - pose[:3, 3])))
+        rot_err = float(np.linalg.norm(selected[3:] * rotation_error(ref.rotation, pose[:3, :3])))
         sup.watch(elapsed, pos_err, rot_err, float(np.max(np.abs(squeezes - squeeze_desired))))
         record = CycleRecord(
             phase=phase, mode=mode, ref_position=ref.position, ref_rotation=ref.rotation,

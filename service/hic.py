@@ -1,11 +1,20 @@
 """Object hybrid impedance controller: the paper's eqs. (3), (4) and (8).
 
+Sign convention. In tandem F_e and F_d are always the environment's wrench
+ON the object (what eq. 7 estimates and eq. 8 uses). The paper's impedance
+equations (1)-(4) and (9) read F_e as the force the object exerts on the
+environment (F_e = k_e r_o with r_o the penetration), which is minus ours; so
+eq. (4) is implemented as
+
+    ddr_o^s = S ddr_o^d + (M^d)^-1 [ F_e - (I - S) F_d + B^d (S dr_o^d - dr_o) + K^d S (r_o^d - r_o) ],
+
+which is the paper's eq. (4) with F -> -F. In a force direction the object
+then moves into the wall until the wall pushes back F_d (eq. 2); in a
+position direction it yields to a push (eq. 1).
+
 Each cycle, from the reference (r_o^d and its rates, F_d), the object's
 synthesized state and the estimate of F_e, eq. (4) gives the expected
-acceleration
-
-    ddr_o^s = S ddr_o^d + (M^d)^-1 [ (I - S) F_d - F_e + B^d (S dr_o^d - dr_o) + K^d S (r_o^d - r_o) ],
-
+acceleration,
 integrated once and twice into dr_o^s and r_o^s (orientation on SO(3)), and
 eq. (8) the driving wrench F_o^d = M_o ddr_o^s + C_o - F_e. Position errors
 in the rotational directions are log(R_d R^T) (world axes). With S = I this is
@@ -36,9 +45,12 @@ class HICOutput:
 def expected_acceleration(S: np.ndarray, mass: np.ndarray, damping: np.ndarray, stiffness: np.ndarray,
                           ref_acc: np.ndarray, ref_twist: np.ndarray, pose_error: np.ndarray, twist: np.ndarray,
                           env_command: np.ndarray, env_estimate: np.ndarray) -> np.ndarray:
-    """Eq. (4). mass, damping, stiffness: the diagonals of M^d, B^d, K^d; pose_error = r_o^d - r_o (6)."""
+    """Eq. (4). mass, damping, stiffness: the diagonals of M^d, B^d, K^d; pose_error = r_o^d - r_o (6).
+
+    env_command (F_d) and env_estimate (F_e) are wrenches on the object (see the module's sign convention).
+    """
     identity = np.eye(6)
-    drive = (identity - S) @ env_command - env_estimate + damping * (S @ ref_twist - twist) + stiffness * (S @ pose_error)
+    drive = env_estimate - (identity - S) @ env_command + damping * (S @ ref_twist - twist) + stiffness * (S @ pose_error)
     return S @ ref_acc + drive / mass
 
 

@@ -193,6 +193,9 @@ def print_summary(summary: dict) -> None:
     table.add_column("max")
     table.add_column("rms")
     for axis, stats in summary["position_error_mm"].items():
+        if stats is None:
+            table.add_row(escape(f"position error {axis} [mm]"), "force-controlled", "")
+            continue
         table.add_row(escape(f"position error {axis} [mm]"), f"{stats['max']:.4f}", f"{stats['rms']:.4f}")
     o = summary["orientation_error_mrad"]
     table.add_row(escape("orientation error [mrad]"), f"{o['max']:.4f}", f"{o['rms']:.4f}")

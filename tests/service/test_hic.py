@@ -16,20 +16,38 @@ def _random(rng, n=6):
     return rng.normal(size=n)
 
 
+# The paper's F_e and F_d in eqs. (1)-(4) are the object's push on the environment: minus tandem's.
+
+
 def test_selection_identity_gives_eq1():
     rng = np.random.default_rng(1)
     a_d, v_d, e, v, f_d, f_e = (_random(rng) for _ in range(6))
     acc = expected_acceleration(np.eye(6), M, B, K, a_d, v_d, e, v, f_d, f_e)
-    # eq. (1): M (a_d - a) + B (v_d - v) + K (r_d - r) = F_e, with a the expected acceleration
-    np.testing.assert_allclose(M * (a_d - acc) + B * (v_d - v) + K * e, f_e, atol=1e-10)
+    # eq. (1): M (a_d - a) + B (v_d - v) + K (r_d - r) = F_e(paper) = -F_e, with a the expected acceleration
+    np.testing.assert_allclose(M * (a_d - acc) + B * (v_d - v) + K * e, -f_e, atol=1e-10)
 
 
 def test_selection_zero_gives_eq2():
     rng = np.random.default_rng(2)
     a_d, v_d, e, v, f_d, f_e = (_random(rng) for _ in range(6))
     acc = expected_acceleration(np.zeros((6, 6)), M, B, K, a_d, v_d, e, v, f_d, f_e)
-    # eq. (2): M a + B v = F_d - F_e; the reference and the position error play no part
-    np.testing.assert_allclose(M * acc + B * v, f_d - f_e, atol=1e-10)
+    # eq. (2): M a + B v = F_d(paper) - F_e(paper) = F_e - F_d; the reference and position error play no part
+    np.testing.assert_allclose(M * acc + B * v, f_e - f_d, atol=1e-10)
+
+
+def test_force_direction_presses_until_the_wall_pushes_back_f_d():
+    """Eq. (9) against a spring wall below the object: the steady state is F_e = F_d."""
+    k_e, f_d, dt = 5000.0, 10.0, 0.001
+    S = np.diag([1, 1, 0, 1, 1, 1.0])
+    z, vz = 0.0, 0.0  # z: height above the wall's surface (negative: pressed in)
+    for _ in range(5000):
+        f_e = np.zeros(6)
+        f_e[2] = k_e * max(0.0, -z)
+        acc = expected_acceleration(S, M, B, K, np.zeros(6), np.zeros(6), np.zeros(6), np.r_[0, 0, vz, 0, 0, 0],
+                                    np.r_[0, 0, f_d, 0, 0, 0], f_e)
+        vz += dt * acc[2]
+        z += dt * vz
+    assert k_e * -z == pytest.approx(f_d, rel=1e-6)
 
 
 def test_mixed_selection_splits_the_directions():
@@ -51,6 +69,10 @@ def test_driving_wrench_is_eq8():
                     np.zeros(6), np.zeros(6))
     f_e = np.array([0.5, 0, 0, 0, 0, 0])
     out = hic.update(ref, pose, np.zeros(6), f_e)
+    # a push along +x in a position direction: the object yields along +x beyond the reference's pull
+    assert out.acceleration[0] > expected_acceleration(np.eye(6), M, B, K, np.zeros(6), np.zeros(6),
+                                                       np.r_[0.001, 0, 0, 0, 0, 0], np.zeros(6), np.zeros(6),
+                                                       np.zeros(6))[0]
     expected = np.r_[1.3 * out.acceleration[:3], 5e-3 * out.acceleration[3:]] + object_bias(1.3, np.eye(3) * 5e-3,
                                                                                             np.zeros(3)) - f_e
     np.testing.assert_allclose(out.wrench, expected, atol=1e-12)
