@@ -27,11 +27,14 @@ from service.synthesizers import synthesize_forces, synthesize_motion
 from service.task import TaskConfig
 from solvers.backends import make_backend
 
+INTERNAL_TOLERANCE = 1e-3
+"""[N] internal residual of the distribution past which the limits are said to bind (anti-windup)."""
+
 BLEND_TIME = 0.05
 """[s] over which a change of priority mode blends the commanded wrenches, so that they never jump."""
 
-SLIP_RATIO = 0.7
-"""Switched priority: internal force first when a pad's tangential/normal force passes this share of mu."""
+SLIP_ON, SLIP_OFF = 0.8, 0.6
+"""Switched priority: shares of the friction pyramid's slope where a pad is near slip, and safe again."""
 
 
 @dataclass
@@ -115,21 +118,33 @@ class CoordinationService:
                              np.zeros(3), np.zeros(3), ref.wrench_ff, ref.env_force)
         return self.planner.reference(sup.path_time(elapsed))
 
-    def _choose_mode(self, states: list[ArmState], elapsed: float) -> str:
-        """The priority mode this cycle; for 'switched' the supervisor's choice from the grasp state."""
+    def _choose_mode(self, states: list[ArmState], squeeze_desired: float, elapsed: float) -> str:
+        """The priority mode this cycle; for 'switched' the supervisor's choice from the grasp state.
+
+        A frictional grasp near slip (a pad's tangential/normal force past SLIP_ON of the friction
+        pyramid's slope) puts the internal force first, so that the motion yields and the grip keeps
+        its squeeze, provided the desired squeeze is at least what the current load needs; the HIC comes
+        first again below SLIP_OFF. With the HIC first the friction limits still take whatever squeeze
+        carrying the box needs.
+        """
         if self.task.priority != "switched":
             return self.task.priority
-        wanted = "hic_first"
+        wanted = self.mode
         if self.friction is not None:
+            slope = self.friction.mu / np.sqrt(2.0)
+            worst, needed = 0.0, 0.0
             for s in states:
                 r = s.pose[:3, :3]
                 f = s.wrench[:3]
                 normal = f @ r[:, 2]
-                tangential = np.hypot(f @ r[:, 0], f @ r[:, 1])
-                if normal <= 0 or tangential > SLIP_RATIO * self.friction.mu * normal:
-                    wanted = "internal_first"
-        if self.supervisor.phase(elapsed) in ("hold", "squeeze"):
-            wanted = "internal_first"
+                tangential = max(abs(f @ r[:, 0]), abs(f @ r[:, 1]))
+                if normal > self.friction.min_normal:
+                    worst = max(worst, tangential / (slope * normal))
+                needed = max(needed, tangential / slope)
+            if worst > SLIP_ON and squeeze_desired >= needed:
+                wanted = "internal_first"
+            elif worst < SLIP_OFF or squeeze_desired < needed:
+                wanted = "hic_first"
         if wanted != self.mode:
             self._blend_from, self._blend_start, self.mode = self.mode, elapsed, wanted
         return self.mode
@@ -158,9 +173,11 @@ class CoordinationService:
         squeeze_desired = ramp * self.task.internal_force
         desired_internal = np.zeros(4 * (self.n - 1))
         desired_internal[0::4] = squeeze_desired
-        internal_target = self.internal.command(desired_internal, measured_internal(internal, squeezes))
+        last = self.distributor.last_result
+        limited = last is not None and last.internal_residual > INTERNAL_TOLERANCE
+        internal_target = self.internal.command(desired_internal, measured_internal(internal, squeezes), limited)
 
-        mode = self._choose_mode(states, elapsed)
+        mode = self._choose_mode(states, squeeze_desired, elapsed)
         weights = (self.task.weight_hic, self.task.weight_internal)
         wrenches, result, fallback = self.distributor.distribute(states, pose[:3, 3], hic.wrench, internal_target,
                                                                  mode, weights)
@@ -170,7 +187,7 @@ class CoordinationService:
                 self._blend_from = None
             else:
                 old, _, _ = self.distributor.distribute(states, pose[:3, 3], hic.wrench, internal_target,
-                                                        self._blend_from, weights)
+                                                        self._blend_from, weights, secondary=True)
                 wrenches = (1.0 - alpha) * old + alpha * wrenches
 
         setpoints = [

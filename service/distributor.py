@@ -73,19 +73,31 @@ class LoadDistributor:
 
     def internal_rows(self, grasp_points: np.ndarray) -> np.ndarray:
         """A_int: per neighbouring pair, its squeeze row then its three internal-moment rows."""
+        return self._pair_rows(grasp_points)[0]
+
+    def free_rows(self, grasp_points: np.ndarray) -> np.ndarray:
+        """A_free: per neighbouring pair, its two shear rows (internal force across the grasp line)."""
+        return self._pair_rows(grasp_points)[1]
+
+    def _pair_rows(self, grasp_points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         e = squeeze_directions(grasp_points)
-        rows = []
+        controlled, free = [], []
         for k in range(self.n - 1):
-            squeeze = np.zeros(6 * self.n)
-            squeeze[6 * k : 6 * k + 3] = 0.5 * e[k]
-            squeeze[6 * k + 6 : 6 * k + 9] = -0.5 * e[k]
-            rows.append(squeeze)
+            helper = np.array([0.0, 0.0, 1.0]) if abs(e[k][2]) < 0.9 else np.array([0.0, 1.0, 0.0])
+            across1 = np.cross(e[k], helper)
+            across1 /= np.linalg.norm(across1)
+            across2 = np.cross(e[k], across1)
+            for direction, out in ((e[k], controlled), (across1, free), (across2, free)):
+                row = np.zeros(6 * self.n)
+                row[6 * k : 6 * k + 3] = 0.5 * direction
+                row[6 * k + 6 : 6 * k + 9] = -0.5 * direction
+                out.append(row)
             for j in range(3):
                 m = np.zeros(6 * self.n)
                 m[6 * k + 3 + j] = 0.5
                 m[6 * k + 9 + j] = -0.5
-                rows.append(m)
-        return np.array(rows)
+                controlled.append(m)
+        return np.array(controlled), np.array(free)
 
     def limits(self, states: list[ArmState]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """C, l, u of every arm: capacity box, torque headroom, and the friction pyramid if frictional."""
@@ -126,14 +138,33 @@ class LoadDistributor:
         return np.array(rows), np.array(lo), np.array(hi)
 
     def distribute(self, states: list[ArmState], center: np.ndarray, wrench_target: np.ndarray,
-                   internal_target: np.ndarray, mode: str, weights: tuple[float, float] = (1.0, 1.0)
-                   ) -> tuple[np.ndarray, DistributionResult | None, bool]:
-        """Grasp wrenches (n x 6) for this cycle, the result behind them, and whether a fallback was used."""
+                   internal_target: np.ndarray, mode: str, weights: tuple[float, float] = (1.0, 1.0),
+                   secondary: bool = False) -> tuple[np.ndarray, DistributionResult | None, bool]:
+        """Grasp wrenches (n x 6) for this cycle, the result behind them, and whether a fallback was used.
+
+        secondary: a second answer in the same cycle (the old mode while priorities blend): it neither
+        counts nor becomes the last good answer.
+        """
+        if secondary:
+            points = np.array([s.pose[:3, 3] for s in states])
+            c, lo, hi = self.limits(states)
+            data = DistributionData(
+                W=grasp_matrix(points, center), wrench_target=wrench_target,
+                A_int=self.internal_rows(points), internal_target=internal_target, A_free=self.free_rows(points),
+                Q=self.Q, C=c, l=lo, u=hi, mode=mode, weight_hic=weights[0], weight_internal=weights[1],
+            )
+            try:
+                result = solve_distribution(data, self.backend, allow_fast_path=self.allow_fast_path)
+            except SolverError:
+                result = None
+            ok = result is not None and np.all(np.isfinite(result.x))
+            fallback = self.last_good if self.last_good is not None else np.zeros(6 * self.n)
+            return (result.x if ok else fallback).reshape(self.n, 6).copy(), result, not ok
         points = np.array([s.pose[:3, 3] for s in states])
         c, lo, hi = self.limits(states)
         data = DistributionData(
             W=grasp_matrix(points, center), wrench_target=wrench_target,
-            A_int=self.internal_rows(points), internal_target=internal_target,
+            A_int=self.internal_rows(points), internal_target=internal_target, A_free=self.free_rows(points),
             Q=self.Q, C=c, l=lo, u=hi, mode=mode, weight_hic=weights[0], weight_internal=weights[1],
         )
         self.counters.solves += 1

@@ -22,9 +22,15 @@ class InternalForceController:
     def reset(self) -> None:
         self.integral[:] = 0.0
 
-    def command(self, desired: np.ndarray, measured: np.ndarray) -> np.ndarray:
-        """The internal target for the distributor [N, N m]."""
+    def command(self, desired: np.ndarray, measured: np.ndarray, hold_integral: bool = False) -> np.ndarray:
+        """The internal target for the distributor [N, N m].
+
+        hold_integral: the limits kept the distributor from meeting the last target (a frictional grasp
+        that needs more squeeze than desired, say); the integral then stands still instead of winding up.
+        """
         error = desired - measured
+        if hold_integral:
+            return desired + self.kp * error + self.ki * self.integral
         self.integral = np.clip(self.integral + self.period * error, -self.integral_limit / max(self.ki, 1e-12),
                                 self.integral_limit / max(self.ki, 1e-12))
         return desired + self.kp * error + self.ki * self.integral

@@ -4,15 +4,19 @@ Decision variables: the grasp wrenches x = F_C (6N). Objectives:
 
 - HIC:       W x = F_o^d                      (6 rows)
 - internal:  A_int x = t                      (the controlled internal components)
-- regulariser: x^T Q x, capacity-weighted, always the lowest priority.
+- load share: A_free x = s                    (the internal components left free, at the values
+                                               that x^T Q x, capacity-weighted, gives them)
+
+The three row blocks together are square and invertible, so when no limit
+binds every mode has the same exact answer: the equality solution (the `fast
+path`, which skips the QPs when no inequality binds there).
 
 Priorities: "hic_first" and "internal_first" are strict (lexicographic, two
 QPs: the lower objective is optimised with the higher one's attained value
-held as an equality); "weighted" is one QP with weights. Inequalities
-l <= C x <= u hold in every stage. When no inequality binds at the
-equality-constrained optimum, the QPs are skipped (`fast path`): the answer is
-then the exact minimum-norm solution of both objectives, which is what every
-mode converges to.
+held within a band); "weighted" is one QP with weights. In every stage the
+objectives below the stage's own enter with the small weight
+SECONDARY_WEIGHT, which keeps each QP well conditioned and breaks ties in the
+lower objectives' favour. Inequalities l <= C x <= u hold in every stage.
 """
 
 from __future__ import annotations
@@ -23,23 +27,27 @@ import numpy as np
 
 from solvers.problem import QPProblem, Solution, kkt_residuals
 
-REGULARISER_WEIGHT = 1e-6
-"""Weight of x^T Q x inside a stage: small, so the regulariser acts only where the objectives leave freedom."""
+SECONDARY_WEIGHT = 1e-3
+"""Weight, relative to a stage's own objective, of the objectives below it in that stage."""
 
 FAST_PATH_MARGIN = 1e-9
 """Relative slack [of each bound's scale] an inequality must keep for the fast path to be taken."""
 
 PRIORITY_MODES = ("hic_first", "internal_first", "weighted")
 
+PRIORITY_BAND = 1e-6
+"""Relative band [N, N m] within which the second stage must keep the first stage's attained values."""
+
 
 @dataclass
 class DistributionData:
-    """One cycle's data. Shapes: W (6, n), A_int (k, n), Q (n,) diagonal, C (m, n)."""
+    """One cycle's data. Shapes: W (6, n), A_int (k, n), A_free (n - 6 - k, n), Q (n,) diagonal, C (m, n)."""
 
     W: np.ndarray
     wrench_target: np.ndarray
     A_int: np.ndarray
     internal_target: np.ndarray
+    A_free: np.ndarray
     Q: np.ndarray
     C: np.ndarray
     l: np.ndarray
@@ -79,7 +87,10 @@ class DistributionResult:
 
 
 def equality_solution(data: DistributionData) -> np.ndarray:
-    """argmin x^T Q x subject to W x = F_o^d and A_int x = t (both attainable: the stacked rows are independent)."""
+    """argmin x^T Q x subject to W x = F_o^d and A_int x = t: the answer when no limit binds.
+
+    It also fixes the load share: A_free of this x is the free components' target.
+    """
     rows = np.vstack([data.W, data.A_int])
     rhs = np.concatenate([data.wrench_target, data.internal_target])
     q_inv_rt = rows.T / data.Q[:, None]
@@ -92,41 +103,51 @@ def _fits(data: DistributionData, x: np.ndarray) -> bool:
     return bool(np.all(cx <= data.u - scale) and np.all(cx >= data.l + scale))
 
 
-def _stage(name: str, rows: np.ndarray, target: np.ndarray, data: DistributionData,
-           eq_rows: np.ndarray | None = None, eq_target: np.ndarray | None = None) -> QPProblem:
-    h = rows.T @ rows + REGULARISER_WEIGHT * np.diag(data.Q)
-    g = -rows.T @ target
+def _stage(name: str, blocks: list[tuple[np.ndarray, np.ndarray, float]], data: DistributionData,
+           keep_rows: np.ndarray | None = None, keep_values: np.ndarray | None = None) -> QPProblem:
+    """One stage's QP: minimise sum of weight * |rows x - target|^2 over the blocks, within the limits.
+
+    keep_rows x stays within PRIORITY_BAND of keep_values (the higher stage's attainment): a band rather
+    than an equality, since the higher stage's answer often sits on the limits, and an equality there on
+    top of the active limits makes the problem degenerate for the solvers.
+    """
     n = data.W.shape[1]
-    a = eq_rows if eq_rows is not None else np.zeros((0, n))
-    b = eq_target if eq_target is not None else np.zeros(0)
-    return QPProblem(h, g, a, b, data.C, data.l, data.u, name=name)
+    h = np.zeros((n, n))
+    g = np.zeros(n)
+    for rows, target, weight in blocks:
+        h += weight * rows.T @ rows
+        g -= weight * rows.T @ target
+    c, lo, hi = data.C, data.l, data.u
+    if keep_rows is not None:
+        band = PRIORITY_BAND * (1.0 + np.abs(keep_values))
+        c = np.vstack([c, keep_rows])
+        lo = np.concatenate([lo, keep_values - band])
+        hi = np.concatenate([hi, keep_values + band])
+    return QPProblem(h, g, np.zeros((0, n)), np.zeros(0), c, lo, hi, name=name)
 
 
 def solve_distribution(data: DistributionData, backend, allow_fast_path: bool = True) -> DistributionResult:
     """Distribute the object wrench and the internal force within the limits, by `data.mode`."""
     if data.mode not in PRIORITY_MODES:
         raise ValueError(f"mode must be one of {PRIORITY_MODES}, got {data.mode!r}")
-    if allow_fast_path:
-        x = equality_solution(data)
-        if np.all(np.isfinite(x)) and _fits(data, x):
-            return _finish(DistributionResult(x, "fast", True), data)
+    x_eq = equality_solution(data)
+    if allow_fast_path and np.all(np.isfinite(x_eq)) and _fits(data, x_eq):
+        return _finish(DistributionResult(x_eq, "fast", True), data)
+    hic = (data.W, data.wrench_target)
+    internal = (data.A_int, data.internal_target)
+    share = (data.A_free, data.A_free @ x_eq)
+    eps = SECONDARY_WEIGHT
     if data.mode == "weighted":
-        rows = np.vstack([np.sqrt(data.weight_hic) * data.W, np.sqrt(data.weight_internal) * data.A_int])
-        target = np.concatenate([np.sqrt(data.weight_hic) * data.wrench_target,
-                                 np.sqrt(data.weight_internal) * data.internal_target])
-        problem = _stage("weighted", rows, target, data)
+        problem = _stage("weighted", [(*hic, data.weight_hic), (*internal, data.weight_internal), (*share, eps)], data)
         sol = backend.solve(problem)
         return _finish(DistributionResult(sol.x, "solved" if sol.ok else sol.status, False, [sol], [problem]), data)
-    first, second = (
-        ((data.W, data.wrench_target), (data.A_int, data.internal_target))
-        if data.mode == "hic_first"
-        else ((data.A_int, data.internal_target), (data.W, data.wrench_target))
-    )
-    p1 = _stage(f"{data.mode}_1", first[0], first[1], data)
+    first, second = (hic, internal) if data.mode == "hic_first" else (internal, hic)
+    p1 = _stage(f"{data.mode}_1", [(*first, 1.0), (*second, eps), (*share, eps * eps)], data)
     s1 = backend.solve(p1)
     if not s1.ok:
         return _finish(DistributionResult(s1.x, s1.status, False, [s1], [p1]), data)
-    p2 = _stage(f"{data.mode}_2", second[0], second[1], data, eq_rows=first[0], eq_target=first[0] @ s1.x)
+    p2 = _stage(f"{data.mode}_2", [(*second, 1.0), (*share, eps)], data, keep_rows=first[0],
+                keep_values=first[0] @ s1.x)
     s2 = backend.solve(p2)
     if not s2.ok:
         # the higher objective's answer still honours the limits: keep it, say the second stage failed

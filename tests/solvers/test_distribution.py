@@ -10,7 +10,7 @@ from service.messages import ArmState
 from solvers.backends import OSQPBackend, ProxSuiteBackend, make_backend
 from solvers.distribution import DistributionData, solve_distribution
 from solvers.errors import BackendError
-from solvers.problem import kkt_residuals
+from solvers.problem import QPProblem, kkt_residuals
 
 POINTS = np.array([[-0.065, 0.0, 0.42], [0.065, 0.0, 0.42]])
 CENTER = np.array([0.0, 0.0, 0.42])
@@ -81,8 +81,19 @@ def _conflict(mode):
     dist = LoadDistributor([1.0, 1.0], ProxSuiteBackend())
     c, lo, hi = dist.limits(states)
     return DistributionData(W=grasp_matrix(POINTS, CENTER), wrench_target=np.r_[0, 0, 25.0, 0, 0, 0],
-                            A_int=dist.internal_rows(POINTS), internal_target=np.r_[30.0, 0, 0, 0], Q=dist.Q,
+                            A_int=dist.internal_rows(POINTS), internal_target=np.r_[30.0, 0, 0, 0],
+                            A_free=dist.free_rows(POINTS), Q=dist.Q,
                             C=c, l=lo, u=hi, mode=mode)
+
+
+def _alone_residual(rows, target, data, backend_cls):
+    """The smallest |rows x - target| within the limits: that objective solved by itself."""
+    n = rows.shape[1]
+    problem = QPProblem(rows.T @ rows + 1e-6 * np.eye(n), -rows.T @ target, np.zeros((0, n)), np.zeros(0),
+                        data.C, data.l, data.u, name="alone")
+    sol = backend_cls().solve(problem)
+    assert sol.ok
+    return float(np.linalg.norm(rows @ sol.x - target))
 
 
 @pytest.mark.parametrize("backend_cls", BACKENDS)
@@ -91,18 +102,12 @@ def test_strict_priority_keeps_the_higher_objective_as_if_alone(backend_cls):
         data = _conflict(mode)
         both = solve_distribution(data, backend_cls())
         assert both.ok and not both.fast_path
-        # the higher objective solved alone, within the same limits
-        alone = _conflict(mode)
-        if higher == "hic":
-            alone.A_int, alone.internal_target = alone.A_int[:0], alone.internal_target[:0]
-        else:
-            alone.W, alone.wrench_target = alone.W[:0], alone.wrench_target[:0]
-        single = solve_distribution(alone, backend_cls(), allow_fast_path=False)
+        rows, target = (data.W, data.wrench_target) if higher == "hic" else (data.A_int, data.internal_target)
+        res_alone = _alone_residual(rows, target, data, backend_cls)
         res_both = both.hic_residual if higher == "hic" else both.internal_residual
-        res_alone = single.hic_residual if higher == "hic" else single.internal_residual
-        assert res_both == pytest.approx(res_alone, abs=1e-4)
         assert res_alone > 1.0  # the problem really conflicts
-        # and the lower objective is worse than when it comes first
+        assert res_both == pytest.approx(res_alone, abs=1e-3)
+        # and the lower objective does worse than when it comes first
         other = solve_distribution(_conflict("internal_first" if mode == "hic_first" else "hic_first"), backend_cls())
         lower_here = both.internal_residual if higher == "hic" else both.hic_residual
         lower_there = other.internal_residual if higher == "hic" else other.hic_residual
