@@ -56,7 +56,12 @@ class Supervisor:
         return min(max(t - a, 0.0), b - a)
 
     def ramp(self, t: float) -> float:
-        """0 -> 1 over the squeeze phase: scales the internal force and the environment command."""
+        """0 -> 1 over the squeeze phase: scales the internal force and the environment command.
+
+        After a safe stop it stays at its value at the stop: the internal force is kept, not finished.
+        """
+        if self.stopped_at is not None:
+            t = min(t, self.stopped_at)
         a, b = self.boundaries["squeeze"]
         return smooth_ramp((t - a) / (b - a))
 
