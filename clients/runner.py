@@ -25,6 +25,10 @@ from service.distributor import FrictionSpec
 from service.task import TaskConfig
 
 
+FRICTION_MARGIN = 0.6
+"""Share of the pads' friction coefficient the load distributor may plan with."""
+
+
 def plant_config_for(task: TaskConfig, noise: bool = True, mismatch: bool = True, seed: int = 0) -> PlantConfig:
     """The plant a task runs on: its grasp and wall, sensor noise and the nominal mismatch (both on by default)."""
     cell = CellConfig(
@@ -77,8 +81,9 @@ class InProcessCell:
         friction = None
         if task.grasp == "frictional":
             claw = cell.specs[0].claw
-            friction = FrictionSpec(mu=cell.config.pad_friction, torsion=0.01, pad_half_size=claw.pad_half_size,
-                                    min_normal=2.0)
+            # the distributor plans with FRICTION_MARGIN of the pads' mu: the internal-force loop is not exact
+            friction = FrictionSpec(mu=FRICTION_MARGIN * cell.config.pad_friction, torsion=0.01,
+                                    pad_half_size=claw.pad_half_size, min_normal=2.0)
         self.service = CoordinationService(
             task, cell.box, [cell.box_T_grasp(k) for k in range(len(cell.specs))],
             [s.rated_payload for s in cell.specs], period, friction,

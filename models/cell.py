@@ -97,6 +97,7 @@ class CellConfig(_Strict):
     grasp: Literal["rigid", "frictional"] = "rigid"
     grasp_timeconst: float = Field(default=0.004, ge=0.001, le=0.1)
     pad_friction: float = Field(default=0.6, gt=0.0, le=2.0)
+    pad_preload: float = Field(default=0.0002, ge=0.0, le=0.002, description="[m] pads pressed in at the start")
     wall: WallConfig | None = None
     mismatch: MismatchConfig = MismatchConfig()
 
@@ -161,8 +162,20 @@ class Cell:
 
     @cached_property
     def q_nominal(self) -> tuple[np.ndarray, ...]:
-        """Both arms' joint angles [rad] holding the box at its nominal pose."""
-        return tuple(self.grasp_ik(k, self.world_T_box_nominal()) for k in range(len(self.specs)))
+        """Both arms' joint angles [rad] holding the box at its nominal pose.
+
+        With the frictional grasp the pads start pad_preload into the box's faces, so that the box is
+        gripped from the first step (like a box taken from a fixture) rather than falling until the
+        squeeze builds up.
+        """
+        q = []
+        for k in range(len(self.specs)):
+            box = self.world_T_box_nominal()
+            if self.config.grasp == "frictional":
+                push = transform(np.eye(3), np.array([0.0, 0.0, self.config.pad_preload]))
+                box = box @ self.box_T_grasp(k) @ push @ np.linalg.inv(self.box_T_grasp(k))
+            q.append(self.grasp_ik(k, box))
+        return tuple(q)
 
     def grasp_pose_world(self, k: int, q: np.ndarray) -> np.ndarray:
         """Arm k's grasp-frame pose in the world from its joint angles (DH model)."""

@@ -193,7 +193,8 @@ class CoordinationService:
         setpoints = [
             ArmSetpoint(p, v, a, w)
             for (p, v, a), w in zip(
-                decompose(hic.pose, hic.twist, hic.acceleration, pose, twist, grasp_poses, [s.twist for s in states]),
+                decompose(hic.pose, hic.twist, hic.acceleration, pose, twist, grasp_poses, [s.twist for s in states],
+                          self.task.gains.relative_damping),
                 wrenches,
             )
         ]

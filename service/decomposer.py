@@ -26,11 +26,13 @@ def rigid_twist(twist: np.ndarray, center: np.ndarray, point: np.ndarray) -> np.
 
 def decompose(object_pose_s: np.ndarray, object_twist_s: np.ndarray, object_acc_s: np.ndarray,
               object_pose: np.ndarray, object_twist: np.ndarray, grasp_poses: list[np.ndarray],
-              grasp_twists: list[np.ndarray]):
+              grasp_twists: list[np.ndarray], relative_damping: float = 0.0):
     """Per arm: (pose 4x4, twist [m/s; rad/s], acceleration [m/s^2; rad/s^2]) setpoints in the world.
 
     object_pose/object_twist are the synthesized (measured) object state;
-    grasp_poses/grasp_twists the arms' measured grasp frames.
+    grasp_poses/grasp_twists the arms' measured grasp frames. relative_damping in [0, 1]: the share of
+    each arm's damping that also acts on its motion relative to the object (0 for a stiff grasp, where
+    the grasp damps that motion itself; up to 1 for a grasp through contacts, which would bounce).
     """
     correction = object_pose_s @ np.linalg.inv(object_pose)
     center = object_pose_s[:3, 3]
@@ -41,7 +43,7 @@ def decompose(object_pose_s: np.ndarray, object_twist_s: np.ndarray, object_acc_
         pose = correction @ grasp
         r = pose[:3, 3] - center
         relative = grasp_twist - rigid_twist(object_twist, object_pose[:3, 3], grasp[:3, 3])
-        twist = rigid_twist(object_twist_s, center, pose[:3, 3]) + relative
+        twist = rigid_twist(object_twist_s, center, pose[:3, 3]) + (1.0 - relative_damping) * relative
         acc = np.concatenate([a + cross(alpha, r) + cross(w, cross(w, r)), alpha])
         out.append((pose, twist, acc))
     return out

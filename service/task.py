@@ -104,7 +104,8 @@ class Gains(_Strict):
     """Robot controllers' gains (eq. 14) and the internal-force loop.
 
     kp [1/s^2], kv [1/s], ki [1/s^3] of each arm's motion loop; internal_kp
-    [1], internal_ki [1/s] of the internal-force PI.
+    [1], internal_ki [1/s] of the internal-force PI; relative_damping [1], the share of kv
+    that also damps the arms' motion relative to the object (see the movement decomposer).
     """
 
     kp: float = Field(default=1600.0, gt=0.0, le=1e5)
@@ -112,6 +113,7 @@ class Gains(_Strict):
     ki: float = Field(default=0.0, ge=0.0, le=1e6)
     internal_kp: float = Field(default=0.3, ge=0.0, le=1.0)
     internal_ki: float = Field(default=800.0, ge=0.0, le=1500.0)
+    relative_damping: float = Field(default=0.0, ge=0.0, le=1.0)
 
 
 class TaskConfig(_Strict):
@@ -191,7 +193,7 @@ def task_from_dict(raw: dict, source: str = "task") -> TaskConfig:
 
 
 def builtin_task(name: str) -> TaskConfig:
-    """The built-in tasks: `rectangle` (the paper's experiment) and `wall` (pressing while sliding)."""
+    """The built-in tasks: `rectangle` (the paper's experiment), `wall` (pressing while sliding), `frictional`."""
     if name == "rectangle":
         return TaskConfig()
     if name == "wall":
@@ -204,4 +206,13 @@ def builtin_task(name: str) -> TaskConfig:
             wall=WallConfig(normal=(0.0, 0.0, 1.0), point=(0.0, 0.0, 0.355), stiffness=5000.0, damping=50.0,
                             friction=0.0),
         )
-    raise ConfigError(f"unknown task {name!r}: expected rectangle, wall or a task file path")
+    if name == "frictional":
+        # the box held by friction alone: softer internal-force loop (the pads' contacts are far less stiff
+        # than the rigid grasp) with the arms damping their relative motion, and a squeeze above what
+        # carrying the box needs at the distributor's friction margin
+        return TaskConfig(
+            name="frictional", grasp="frictional", priority="switched", internal_force=30.0,
+            path=RectanglePath(width=0.10, height=0.08),
+            gains=Gains(internal_kp=0.0, internal_ki=50.0, relative_damping=1.0),
+        )
+    raise ConfigError(f"unknown task {name!r}: expected rectangle, wall, frictional or a task file path")

@@ -26,7 +26,10 @@ TOLERANCES = {
 
 
 class ProxSuiteBackend:
-    """ProxSuite's dense ProxQP, warm-started with the previous result."""
+    """ProxSuite's dense ProxQP, warm-started with the previous result (retried cold if that fails).
+
+    The preconditioner is recomputed at every update: the limits' rows change with the arms' poses.
+    """
 
     name = "proxsuite"
 
@@ -52,8 +55,15 @@ class ProxSuiteBackend:
                 self._qps[key] = qp
             else:
                 qp.update(problem.H, problem.g, _or_none(problem.A), _or_none(problem.b), _or_none(problem.C),
-                          _or_none(problem.l), _or_none(problem.u))
+                          _or_none(problem.l), _or_none(problem.u), update_preconditioner=True)
             qp.solve()
+            retried = False
+            if qp.results.info.status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
+                # a warm start from a different active set can stall or be declared infeasible: retry cold
+                qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
+                qp.solve()
+                qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+                retried = True
         except Exception as err:  # a backend's own exception type is not ours to leak
             raise BackendError(f"proxsuite failed on {problem.name}: {err}") from err
         elapsed = (time.perf_counter() - t0) * 1e6
@@ -72,6 +82,7 @@ class ProxSuiteBackend:
             iterations=int(info.iter),
             solve_time_us=elapsed,
             backend=self.name,
+            extra={"cold_retry": retried},
         )
 
 

@@ -179,7 +179,7 @@ def _task(name: str):
     from service.task import builtin_task, load_task
 
     try:
-        if name in ("rectangle", "wall"):
+        if name in ("rectangle", "wall", "frictional"):
             return builtin_task(name)
         return load_task(name)
     except ConfigError as err:
@@ -217,7 +217,7 @@ def print_summary(summary: dict) -> None:
 
 @app.command("run")
 def run_cmd(
-    task: Annotated[str, typer.Argument(help="rectangle, wall, hold, or a task file (.toml, .yaml)")] = "rectangle",
+    task: Annotated[str, typer.Argument(help="rectangle, wall, frictional, hold, or a task file (.toml, .yaml)")] = "rectangle",
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
     out: Annotated[str, typer.Option(help="folder under which the run folder is written")] = "runs",
     noise: Annotated[bool, typer.Option(help="sensor noise, bias and quantization")] = True,
