@@ -145,33 +145,16 @@ class LoadDistributor:
         secondary: a second answer in the same cycle (the old mode while priorities blend): it neither
         counts nor becomes the last good answer.
         """
-        if secondary:
-            points = np.array([s.pose[:3, 3] for s in states])
-            c, lo, hi = self.limits(states)
-            data = DistributionData(
-                W=grasp_matrix(points, center), wrench_target=wrench_target,
-                A_int=self.internal_rows(points), internal_target=internal_target, A_free=self.free_rows(points),
-                Q=self.Q, C=c, l=lo, u=hi, mode=mode, weight_hic=weights[0], weight_internal=weights[1],
-            )
-            try:
-                result = solve_distribution(data, self.backend, allow_fast_path=self.allow_fast_path)
-            except SolverError:
-                result = None
-            ok = result is not None and np.all(np.isfinite(result.x))
-            fallback = self.last_good if self.last_good is not None else np.zeros(6 * self.n)
-            return (result.x if ok else fallback).reshape(self.n, 6).copy(), result, not ok
-        points = np.array([s.pose[:3, 3] for s in states])
-        c, lo, hi = self.limits(states)
-        data = DistributionData(
-            W=grasp_matrix(points, center), wrench_target=wrench_target,
-            A_int=self.internal_rows(points), internal_target=internal_target, A_free=self.free_rows(points),
-            Q=self.Q, C=c, l=lo, u=hi, mode=mode, weight_hic=weights[0], weight_internal=weights[1],
-        )
-        self.counters.solves += 1
+        data = self._data(states, center, wrench_target, internal_target, mode, weights)
         try:
             result = solve_distribution(data, self.backend, allow_fast_path=self.allow_fast_path)
         except SolverError:
             result = None
+        if secondary:
+            ok = result is not None and np.all(np.isfinite(result.x))
+            fallback = self.last_good if self.last_good is not None else np.zeros(6 * self.n)
+            return (result.x if ok else fallback).reshape(self.n, 6).copy(), result, not ok
+        self.counters.solves += 1
         self.last_result = result
         if result is not None and result.ok:
             self.counters.fast += int(result.fast_path)
@@ -187,6 +170,16 @@ class LoadDistributor:
         cap = np.concatenate([np.r_[[f] * 3, [f * TORQUE_LEVER] * 3] for f in self.capacity_force])
         x = np.clip(np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0), -cap, cap)
         return x.reshape(self.n, 6), result, True
+
+    def _data(self, states: list[ArmState], center: np.ndarray, wrench_target: np.ndarray,
+              internal_target: np.ndarray, mode: str, weights: tuple[float, float]) -> DistributionData:
+        points = np.array([s.pose[:3, 3] for s in states])
+        c, lo, hi = self.limits(states)
+        return DistributionData(
+            W=grasp_matrix(points, center), wrench_target=wrench_target,
+            A_int=self.internal_rows(points), internal_target=internal_target, A_free=self.free_rows(points),
+            Q=self.Q, C=c, l=lo, u=hi, mode=mode, weight_hic=weights[0], weight_internal=weights[1],
+        )
 
     def _good(self, x: np.ndarray) -> np.ndarray:
         self.last_good = x.copy()

@@ -33,7 +33,7 @@ class ProxSuiteBackend:
 
     name = "proxsuite"
 
-    def __init__(self, tolerance: str = "high", max_iter: int = 1000):
+    def __init__(self, tolerance: str = "mid", max_iter: int = 200):
         self.settings = TOLERANCES[tolerance]
         self.max_iter = max_iter
         self._qps: dict[tuple, proxsuite.proxqp.dense.QP] = {}
@@ -48,6 +48,7 @@ class ProxSuiteBackend:
                 qp.settings.eps_abs = self.settings["eps_abs"]
                 qp.settings.eps_rel = self.settings["eps_rel"]
                 qp.settings.max_iter = self.max_iter
+                qp.settings.max_iter_in = self.max_iter
                 qp.settings.verbose = False
                 qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
                 qp.init(problem.H, problem.g, _or_none(problem.A), _or_none(problem.b), _or_none(problem.C),
@@ -95,7 +96,7 @@ class OSQPBackend:
 
     name = "osqp"
 
-    def __init__(self, tolerance: str = "high", max_iter: int = 20000):
+    def __init__(self, tolerance: str = "mid", max_iter: int = 20000):
         self.settings = TOLERANCES[tolerance]
         self.max_iter = max_iter
         self._solvers: dict[tuple, osqp.OSQP] = {}
@@ -153,7 +154,7 @@ class OSQPBackend:
 BACKENDS = {"proxsuite": ProxSuiteBackend, "osqp": OSQPBackend}
 
 
-def make_backend(name: str, tolerance: str = "high"):
+def make_backend(name: str, tolerance: str = "mid"):
     """A backend by name (proxsuite or osqp) with a named tolerance profile (low, mid, high)."""
     if name not in BACKENDS:
         raise BackendError(f"unknown QP backend {name!r}: expected one of {', '.join(BACKENDS)}")
