@@ -23,6 +23,7 @@ import numpy as np
 
 from models.arms import GRAVITY
 from models.grasp import grasp_matrix, squeeze_directions
+from models.so3 import cross
 from service.messages import ArmState
 from solvers.distribution import DistributionData, DistributionResult, equality_solution, solve_distribution
 from solvers.errors import SolverError
@@ -84,9 +85,9 @@ class LoadDistributor:
         controlled, free = [], []
         for k in range(self.n - 1):
             helper = np.array([0.0, 0.0, 1.0]) if abs(e[k][2]) < 0.9 else np.array([0.0, 1.0, 0.0])
-            across1 = np.cross(e[k], helper)
+            across1 = cross(e[k], helper)
             across1 /= np.linalg.norm(across1)
-            across2 = np.cross(e[k], across1)
+            across2 = cross(e[k], across1)
             for direction, out in ((e[k], controlled), (across1, free), (across2, free)):
                 row = np.zeros(6 * self.n)
                 row[6 * k : 6 * k + 3] = 0.5 * direction
@@ -175,9 +176,10 @@ class LoadDistributor:
               internal_target: np.ndarray, mode: str, weights: tuple[float, float]) -> DistributionData:
         points = np.array([s.pose[:3, 3] for s in states])
         c, lo, hi = self.limits(states)
+        a_int, a_free = self._pair_rows(points)
         return DistributionData(
             W=grasp_matrix(points, center), wrench_target=wrench_target,
-            A_int=self.internal_rows(points), internal_target=internal_target, A_free=self.free_rows(points),
+            A_int=a_int, internal_target=internal_target, A_free=a_free,
             Q=self.Q, C=c, l=lo, u=hi, mode=mode, weight_hic=weights[0], weight_internal=weights[1],
         )
 

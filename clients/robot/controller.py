@@ -60,8 +60,7 @@ class RobotController:
         error = np.concatenate([setpoint.pose[:3, 3] - arm.position, rotation_error(setpoint.pose[:3, :3], arm.rotation)])
         self.integral = np.clip(self.integral + self.period * error, -self.integral_limit, self.integral_limit)
         f_prime = setpoint.acceleration + self.kv * (setpoint.twist - arm.twist) + self.kp * error + self.ki * self.integral
-        motion = arm.op_inertia @ f_prime + arm.op_bias
-        self._motion_torque = arm.jacobian.T @ motion
+        self._motion_torque = arm.motion_torques(f_prime)  # J^T (M_i F'_mi + C_i), eq. (15)
         tau = self._motion_torque + arm.jacobian.T @ setpoint.wrench
         clipped = np.clip(tau, -arm.torque_limits, arm.torque_limits)
         if np.any(clipped != tau):
