@@ -255,6 +255,87 @@ def run_cmd(
         print_summary(summary)
 
 
+stability_app = typer.Typer(no_args_is_help=True, help="Stability of the target impedance (the paper's section 4).")
+app.add_typer(stability_app, name="stability")
+
+
+def parse_positive(name: str, word: str) -> float:
+    """A finite number > 0 from the command line, or one line and exit status 2."""
+    try:
+        value = float(word)
+    except ValueError:
+        fail(f"{name} must be a number, got {word!r}")
+    if not math.isfinite(value) or value <= 0:
+        fail(f"{name} must be a finite number > 0, got {word!r}")
+    return value
+
+
+@stability_app.command("region")
+def stability_region(
+    T: Annotated[str, typer.Option("--T", help="control period [s]")] = "0.001",
+    xi: Annotated[str, typer.Option("--xi", help="damping ratio")] = "1.0",
+    delay: Annotated[int, typer.Option(help="loop delay of the sampled model [periods]", min=0, max=20)] = 2,
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+) -> None:
+    """The largest stable omega_n [rad/s] by each method, for one T and xi."""
+    from service.stability import omega_max
+
+    period, damping = parse_positive("T", T), parse_positive("xi", xi)
+    bounds = omega_max(damping, period, delay)
+    if as_json:
+        print(json.dumps({"T": period, "xi": damping, "omega_max": bounds}))
+        return
+    table = Table(title=f"largest stable omega_n, T = {period * 1e3:g} ms, xi = {damping:g}")
+    table.add_column("method")
+    table.add_column(escape("omega_max [rad/s]"))
+    for method, value in bounds.items():
+        table.add_row(method, f"{value:.2f}")
+    console.print(table)
+
+
+@stability_app.command("plot")
+def stability_plot(
+    T: Annotated[list[str] | None, typer.Option("--T", help="control periods [s]; repeat the option")] = None,
+    out: Annotated[str, typer.Option(help="the figure's file")] = "stability_regions.png",
+    delay: Annotated[int, typer.Option(help="loop delay of the sampled model [periods]", min=0, max=20)] = 2,
+) -> None:
+    """Write the regions in the (omega_n, xi) plane, every method overlaid, one panel per T."""
+    from service.stability import plot_regions
+
+    periods = [parse_positive("T", t) for t in (T or ["0.001", "0.002", "0.005", "0.008"])]
+    plot_regions(periods, out, delay)
+    console.print(f"wrote {out}")
+
+
+@stability_app.command("choose")
+def stability_choose(
+    T: Annotated[str, typer.Option("--T", help="control period [s]")] = "0.001",
+    mass: Annotated[str, typer.Option("--mass", help="target mass M^d [kg]")] = "10.0",
+    xi: Annotated[str, typer.Option("--xi", help="damping ratio")] = "1.0",
+    margin: Annotated[str, typer.Option("--margin", help="omega_n as this share of the largest stable")] = "0.5",
+    delay: Annotated[int, typer.Option(help="loop delay of the sampled model [periods]", min=0, max=20)] = 2,
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+) -> None:
+    """Target impedance M, B, K for a position direction, inside the sampled loop's region with a margin."""
+    from service.stability import choose_parameters
+
+    share = parse_positive("margin", margin)
+    if share >= 1.0:
+        fail(f"margin must be below 1, got {margin!r}")
+    chosen = choose_parameters(parse_positive("mass", mass), parse_positive("T", T), parse_positive("xi", xi),
+                               share, delay)
+    if as_json:
+        print(json.dumps(chosen))
+        return
+    table = Table(title="chosen target impedance (position direction)")
+    table.add_column("quantity")
+    table.add_column("value")
+    for key, unit in (("omega_n", "rad/s"), ("xi", ""), ("M", "kg"), ("B", "N s/m"), ("K", "N/m"),
+                      ("omega_max", "rad/s")):
+        table.add_row(escape(f"{key} [{unit}]" if unit else key), f"{chosen[key]:.4g}")
+    console.print(table)
+
+
 def main() -> None:
     app()
 

@@ -53,3 +53,24 @@ def test_run_hold_json_reports_what_it_measured():
     assert out["cycles"] == 500
     assert out["box_drift_mm"] < 0.1
     assert out["sensor_vertical_force_sum_N"] == pytest.approx(out["box_weight_N"], rel=0.02)
+
+
+def test_stability_region_json():
+    result = tandem("stability", "region", "--T", "0.002", "--xi", "0.7", "--json")
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)
+    assert out["T"] == 0.002 and out["xi"] == 0.7
+    assert set(out["omega_max"]) == {"paper", "routh_hurwitz", "exact_delay", "discrete"}
+    assert out["omega_max"]["paper"] == pytest.approx(min(2 * 0.7 / 0.002, 1 / (2 * 0.7 * 0.002)))
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [(["--T", "0", "--xi", "1"], "T must be a finite number > 0"), (["--T", "0.001", "--xi", "-2"], "xi must be"),
+     (["--T", "fast"], "T must be a number")],
+)
+def test_stability_bad_input_one_line_status_2(args, words):
+    result = tandem("stability", "region", *args, "--json")
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and words in lines[0]
