@@ -8,6 +8,7 @@ a 1 ms loop affordable. Backend exceptions are re-raised as BackendError.
 from __future__ import annotations
 
 import time
+import warnings
 
 import numpy as np
 import osqp
@@ -151,13 +152,136 @@ class OSQPBackend:
         )
 
 
+def _split_inequalities(problem: QPProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """l <= C x <= u as G x <= h, finite sides only; returns G, h and the row and sign of each G row."""
+    rows, signs = [], []
+    for i in range(problem.n_in):
+        if np.isfinite(problem.u[i]):
+            rows.append(i), signs.append(1.0)
+        if np.isfinite(problem.l[i]):
+            rows.append(i), signs.append(-1.0)
+    rows, signs = np.array(rows, dtype=int), np.array(signs)
+    g = problem.C[rows] * signs[:, None] if rows.size else np.zeros((0, problem.n))
+    h = np.where(signs > 0, problem.u[rows], -problem.l[rows]) if rows.size else np.zeros(0)
+    return g, h, rows, signs
+
+
+class QpsolversBackend:
+    """Any solver qpsolvers finds installed, through its Problem / solve_problem interface (no warm start)."""
+
+    def __init__(self, solver: str, tolerance: str = "mid"):
+        import qpsolvers
+
+        if solver not in qpsolvers.available_solvers:
+            raise BackendError(
+                f"qpsolvers has no installed solver {solver!r}: installed are {', '.join(qpsolvers.available_solvers)}"
+            )
+        self.solver = solver
+        self.name = f"qpsolvers:{solver}"
+        self.settings = TOLERANCES[tolerance]
+
+    def solve(self, problem: QPProblem) -> Solution:
+        import qpsolvers
+        from qpsolvers.warnings import SparseConversionWarning
+
+        g, h, rows, signs = _split_inequalities(problem)
+        qp = qpsolvers.Problem(problem.H, problem.g, g if h.size else None, h if h.size else None,
+                               problem.A if problem.n_eq else None, problem.b if problem.n_eq else None)
+        opts = {"eps_abs": self.settings["eps_abs"], "eps_rel": self.settings["eps_rel"]}
+        t0 = time.perf_counter()
+        try:
+            with warnings.catch_warnings():  # dense matrices converted for sparse solvers: expected here
+                warnings.simplefilter("ignore", SparseConversionWarning)
+                result = qpsolvers.solve_problem(qp, solver=self.solver, **opts)
+        except Exception as err:
+            raise BackendError(f"{self.name} failed on {problem.name}: {err}") from err
+        elapsed = (time.perf_counter() - t0) * 1e6
+        found = bool(result.found) and result.x is not None
+        x = np.asarray(result.x, dtype=float) if result.x is not None else np.full(problem.n, np.nan)
+        z = np.zeros(problem.n_in)
+        if found and result.z is not None and rows.size:
+            np.add.at(z, rows, signs * np.asarray(result.z, dtype=float))
+        y = np.asarray(result.y, dtype=float) if found and result.y is not None else np.zeros(problem.n_eq)
+        return Solution(x=x, y=y, z=z, status="solved" if found else "failed", iterations=0,
+                        solve_time_us=elapsed, backend=self.name)
+
+
+class CasadiBackend:
+    """A CasADi conic plugin (qpoases, daqp, hpipm, highs, ...); the solver is built once per problem shape."""
+
+    def __init__(self, plugin: str, tolerance: str = "mid"):
+        import casadi
+
+        if not casadi.has_conic(plugin):
+            raise BackendError(f"CasADi has no conic plugin {plugin!r}")
+        self.plugin = plugin
+        self.name = f"casadi:{plugin}"
+        self.tolerance = tolerance
+        self._solvers: dict[tuple, object] = {}
+
+    def _options(self) -> dict:
+        eps = TOLERANCES[self.tolerance]["eps_abs"]
+        base = {"error_on_fail": False}
+        plugin_opts = {
+            "qpoases": {"printLevel": "none", "terminationTolerance": eps},
+            "osqp": {"osqp": {"verbose": False, "eps_abs": eps, "eps_rel": 0.0}},
+            "proxqp": {"proxqp": {"eps_abs": eps}},
+            "qrqp": {"print_iter": False, "print_header": False, "print_info": False},
+            "highs": {"highs": {"output_flag": False, "time_limit": 0.5}},
+        }.get(self.plugin, {})
+        return {**base, **plugin_opts}
+
+    def solve(self, problem: QPProblem) -> Solution:
+        import casadi
+
+        key = (problem.name, problem.n, problem.n_eq, problem.n_in)
+        a = np.vstack([problem.A, problem.C]) if problem.n_eq + problem.n_in else np.zeros((0, problem.n))
+        lo = np.concatenate([problem.b, problem.l])
+        hi = np.concatenate([problem.b, problem.u])
+        t0 = time.perf_counter()
+        try:
+            solver = self._solvers.get(key)
+            if solver is None:
+                spec = {"h": casadi.DM(np.ones_like(problem.H)).sparsity(), "a": casadi.DM(np.ones_like(a)).sparsity()}
+                solver = casadi.conic(f"tandem_{self.plugin}", self.plugin, spec, self._options())
+                self._solvers[key] = solver
+            out = solver(h=problem.H, g=problem.g, a=a, lba=lo, uba=hi)
+            stats = solver.stats()
+        except Exception as err:
+            raise BackendError(f"{self.name} failed on {problem.name}: {err}") from err
+        elapsed = (time.perf_counter() - t0) * 1e6
+        lam = np.asarray(out["lam_a"]).ravel()
+        ok = bool(stats.get("success", False))
+        return Solution(x=np.asarray(out["x"]).ravel(), y=lam[: problem.n_eq].copy(), z=lam[problem.n_eq :].copy(),
+                        status="solved" if ok else "failed", iterations=int(stats.get("iter_count", 0) or 0),
+                        solve_time_us=elapsed, backend=self.name)
+
+
 BACKENDS = {"proxsuite": ProxSuiteBackend, "osqp": OSQPBackend}
+"""The backends of the 1 ms loop; qpsolvers:NAME and casadi:PLUGIN are built by make_backend."""
+
+
+def available_backends() -> list[str]:
+    """Every backend name make_backend accepts on this machine."""
+    import casadi
+    import qpsolvers
+
+    names = list(BACKENDS) + [f"qpsolvers:{s}" for s in qpsolvers.available_solvers]
+    # hpipm is left out: CasADi's interface wants an optimal-control structure, not a dense QP
+    names += [f"casadi:{p}" for p in ("qpoases", "daqp", "osqp", "proxqp", "qrqp", "highs") if casadi.has_conic(p)]
+    return names
 
 
 def make_backend(name: str, tolerance: str = "mid"):
-    """A backend by name (proxsuite or osqp) with a named tolerance profile (low, mid, high)."""
-    if name not in BACKENDS:
-        raise BackendError(f"unknown QP backend {name!r}: expected one of {', '.join(BACKENDS)}")
+    """A backend by name: proxsuite, osqp, qpsolvers:SOLVER or casadi:PLUGIN, with a tolerance profile."""
     if tolerance not in TOLERANCES:
         raise BackendError(f"unknown tolerance profile {tolerance!r}: expected one of {', '.join(TOLERANCES)}")
+    if name.startswith("qpsolvers:"):
+        return QpsolversBackend(name.split(":", 1)[1], tolerance)
+    if name.startswith("casadi:"):
+        return CasadiBackend(name.split(":", 1)[1], tolerance)
+    if name not in BACKENDS:
+        raise BackendError(
+            f"unknown QP backend {name!r}: expected one of {', '.join(BACKENDS)}, qpsolvers:SOLVER or casadi:PLUGIN"
+        )
     return BACKENDS[name](tolerance)

@@ -7,14 +7,25 @@ import pytest
 from models.grasp import grasp_matrix, internal_map, squeeze_directions
 from service.distributor import LoadDistributor
 from service.messages import ArmState
-from solvers.backends import OSQPBackend, ProxSuiteBackend, make_backend
+from solvers.backends import ProxSuiteBackend, available_backends, make_backend
 from solvers.distribution import DistributionData, solve_distribution
 from solvers.errors import BackendError
 from solvers.problem import QPProblem, kkt_residuals
 
 POINTS = np.array([[-0.065, 0.0, 0.42], [0.065, 0.0, 0.42]])
 CENTER = np.array([0.0, 0.0, 0.42])
-BACKENDS = [ProxSuiteBackend, OSQPBackend]
+BACKEND_NAMES = available_backends()  # every backend installed here: the loop's two, qpsolvers', CasADi's
+
+# Backends that report failure on second stages (their band holds the first stage's attained values, on
+# the limits when the objectives conflict): a finding for the benchmark, kept visible here as xfail.
+DEGENERATE_FAILS = {
+    "casadi:daqp": "DAQP returns status 0 (no solution) on any second stage: its band is two nearly equal bounds",
+    "casadi:highs": "HiGHS runs into its time limit on the degenerate second stage",
+}
+CONFLICT_BACKENDS = [
+    pytest.param(b, marks=pytest.mark.xfail(reason=DEGENERATE_FAILS[b], strict=False)) if b in DEGENERATE_FAILS else b
+    for b in BACKEND_NAMES
+]
 
 
 def _states(points=POINTS, headroom=500.0):
@@ -26,8 +37,8 @@ def _states(points=POINTS, headroom=500.0):
     return out
 
 
-def _distributor(backend_cls=ProxSuiteBackend, capacities=(3.0, 6.0), fast=True):
-    return LoadDistributor(list(capacities), backend_cls(), allow_fast_path=fast)
+def _distributor(backend="proxsuite", capacities=(3.0, 6.0), fast=True):
+    return LoadDistributor(list(capacities), make_backend(backend), allow_fast_path=fast)
 
 
 def _internal(x):
@@ -36,10 +47,10 @@ def _internal(x):
     return np.r_[internal[:3] @ e, internal[3:6]]
 
 
-@pytest.mark.parametrize("backend_cls", BACKENDS)
+@pytest.mark.parametrize("backend", CONFLICT_BACKENDS)
 @pytest.mark.parametrize("fast", [True, False])
-def test_objectives_met_when_no_limit_binds(backend_cls, fast):
-    dist = _distributor(backend_cls, fast=fast)
+def test_objectives_met_when_no_limit_binds(backend, fast):
+    dist = _distributor(backend, fast=fast)
     wrench = np.array([0.5, -1.0, 13.0, 0.02, -0.01, 0.03])
     target = np.array([10.0, 0.0, 0.0, 0.0])
     for mode in ("hic_first", "internal_first", "weighted"):
@@ -86,45 +97,45 @@ def _conflict(mode):
                             C=c, l=lo, u=hi, mode=mode)
 
 
-def _alone_residual(rows, target, data, backend_cls):
+def _alone_residual(rows, target, data, backend):
     """The smallest |rows x - target| within the limits: that objective solved by itself."""
     n = rows.shape[1]
     problem = QPProblem(rows.T @ rows + 1e-6 * np.eye(n), -rows.T @ target, np.zeros((0, n)), np.zeros(0),
                         data.C, data.l, data.u, name="alone")
-    sol = backend_cls().solve(problem)
+    sol = make_backend(backend).solve(problem)
     assert sol.ok
     return float(np.linalg.norm(rows @ sol.x - target))
 
 
-@pytest.mark.parametrize("backend_cls", BACKENDS)
-def test_strict_priority_keeps_the_higher_objective_as_if_alone(backend_cls):
+@pytest.mark.parametrize("backend", CONFLICT_BACKENDS)
+def test_strict_priority_keeps_the_higher_objective_as_if_alone(backend):
     for mode, higher in (("hic_first", "hic"), ("internal_first", "internal")):
         data = _conflict(mode)
-        both = solve_distribution(data, backend_cls())
+        both = solve_distribution(data, make_backend(backend))
         assert both.ok and not both.fast_path
         rows, target = (data.W, data.wrench_target) if higher == "hic" else (data.A_int, data.internal_target)
-        res_alone = _alone_residual(rows, target, data, backend_cls)
+        res_alone = _alone_residual(rows, target, data, backend)
         res_both = both.hic_residual if higher == "hic" else both.internal_residual
         assert res_alone > 1.0  # the problem really conflicts
         assert res_both == pytest.approx(res_alone, abs=1e-3)
         # and the lower objective does worse than when it comes first
-        other = solve_distribution(_conflict("internal_first" if mode == "hic_first" else "hic_first"), backend_cls())
+        other = solve_distribution(_conflict("internal_first" if mode == "hic_first" else "hic_first"),
+                                   make_backend(backend))
         lower_here = both.internal_residual if higher == "hic" else both.hic_residual
         lower_there = other.internal_residual if higher == "hic" else other.hic_residual
         assert lower_here > lower_there + 1.0
 
 
 @pytest.mark.parametrize("mode", ["hic_first", "internal_first", "weighted"])
-def test_kkt_residuals_and_backends_agree(mode):
+@pytest.mark.parametrize("backend", CONFLICT_BACKENDS)
+def test_kkt_residuals_and_backends_agree(mode, backend):
     data = _conflict(mode)
-    answers = []
-    for backend_cls in BACKENDS:
-        result = solve_distribution(data, backend_cls())
-        assert result.ok
-        for residuals in result.kkt():
-            assert residuals["primal"] < 1e-6 and residuals["dual"] < 1e-5, residuals
-        answers.append(result.x)
-    np.testing.assert_allclose(answers[0], answers[1], atol=2e-3)
+    reference = solve_distribution(data, make_backend("proxsuite", "high"))
+    result = solve_distribution(data, make_backend(backend))
+    assert result.ok, result.status
+    for residuals in result.kkt():
+        assert residuals["primal"] < 1e-6 and residuals["dual"] < 1e-5, residuals
+    np.testing.assert_allclose(result.x, reference.x, atol=2e-3)
 
 
 def test_infeasible_problem_falls_back_flagged_counted_and_finite():
