@@ -15,7 +15,8 @@ Four answers to "how large may omega_n be", each for a given xi and T:
 - exact_delay: the first crossing of the imaginary axis by the roots of the
   quasi-polynomial (zero phase margin of the delayed loop);
 - discrete: the sampled loop as it runs, period T with `delay_steps` periods
-  of delay, the expected acceleration integrated by semi-implicit Euler.
+  of delay (LOOP_DELAY, measured, by default), the expected acceleration
+  integrated by semi-implicit Euler.
 """
 
 from __future__ import annotations
@@ -24,6 +25,17 @@ import numpy as np
 from scipy.optimize import brentq
 
 METHODS = ("paper", "routh_hurwitz", "exact_delay", "discrete")
+
+LOOP_DELAY = 0
+"""Periods of delay in tandem's loop beyond the sampling itself, as measured.
+
+The HIC closes on the object state sampled in the same cycle it commands (the
+plant's encoders are read at the end of each period, the torques act over the
+next). The in-process validation (clients/stability_validation.py) finds the
+loop's boundary within 10 % of the sampled model with this delay at T = 1 and
+2 ms: settled at 0.9 times the predicted omega_max, diverging at 1.1 times.
+The paper's 2T (delay 2) is the conservative choice for a slower cell.
+"""
 
 
 def characteristic_cubic(omega: float, xi: float, T: float) -> np.ndarray:
@@ -111,12 +123,12 @@ def discrete_matrix(omega: float, xi: float, T: float, delay_steps: int) -> np.n
     return a
 
 
-def discrete_stable(omega: float, xi: float, T: float, delay_steps: int = 2) -> bool:
+def discrete_stable(omega: float, xi: float, T: float, delay_steps: int = LOOP_DELAY) -> bool:
     """Spectral radius of the sampled loop below one."""
     return bool(np.max(np.abs(np.linalg.eigvals(discrete_matrix(omega, xi, T, delay_steps)))) < 1.0)
 
 
-def omega_max_discrete(xi: float, T: float, delay_steps: int = 2) -> float:
+def omega_max_discrete(xi: float, T: float, delay_steps: int = LOOP_DELAY) -> float:
     """Largest omega_n [rad/s] of the stable region that starts at small omega_n, for the sampled loop."""
     lo, hi = 1e-6 / T, 1e-3 / T
     if not discrete_stable(lo, xi, T, delay_steps):
@@ -131,7 +143,7 @@ def omega_max_discrete(xi: float, T: float, delay_steps: int = 2) -> float:
     return float(lo)
 
 
-def omega_max(xi: float, T: float, delay_steps: int = 2) -> dict[str, float]:
+def omega_max(xi: float, T: float, delay_steps: int = LOOP_DELAY) -> dict[str, float]:
     """The largest stable omega_n [rad/s] by every method."""
     return {
         "paper": omega_max_paper(xi, T),
@@ -141,7 +153,7 @@ def omega_max(xi: float, T: float, delay_steps: int = 2) -> dict[str, float]:
     }
 
 
-def choose_parameters(mass: float, T: float, xi: float = 1.0, margin: float = 0.5, delay_steps: int = 2,
+def choose_parameters(mass: float, T: float, xi: float = 1.0, margin: float = 0.5, delay_steps: int = LOOP_DELAY,
                       method: str = "discrete") -> dict[str, float]:
     """Target impedance for a position direction: omega_n = margin * (the method's largest stable omega_n).
 
@@ -156,7 +168,7 @@ def choose_parameters(mass: float, T: float, xi: float = 1.0, margin: float = 0.
             "omega_max": bound, "method": method, "margin": margin, "T": T}
 
 
-def plot_regions(periods: list[float], path: str, delay_steps: int = 2, xis: np.ndarray | None = None) -> None:
+def plot_regions(periods: list[float], path: str, delay_steps: int = LOOP_DELAY, xis: np.ndarray | None = None) -> None:
     """The paper's Fig. 4 redrawn: the stable omega_n below each method's boundary, one panel per T."""
     import matplotlib
 
@@ -166,7 +178,7 @@ def plot_regions(periods: list[float], path: str, delay_steps: int = 2, xis: np.
     xis = np.linspace(0.05, 3.0, 120) if xis is None else xis
     fig, axes = plt.subplots(1, len(periods), figsize=(4.2 * len(periods), 4.2), squeeze=False)
     styles = {"paper": ("k--", "paper, eq. (13)"), "routh_hurwitz": ("C0-", "Routh-Hurwitz, all conditions"),
-              "exact_delay": ("C1-", "exact delay e^{-2Ts}"), "discrete": ("C2-", f"sampled loop, {delay_steps} T delay")}
+              "exact_delay": ("C1-", "exact delay e^{-2Ts}"), "discrete": ("C2-", f"sampled loop, delay {delay_steps} T")}
     for ax, T in zip(axes[0], periods):
         bounds = {m: np.array([omega_max(xi, T, delay_steps)[m] for xi in xis]) for m in METHODS}
         ax.fill_between(xis, 0, bounds["discrete"], color="C2", alpha=0.15, label="stable as it runs")

@@ -274,14 +274,17 @@ def parse_positive(name: str, word: str) -> float:
 def stability_region(
     T: Annotated[str, typer.Option("--T", help="control period [s]")] = "0.001",
     xi: Annotated[str, typer.Option("--xi", help="damping ratio")] = "1.0",
-    delay: Annotated[int, typer.Option(help="loop delay of the sampled model [periods]", min=0, max=20)] = 2,
+    delay: Annotated[int | None, typer.Option(help="extra loop delay of the sampled model [periods]; default: measured",
+                                              min=0, max=20)] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
 ) -> None:
     """The largest stable omega_n [rad/s] by each method, for one T and xi."""
     from service.stability import omega_max
 
+    from service.stability import LOOP_DELAY
+
     period, damping = parse_positive("T", T), parse_positive("xi", xi)
-    bounds = omega_max(damping, period, delay)
+    bounds = omega_max(damping, period, LOOP_DELAY if delay is None else delay)
     if as_json:
         print(json.dumps({"T": period, "xi": damping, "omega_max": bounds}))
         return
@@ -297,13 +300,16 @@ def stability_region(
 def stability_plot(
     T: Annotated[list[str] | None, typer.Option("--T", help="control periods [s]; repeat the option")] = None,
     out: Annotated[str, typer.Option(help="the figure's file")] = "stability_regions.png",
-    delay: Annotated[int, typer.Option(help="loop delay of the sampled model [periods]", min=0, max=20)] = 2,
+    delay: Annotated[int | None, typer.Option(help="extra loop delay of the sampled model [periods]; default: measured",
+                                              min=0, max=20)] = None,
 ) -> None:
     """Write the regions in the (omega_n, xi) plane, every method overlaid, one panel per T."""
     from service.stability import plot_regions
 
+    from service.stability import LOOP_DELAY
+
     periods = [parse_positive("T", t) for t in (T or ["0.001", "0.002", "0.005", "0.008"])]
-    plot_regions(periods, out, delay)
+    plot_regions(periods, out, LOOP_DELAY if delay is None else delay)
     console.print(f"wrote {out}")
 
 
@@ -313,7 +319,8 @@ def stability_choose(
     mass: Annotated[str, typer.Option("--mass", help="target mass M^d [kg]")] = "10.0",
     xi: Annotated[str, typer.Option("--xi", help="damping ratio")] = "1.0",
     margin: Annotated[str, typer.Option("--margin", help="omega_n as this share of the largest stable")] = "0.5",
-    delay: Annotated[int, typer.Option(help="loop delay of the sampled model [periods]", min=0, max=20)] = 2,
+    delay: Annotated[int | None, typer.Option(help="extra loop delay of the sampled model [periods]; default: measured",
+                                              min=0, max=20)] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
 ) -> None:
     """Target impedance M, B, K for a position direction, inside the sampled loop's region with a margin."""
@@ -322,8 +329,10 @@ def stability_choose(
     share = parse_positive("margin", margin)
     if share >= 1.0:
         fail(f"margin must be below 1, got {margin!r}")
+    from service.stability import LOOP_DELAY
+
     chosen = choose_parameters(parse_positive("mass", mass), parse_positive("T", T), parse_positive("xi", xi),
-                               share, delay)
+                               share, LOOP_DELAY if delay is None else delay)
     if as_json:
         print(json.dumps(chosen))
         return
@@ -334,6 +343,35 @@ def stability_choose(
                       ("omega_max", "rad/s")):
         table.add_row(escape(f"{key} [{unit}]" if unit else key), f"{chosen[key]:.4g}")
     console.print(table)
+
+
+@stability_app.command("validate")
+def stability_validate(
+    out: Annotated[str, typer.Option(help="folder for the report (JSON and figure)")] = "runs/stability",
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+) -> None:
+    """Closed-loop check at T = 1 and 2 ms: 0.9 x the predicted boundary settles, 1.1 x does not."""
+    from pathlib import Path
+
+    from clients.stability_validation import validation_report
+
+    folder = Path(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    with console.status("running the closed loop at 0.9 and 1.1 times the predicted boundary..."):
+        runs = validation_report(path=str(folder / "validation.png"))
+    summary = [{k: v for k, v in r.items() if k not in ("t", "error_mm")} for r in runs]
+    (folder / "validation.json").write_text(json.dumps(summary, indent=2))
+    if as_json:
+        print(json.dumps({"runs": summary, "figure": str(folder / "validation.png")}))
+        return
+    table = Table(title="closed-loop validation of the sampled model's boundary (xi = 1)")
+    for col in ("T [ms]", "factor", "omega_n [rad/s]", "growth", "verdict"):
+        table.add_column(escape(col))
+    for r in summary:
+        table.add_row(f"{r['T'] * 1e3:g}", f"{r['factor']:g}", f"{r['omega_n']:.1f}", f"{r['growth']:.3g}",
+                      "settles" if r["settled"] else f"diverges ({r['stop_reason'] or 'grows'})")
+    console.print(table)
+    console.print(f"report: {folder / 'validation.json'}, {folder / 'validation.png'}")
 
 
 def main() -> None:

@@ -79,12 +79,12 @@ def test_sampled_loop_boundary_matches_its_recursion():
         for _ in range(20000):
             x = a @ x
         assert (np.abs(x[0]) > 1e-3) == grows
-    assert discrete_stable(0.97 * w, xi, T) and not discrete_stable(1.03 * w, xi, T)
+    assert discrete_stable(0.97 * w, xi, T, 2) and not discrete_stable(1.03 * w, xi, T, 2)
 
 
 def test_methods_are_ordered_and_shorter_periods_help():
     for T in (0.001, 0.002, 0.005, 0.008):
-        b = omega_max(1.0, T)
+        b = omega_max(1.0, T, delay_steps=2)  # the paper's 2T delay in the sampled model too
         assert b["paper"] > b["routh_hurwitz"] > b["exact_delay"] > b["discrete"] > 0
     assert omega_max(1.0, 0.001)["exact_delay"] == pytest.approx(2 * omega_max(1.0, 0.002)["exact_delay"], rel=1e-6)
 
@@ -92,9 +92,19 @@ def test_methods_are_ordered_and_shorter_periods_help():
 def test_choice_lands_inside_the_region_with_its_margin():
     for T in (0.001, 0.005):
         chosen = choose_parameters(mass=10.0, T=T, xi=1.0, margin=0.5)
-        assert chosen["omega_n"] == pytest.approx(0.5 * omega_max(1.0, T)["discrete"])
+        assert chosen["omega_n"] == pytest.approx(0.5 * omega_max(1.0, T)["discrete"])  # the loop's own delay
         assert discrete_stable(chosen["omega_n"], 1.0, T) and not discrete_stable(2.05 * chosen["omega_n"], 1.0, T)
         assert chosen["K"] == pytest.approx(chosen["omega_n"] ** 2 * 10.0)
         assert chosen["B"] == pytest.approx(2.0 * chosen["omega_n"] * 10.0)
     with pytest.raises(ValueError, match="margin"):
         choose_parameters(10.0, 0.001, margin=1.5)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("T", [0.001, 0.002])
+def test_closed_loop_settles_inside_and_diverges_outside_the_predicted_boundary(T):
+    from clients.stability_validation import validate
+
+    inside, outside = validate(T, 0.9), validate(T, 1.1)
+    assert inside["settled"] and inside["growth"] < 0.5, inside["growth"]
+    assert not outside["settled"], outside["growth"]
