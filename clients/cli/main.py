@@ -322,6 +322,7 @@ def stability_choose(
     delay: Annotated[int | None, typer.Option(help="extra loop delay of the sampled model [periods]; default: measured",
                                               min=0, max=20)] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    as_toml: Annotated[bool, typer.Option("--toml", help="print an [impedance] table for a task file")] = False,
 ) -> None:
     """Target impedance M, B, K for a position direction, inside the sampled loop's region with a margin."""
     from service.stability import choose_parameters
@@ -335,6 +336,19 @@ def stability_choose(
                                share, LOOP_DELAY if delay is None else delay)
     if as_json:
         print(json.dumps(chosen))
+        return
+    if as_toml:
+        # translations get the chosen values; rotations keep the task's defaults (a different mass scale)
+        from service.task import Impedance
+
+        rot = Impedance()
+        m, b, k = chosen["M"], chosen["B"], chosen["K"]
+        print(f"# tandem stability choose: omega_n {chosen['omega_n']:.6g} rad/s, xi {chosen['xi']:g}, "
+              f"T {chosen['T']:g} s, margin {chosen['margin']:g}")
+        print("[impedance]")
+        print(f"mass = [{m!r}, {m!r}, {m!r}, {', '.join(repr(v) for v in rot.mass[3:])}]")
+        print(f"damping = [{b!r}, {b!r}, {b!r}, {', '.join(repr(v) for v in rot.damping[3:])}]")
+        print(f"stiffness = [{k!r}, {k!r}, {k!r}, {', '.join(repr(v) for v in rot.stiffness[3:])}]")
         return
     table = Table(title="chosen target impedance (position direction)")
     table.add_column("quantity")

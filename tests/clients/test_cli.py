@@ -74,3 +74,18 @@ def test_stability_bad_input_one_line_status_2(args, words):
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and words in lines[0]
+
+
+def test_stability_choice_goes_into_a_task_file(tmp_path):
+    from service.stability import omega_max
+    from service.task import load_task
+
+    result = tandem("stability", "choose", "--T", "0.002", "--mass", "8", "--margin", "0.1", "--toml")
+    assert result.returncode == 0, result.stderr
+    task_file = tmp_path / "task.toml"
+    task_file.write_text('name = "chosen"\n' + result.stdout)
+    task = load_task(task_file)
+    w = 0.1 * omega_max(1.0, 0.002)["discrete"]
+    assert task.impedance.mass[0] == 8.0
+    assert task.impedance.stiffness[1] == pytest.approx(w * w * 8.0)
+    assert task.impedance.damping[2] == pytest.approx(2 * w * 8.0)
