@@ -24,7 +24,6 @@ from service.coordinator import CoordinationService
 from service.distributor import FrictionSpec
 from service.task import TaskConfig
 
-
 FRICTION_MARGIN = 0.6
 """Share of the pads' friction coefficient the load distributor may plan with."""
 

@@ -279,9 +279,7 @@ def stability_region(
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
 ) -> None:
     """The largest stable omega_n [rad/s] by each method, for one T and xi."""
-    from service.stability import omega_max
-
-    from service.stability import LOOP_DELAY
+    from service.stability import LOOP_DELAY, omega_max
 
     period, damping = parse_positive("T", T), parse_positive("xi", xi)
     bounds = omega_max(damping, period, LOOP_DELAY if delay is None else delay)
@@ -304,9 +302,7 @@ def stability_plot(
                                               min=0, max=20)] = None,
 ) -> None:
     """Write the regions in the (omega_n, xi) plane, every method overlaid, one panel per T."""
-    from service.stability import plot_regions
-
-    from service.stability import LOOP_DELAY
+    from service.stability import LOOP_DELAY, plot_regions
 
     periods = [parse_positive("T", t) for t in (T or ["0.001", "0.002", "0.005", "0.008"])]
     plot_regions(periods, out, LOOP_DELAY if delay is None else delay)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from service.force_estimation import FiniteDifference, FilteredFiniteDifference, MomentumObserver, object_bias
+from service.force_estimation import FilteredFiniteDifference, FiniteDifference, MomentumObserver, object_bias
 from service.hic import HybridImpedanceController, expected_acceleration
 from service.planner import Reference
 
@@ -82,7 +82,7 @@ def test_driving_wrench_is_eq8():
 
 def _object_run(estimator, f_e_true, steps=400, dt=0.001):
     """Integrate a rigid object under a known W F_C and F_e; feed the estimator the exact states."""
-    mass, inertia = 1.3, np.diag([5.6e-3] * 3)
+    mass = 1.3
     p, v = np.zeros(3), np.zeros(3)
     out = None
     for k in range(steps):
