@@ -215,6 +215,37 @@ def print_summary(summary: dict) -> None:
     console.print(f"run folder: {summary['run_dir']}")
 
 
+@bench_app.command("cycle")
+def bench_cycle_cmd(
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    out: Annotated[str | None, typer.Option(help="also write the JSON report to this file")] = None,
+) -> None:
+    """Time of the service's cycle and of each robot controller's, median and p99, and the loop rate."""
+    from clients.bench_cycle import bench_cycle
+
+    with console.status("running a short rectangle and timing every part of each cycle..."):
+        report = bench_cycle()
+    if out:
+        with open(out, "w") as f:
+            json.dump(report, f, indent=2)
+    if as_json:
+        print(json.dumps(report))
+        return
+    table = Table(title=f"control cycle, {report['cycles']} cycles")
+    for col in ("part", "median [us]", "p99 [us]", "max [us]", "goal p99 [us]"):
+        table.add_column(escape(col))
+    goals = report["goals"]
+    table.add_row("service", *(f"{report['service'][k]:.1f}" for k in ("median_us", "p99_us", "max_us")),
+                  f"{goals['service_p99_us']:.0f}")
+    for name, stats in report["robots"].items():
+        table.add_row(f"robot {name}", *(f"{stats[k]:.1f}" for k in ("median_us", "p99_us", "max_us")),
+                      f"{goals['robot_p99_us']:.0f}")
+    table.add_row("plant", *(f"{report['plant'][k]:.1f}" for k in ("median_us", "p99_us", "max_us")), "")
+    console.print(table)
+    console.print(f"loop: {report['loop_cycles_per_s']:.0f} cycles/s (goal {goals['loop_cycles_per_s']:.0f}); "
+                  f"QP fast path in {100 * report['qp_fast_path_share']:.0f} % of cycles")
+
+
 @app.command("run")
 def run_cmd(
     task: Annotated[str, typer.Argument(help="rectangle, wall, frictional, hold, or a task file (.toml, .yaml)")] = "rectangle",

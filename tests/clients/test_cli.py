@@ -89,3 +89,14 @@ def test_stability_choice_goes_into_a_task_file(tmp_path):
     assert task.impedance.mass[0] == 8.0
     assert task.impedance.stiffness[1] == pytest.approx(w * w * 8.0)
     assert task.impedance.damping[2] == pytest.approx(2 * w * 8.0)
+
+
+def test_bench_cycle_json_reports_every_part():
+    result = tandem("bench", "cycle", "--json")
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)
+    assert out["cycles"] > 1000
+    assert set(out["robots"]) == {"sv3x", "up6"}
+    for part in [out["service"], out["plant"], *out["robots"].values()]:
+        assert 0 < part["median_us"] <= part["p99_us"] <= part["max_us"]
+    assert out["loop_cycles_per_s"] > 0
