@@ -18,6 +18,9 @@ from __future__ import annotations
 import numpy as np
 
 
+_IDENTITY6 = np.eye(6)
+
+
 def skew(v: np.ndarray) -> np.ndarray:
     """Matrix [v]x with [v]x w = v x w."""
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
@@ -26,11 +29,9 @@ def skew(v: np.ndarray) -> np.ndarray:
 def grasp_matrix(grasp_points: np.ndarray, center: np.ndarray) -> np.ndarray:
     """W (6 x 6N): object wrench at `center` [m] from the grasp wrenches at `grasp_points` (N x 3) [m]."""
     n = len(grasp_points)
-    w = np.zeros((6, 6 * n))
+    w = np.tile(_IDENTITY6, n)  # force rows sum the forces, torque rows the torques ...
     for i, p in enumerate(grasp_points):
-        w[:3, 6 * i : 6 * i + 3] = np.eye(3)
-        w[3:, 6 * i : 6 * i + 3] = skew(p - center)
-        w[3:, 6 * i + 3 : 6 * i + 6] = np.eye(3)
+        w[3:, 6 * i : 6 * i + 3] = skew(p - center)  # ... and the forces' moments about the centre
     return w
 
 

@@ -2,36 +2,46 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
 def log(rotation: np.ndarray) -> np.ndarray:
-    """Rotation vector [rad] (axis times angle) of a rotation matrix; exact near 0 and near pi."""
-    cos = np.clip(0.5 * (np.trace(rotation) - 1.0), -1.0, 1.0)
-    angle = np.arccos(cos)
-    skew_part = np.array([rotation[2, 1] - rotation[1, 2], rotation[0, 2] - rotation[2, 0], rotation[1, 0] - rotation[0, 1]])
+    """Rotation vector [rad] (axis times angle) of a rotation matrix; exact near 0 and near pi.
+
+    Written on Python floats: this runs several times per 1 ms cycle, and numpy's per-call cost on
+    3x3 matrices is larger than the arithmetic.
+    """
+    r = rotation.ravel().tolist()
+    cos = min(1.0, max(-1.0, 0.5 * (r[0] + r[4] + r[8] - 1.0)))
+    angle = math.acos(cos)
+    sx, sy, sz = r[7] - r[5], r[2] - r[6], r[3] - r[1]
     if angle < 1e-9:
-        return 0.5 * skew_part
-    if np.pi - angle < 1e-6:
+        return np.array([0.5 * sx, 0.5 * sy, 0.5 * sz])
+    if math.pi - angle < 1e-6:
         col = int(np.argmax(np.diag(rotation)))
         axis = (rotation[:, col] + np.eye(3)[:, col]) / np.sqrt(2.0 * (1.0 + rotation[col, col]))
         return angle * axis
-    return angle / (2.0 * np.sin(angle)) * skew_part
+    k = angle / (2.0 * math.sin(angle))
+    return np.array([k * sx, k * sy, k * sz])
 
 
 def exp(rotation_vector: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a rotation vector [rad] (Rodrigues)."""
-    angle = float(np.linalg.norm(rotation_vector))
-    k = np.array(
-        [
-            [0.0, -rotation_vector[2], rotation_vector[1]],
-            [rotation_vector[2], 0.0, -rotation_vector[0]],
-            [-rotation_vector[1], rotation_vector[0], 0.0],
-        ]
-    )
-    if angle < 1e-9:
-        return np.eye(3) + k + 0.5 * k @ k
-    return np.eye(3) + np.sin(angle) / angle * k + (1.0 - np.cos(angle)) / angle**2 * k @ k
+    """Rotation matrix of a rotation vector [rad] (Rodrigues), on Python floats like log."""
+    x, y, z = (float(v) for v in rotation_vector)
+    angle2 = x * x + y * y + z * z
+    if angle2 < 1e-18:
+        a, b = 1.0, 0.5
+    else:
+        angle = math.sqrt(angle2)
+        a, b = math.sin(angle) / angle, (1.0 - math.cos(angle)) / angle2
+    # R = I + a K + b K^2, K = [v]x, K^2 = v v^T - |v|^2 I
+    return np.array([
+        [1.0 + b * (x * x - angle2), b * x * y - a * z, b * x * z + a * y],
+        [b * x * y + a * z, 1.0 + b * (y * y - angle2), b * y * z - a * x],
+        [b * x * z - a * y, b * y * z + a * x, 1.0 + b * (z * z - angle2)],
+    ])
 
 
 def rotation_error(desired: np.ndarray, actual: np.ndarray) -> np.ndarray:
@@ -44,3 +54,16 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a0, a1, a2 = a
     b0, b1, b2 = b
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
+def inverse_transform(pose: np.ndarray) -> np.ndarray:
+    """Inverse of a 4x4 rigid transform: [R^T, -R^T p] (exact, and cheaper than a general inverse)."""
+    out = np.empty((4, 4))
+    rt = pose[:3, :3].T
+    out[:3, :3] = rt
+    out[:3, 3] = -(rt @ pose[:3, 3])
+    out[3] = _LAST_ROW
+    return out
+
+
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from models.so3 import cross
+from models.so3 import cross, inverse_transform
 
 
 def rigid_twist(twist: np.ndarray, center: np.ndarray, point: np.ndarray) -> np.ndarray:
@@ -34,7 +34,7 @@ def decompose(object_pose_s: np.ndarray, object_twist_s: np.ndarray, object_acc_
     each arm's damping that also acts on its motion relative to the object (0 for a stiff grasp, where
     the grasp damps that motion itself; up to 1 for a grasp through contacts, which would bounce).
     """
-    correction = object_pose_s @ np.linalg.inv(object_pose)
+    correction = object_pose_s @ inverse_transform(object_pose)
     center = object_pose_s[:3, 3]
     w = object_twist_s[3:]
     a, alpha = object_acc_s[:3], object_acc_s[3:]

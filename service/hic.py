@@ -49,9 +49,9 @@ def expected_acceleration(S: np.ndarray, mass: np.ndarray, damping: np.ndarray, 
 
     env_command (F_d) and env_estimate (F_e) are wrenches on the object (see the module's sign convention).
     """
-    identity = np.eye(6)
-    drive = env_estimate - (identity - S) @ env_command + damping * (S @ ref_twist - twist) + stiffness * (S @ pose_error)
-    return S @ ref_acc + drive / mass
+    s = np.diagonal(S)  # S is diagonal (the selection matrix)
+    drive = env_estimate - (1.0 - s) * env_command + damping * (s * ref_twist - twist) + stiffness * (s * pose_error)
+    return s * ref_acc + drive / mass
 
 
 class HybridImpedanceController:

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from models.grasp import grasp_matrix, internal_map, squeeze_directions
-from models.so3 import cross, exp, log
+from models.so3 import cross, exp, inverse_transform, log
 
 
 def synthesize_motion(grasp_poses: list[np.ndarray], box_T_grasps: list[np.ndarray],
@@ -15,23 +17,35 @@ def synthesize_motion(grasp_poses: list[np.ndarray], box_T_grasps: list[np.ndarr
     Each grasp gives a pose of the object through the grasp geometry; the
     positions are averaged and the rotations averaged on SO(3) about the first.
     """
-    estimates = [pose @ np.linalg.inv(b) for pose, b in zip(grasp_poses, box_T_grasps)]
-    position = np.mean([e[:3, 3] for e in estimates], axis=0)
+    n = len(grasp_poses)
+    estimates = [pose @ inverse_transform(b) for pose, b in zip(grasp_poses, box_T_grasps)]
+    position = estimates[0][:3, 3].copy()
     r0 = estimates[0][:3, :3]
-    mean_rv = np.mean([log(r0.T @ e[:3, :3]) for e in estimates], axis=0)
+    mean_rv = np.zeros(3)
+    for e in estimates[1:]:
+        position += e[:3, 3]
+        mean_rv += log(r0.T @ e[:3, :3])
+    position /= n
     pose = np.eye(4)
-    pose[:3, :3] = r0 @ exp(mean_rv)
+    pose[:3, :3] = r0 @ exp(mean_rv / n)
     pose[:3, 3] = position
-    omegas = [t[3:] for t in grasp_twists]
-    velocity = np.mean([t[:3] + cross(t[3:], position - g[:3, 3]) for t, g in zip(grasp_twists, grasp_poses)], axis=0)
-    return pose, np.concatenate([velocity, np.mean(omegas, axis=0)])
+    twist = np.zeros(6)
+    for t, g in zip(grasp_twists, grasp_poses):
+        twist[:3] += t[:3] + cross(t[3:], position - g[:3, 3])
+        twist[3:] += t[3:]
+    return pose, twist / n
+
+
+@lru_cache(maxsize=8)
+def _internal_map(n_arms: int) -> np.ndarray:
+    return internal_map(n_arms)
 
 
 def synthesize_forces(grasp_points: np.ndarray, center: np.ndarray, grasp_wrenches: np.ndarray):
     """Object wrench W F_C [N; N m] at `center`, the pairs' internal wrenches E# F_C, and their squeezes [N]."""
     stacked = grasp_wrenches.ravel()
     object_wrench = grasp_matrix(grasp_points, center) @ stacked
-    internal = internal_map(len(grasp_points)) @ stacked
+    internal = _internal_map(len(grasp_points)) @ stacked
     e = squeeze_directions(grasp_points)
     squeezes = np.array([internal[6 * k : 6 * k + 3] @ e[k] for k in range(len(e))])
     return object_wrench, internal, squeezes
