@@ -28,6 +28,12 @@ from service.messages import ArmState
 from solvers.distribution import DistributionData, DistributionResult, equality_solution, solve_distribution
 from solvers.errors import SolverError
 
+_IDENTITY6 = np.eye(6)
+_Z, _Y = np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])
+
+FRICTION_ROWS = 11
+"""Rows of one pad's friction pyramid: minimum normal force, 4 tangential, 2 torsion, 4 tipping."""
+
 FALLBACK_HOLD = 50
 """Cycles the last good answer may stand in for failed solves."""
 
@@ -67,6 +73,7 @@ class LoadDistributor:
         for c in capacities_kg:
             q += [1.0 / c] * 3 + [1.0 / (c * TORQUE_LEVER**2)] * 3
         self.Q = np.array(q)
+        self._capacity = [np.r_[[f] * 3, [f * TORQUE_LEVER] * 3] for f in self.capacity_force]
         self.counters = DistributorCounters()
         self.last_good: np.ndarray | None = None
         self._since_good = 0
@@ -82,43 +89,44 @@ class LoadDistributor:
 
     def _pair_rows(self, grasp_points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         e = squeeze_directions(grasp_points)
-        controlled, free = [], []
+        n6 = 6 * self.n
+        controlled = np.zeros((4 * (self.n - 1), n6))
+        free = np.zeros((2 * (self.n - 1), n6))
         for k in range(self.n - 1):
-            helper = np.array([0.0, 0.0, 1.0]) if abs(e[k][2]) < 0.9 else np.array([0.0, 1.0, 0.0])
+            helper = _Z if abs(e[k][2]) < 0.9 else _Y
             across1 = cross(e[k], helper)
             across1 /= np.linalg.norm(across1)
             across2 = cross(e[k], across1)
-            for direction, out in ((e[k], controlled), (across1, free), (across2, free)):
-                row = np.zeros(6 * self.n)
-                row[6 * k : 6 * k + 3] = 0.5 * direction
-                row[6 * k + 6 : 6 * k + 9] = -0.5 * direction
-                out.append(row)
-            for j in range(3):
-                m = np.zeros(6 * self.n)
-                m[6 * k + 3 + j] = 0.5
-                m[6 * k + 9 + j] = -0.5
-                controlled.append(m)
-        return np.array(controlled), np.array(free)
+            a, b = 6 * k, 6 * k + 6
+            controlled[4 * k, a : a + 3], controlled[4 * k, b : b + 3] = 0.5 * e[k], -0.5 * e[k]
+            controlled[4 * k + 1 : 4 * k + 4, a + 3 : a + 6] = 0.5 * _IDENTITY6[:3, :3]
+            controlled[4 * k + 1 : 4 * k + 4, b + 3 : b + 6] = -0.5 * _IDENTITY6[:3, :3]
+            for j, direction in enumerate((across1, across2)):
+                free[2 * k + j, a : a + 3], free[2 * k + j, b : b + 3] = 0.5 * direction, -0.5 * direction
+        return controlled, free
 
     def limits(self, states: list[ArmState]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """C, l, u of every arm: capacity box, torque headroom, and the friction pyramid if frictional."""
-        blocks, lows, highs = [], [], []
+        """C, l, u of every arm: capacity box, torque headroom, and the friction pyramid if frictional.
+
+        Rows arm by arm: its 6 capacity rows, its 6 torque rows, then its friction rows.
+        """
         n6 = 6 * self.n
+        per_arm = 12 + (FRICTION_ROWS if self.friction is not None else 0)
+        c = np.zeros((per_arm * self.n, n6))
+        lo = np.empty(per_arm * self.n)
+        hi = np.empty(per_arm * self.n)
         for i, state in enumerate(states):
-            cols = slice(6 * i, 6 * i + 6)
-            box = np.zeros((6, n6))
-            box[:, cols] = np.eye(6)
-            cap = np.r_[[self.capacity_force[i]] * 3, [self.capacity_force[i] * TORQUE_LEVER] * 3]
-            blocks.append(box), lows.append(-cap), highs.append(cap)
-            torque = np.zeros((6, n6))
-            torque[:, cols] = state.torque_map
-            blocks.append(torque), lows.append(state.torque_low), highs.append(state.torque_high)
+            r, cols = per_arm * i, slice(6 * i, 6 * i + 6)
+            c[r : r + 6, cols] = _IDENTITY6
+            cap = self._capacity[i]
+            lo[r : r + 6], hi[r : r + 6] = -cap, cap
+            c[r + 6 : r + 12, cols] = state.torque_map
+            lo[r + 6 : r + 12], hi[r + 6 : r + 12] = state.torque_low, state.torque_high
             if self.friction is not None:
-                c, lo, hi = self._friction_rows(state.pose[:3, :3])
-                rows = np.zeros((len(c), n6))
-                rows[:, cols] = c
-                blocks.append(rows), lows.append(lo), highs.append(hi)
-        return np.vstack(blocks), np.concatenate(lows), np.concatenate(highs)
+                rows, f_lo, f_hi = self._friction_rows(state.pose[:3, :3])
+                c[r + 12 : r + per_arm, cols] = rows
+                lo[r + 12 : r + per_arm], hi[r + 12 : r + per_arm] = f_lo, f_hi
+        return c, lo, hi
 
     def _friction_rows(self, rotation: np.ndarray):
         """Inner friction pyramid in the grasp frame (z the pad's normal into the object)."""
@@ -168,7 +176,7 @@ class LoadDistributor:
         if self.last_good is not None and self._since_good <= FALLBACK_HOLD:
             return self.last_good.reshape(self.n, 6).copy(), result, True
         x = equality_solution(data)
-        cap = np.concatenate([np.r_[[f] * 3, [f * TORQUE_LEVER] * 3] for f in self.capacity_force])
+        cap = np.concatenate(self._capacity)
         x = np.clip(np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0), -cap, cap)
         return x.reshape(self.n, 6), result, True
 
