@@ -1,0 +1,176 @@
+"""The wire contract between the service and its clients: key expressions and message layouts.
+
+Every message is little-endian: a 24-byte header, then the kind's fixed body.
+
+    header = magic b"TNDM" (4 bytes), version u16, kind u16, sequence u64, sim_time f64 [s]
+
+Bodies are arrays of float64 after a u32 arm index and 4 bytes of padding
+(status has its own layout). Poses travel as position [m] then a unit
+quaternion [w, x, y, z]. docs/protocol.md is the reference for writing a
+client in another language; this module is the one implementation.
+
+A Decoder refuses a message of the wrong size, magic, version or kind, or
+holding a non-finite number, and counts what it refused by reason; nothing
+refused is returned.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections import Counter
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+
+from models.errors import TandemError
+
+MAGIC = b"TNDM"
+VERSION = 1
+HEADER = struct.Struct("<4sHHQd")
+
+
+class Kind(IntEnum):
+    SENSOR_FRAME = 1
+    TORQUE_COMMAND = 2
+    ARM_STATE = 3
+    ARM_SETPOINT = 4
+    OBJECT_STATE = 5
+    STATUS = 6
+
+
+FIELDS: dict[Kind, tuple[tuple[str, int], ...]] = {
+    # name, number of float64
+    Kind.SENSOR_FRAME: (("q", 6), ("dq", 6), ("wrench_sensor", 6), ("contact_force", 1)),
+    Kind.TORQUE_COMMAND: (("torques", 6),),
+    Kind.ARM_STATE: (("pose", 7), ("twist", 6), ("wrench", 6), ("torque_map", 36), ("torque_low", 6),
+                     ("torque_high", 6)),
+    Kind.ARM_SETPOINT: (("pose", 7), ("twist", 6), ("acceleration", 6), ("wrench", 6)),
+    Kind.OBJECT_STATE: (("pose", 7), ("twist", 6), ("wrench", 6), ("env_estimate", 6)),
+}
+"""Each arm-indexed kind's body after the arm index: float64 fields in this order."""
+
+ARM_PREFIX = struct.Struct("<I4x")
+STATUS_BODY = struct.Struct("<IIQQQddd")
+"""phase code, mode code, QP solves, failures, fallbacks, position error [m], orientation error [rad],
+internal force error [N]."""
+
+PHASES = ("hold", "squeeze", "move", "settle", "final_hold", "done", "stopped")
+MODES = ("hic_first", "internal_first", "weighted", "switched")
+
+
+def body_size(kind: Kind) -> int:
+    """Bytes after the header for `kind`."""
+    if kind == Kind.STATUS:
+        return STATUS_BODY.size
+    return ARM_PREFIX.size + 8 * sum(n for _, n in FIELDS[kind])
+
+
+def message_size(kind: Kind) -> int:
+    return HEADER.size + body_size(kind)
+
+
+def key(cell: str, kind: Kind, arm: str | None = None) -> str:
+    """The key expression a message of `kind` is published on (under tandem/<cell>/)."""
+    paths = {
+        Kind.SENSOR_FRAME: f"plant/sensors/{arm}",
+        Kind.TORQUE_COMMAND: f"robot/{arm}/torques",
+        Kind.ARM_STATE: f"robot/{arm}/state",
+        Kind.ARM_SETPOINT: f"service/setpoint/{arm}",
+        Kind.OBJECT_STATE: "service/object",
+        Kind.STATUS: "service/status",
+    }
+    if kind in (Kind.SENSOR_FRAME, Kind.TORQUE_COMMAND, Kind.ARM_STATE, Kind.ARM_SETPOINT) and not arm:
+        raise ValueError(f"{kind.name} is published per arm: give the arm's name")
+    return f"tandem/{cell}/{paths[kind]}"
+
+
+class ProtocolError(TandemError):
+    """A message that cannot be encoded (bad shape or a non-finite value)."""
+
+
+@dataclass(frozen=True)
+class Message:
+    """A decoded message: header fields, the arm index (arm kinds) and the body's named values."""
+
+    kind: Kind
+    sequence: int
+    sim_time: float
+    arm: int
+    values: dict
+
+
+def encode(kind: Kind, sequence: int, sim_time: float, arm: int = 0, **values) -> bytes:
+    """Bytes of one message; every field of the kind must be given, with its length, all finite."""
+    kind = Kind(kind)
+    header = HEADER.pack(MAGIC, VERSION, kind, sequence, sim_time)
+    if kind == Kind.STATUS:
+        fields = [PHASES.index(values["phase"]), MODES.index(values["mode"]), values["solves"], values["failures"],
+                  values["fallbacks"], values["position_error"], values["orientation_error"],
+                  values["internal_force_error"]]
+        if not all(np.isfinite(fields[5:])) or not np.isfinite(sim_time):
+            raise ProtocolError("status: every number must be finite")
+        return header + STATUS_BODY.pack(*fields)
+    parts = []
+    for name, n in FIELDS[kind]:
+        if name not in values:
+            raise ProtocolError(f"{kind.name}: missing field {name!r}")
+        v = np.asarray(values[name], dtype="<f8").ravel()
+        if v.size != n:
+            raise ProtocolError(f"{kind.name}.{name} must have {n} numbers, got {v.size}")
+        parts.append(v)
+    body = np.concatenate(parts)
+    if not np.all(np.isfinite(body)) or not np.isfinite(sim_time):
+        raise ProtocolError(f"{kind.name}: every number must be finite")
+    return header + ARM_PREFIX.pack(arm) + body.tobytes()
+
+
+class Decoder:
+    """Decodes the kinds it expects; refuses anything else and counts why (`refused`)."""
+
+    def __init__(self, *kinds: Kind):
+        self.kinds = {Kind(k) for k in kinds} if kinds else set(Kind)
+        self.refused: Counter = Counter()
+        self.accepted = 0
+
+    def _refuse(self, reason: str) -> None:
+        self.refused[reason] += 1
+        return None
+
+    def decode(self, data: bytes) -> Message | None:
+        """The message, or None (counted in `refused` by reason: size, magic, version, kind, nonfinite)."""
+        if len(data) < HEADER.size:
+            return self._refuse("size")
+        magic, version, kind, sequence, sim_time = HEADER.unpack_from(data)
+        if magic != MAGIC:
+            return self._refuse("magic")
+        if version != VERSION:
+            return self._refuse("version")
+        if kind not in Kind._value2member_map_ or Kind(kind) not in self.kinds:
+            return self._refuse("kind")
+        kind = Kind(kind)
+        if len(data) != message_size(kind):
+            return self._refuse("size")
+        if not np.isfinite(sim_time):
+            return self._refuse("nonfinite")
+        if kind == Kind.STATUS:
+            phase, mode, solves, failures, fallbacks, pos, rot, internal = STATUS_BODY.unpack_from(data, HEADER.size)
+            if phase >= len(PHASES) or mode >= len(MODES):
+                return self._refuse("kind")
+            if not np.all(np.isfinite([pos, rot, internal])):
+                return self._refuse("nonfinite")
+            values = {"phase": PHASES[phase], "mode": MODES[mode], "solves": solves, "failures": failures,
+                      "fallbacks": fallbacks, "position_error": pos, "orientation_error": rot,
+                      "internal_force_error": internal}
+            self.accepted += 1
+            return Message(kind, sequence, sim_time, 0, values)
+        (arm,) = ARM_PREFIX.unpack_from(data, HEADER.size)
+        body = np.frombuffer(data, dtype="<f8", offset=HEADER.size + ARM_PREFIX.size)
+        if not np.all(np.isfinite(body)):
+            return self._refuse("nonfinite")
+        values, i = {}, 0
+        for name, n in FIELDS[kind]:
+            values[name] = body[i : i + n].copy() if n > 1 else float(body[i])
+            i += n
+        self.accepted += 1
+        return Message(kind, sequence, sim_time, arm, values)

@@ -1,0 +1,122 @@
+"""The wire protocol: round trips, and every malformed message refused and counted (property-based)."""
+
+import struct
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from service.protocol import FIELDS, HEADER, MAGIC, VERSION, Decoder, Kind, ProtocolError, encode, key, message_size
+
+ARM_KINDS = list(FIELDS)
+
+
+def _values(kind, rng):
+    return {name: rng.normal(size=n) if n > 1 else float(rng.normal()) for name, n in FIELDS[kind]}
+
+
+def _status():
+    return {"phase": "move", "mode": "hic_first", "solves": 10, "failures": 1, "fallbacks": 1,
+            "position_error": 1e-4, "orientation_error": 2e-4, "internal_force_error": 0.3}
+
+
+def _message(kind, seed=0):
+    rng = np.random.default_rng(seed)
+    if kind == Kind.STATUS:
+        return encode(kind, 7, 1.25, **_status())
+    return encode(kind, 7, 1.25, arm=1, **_values(kind, rng))
+
+
+@pytest.mark.parametrize("kind", list(Kind))
+def test_round_trip(kind):
+    data = _message(kind, seed=3)
+    assert len(data) == message_size(kind)
+    decoder = Decoder()
+    msg = decoder.decode(data)
+    assert msg is not None and msg.kind == kind and msg.sequence == 7 and msg.sim_time == 1.25
+    if kind == Kind.STATUS:
+        assert msg.values == _status()
+    else:
+        expected = _values(kind, np.random.default_rng(3))
+        for name in expected:
+            np.testing.assert_array_equal(msg.values[name], expected[name])
+        assert msg.arm == 1
+    assert decoder.accepted == 1 and not decoder.refused
+
+
+@given(kind=st.sampled_from(list(Kind)), cut=st.integers(1, 600))
+@settings(max_examples=200, deadline=None)
+def test_truncated_or_extended_is_refused(kind, cut):
+    data = _message(kind)
+    decoder = Decoder()
+    short = data[: max(0, len(data) - cut)]
+    assert decoder.decode(short) is None
+    assert decoder.decode(data + b"\0" * cut) is None
+    assert decoder.refused["size"] == 2 and decoder.accepted == 0
+
+
+@given(kind=st.sampled_from(list(Kind)), version=st.integers(0, 65535), bad_kind=st.integers(0, 65535))
+@settings(max_examples=200, deadline=None)
+def test_wrong_version_kind_or_magic_is_refused(kind, version, bad_kind):
+    data = bytearray(_message(kind))
+    decoder = Decoder()
+    if version != VERSION:
+        wrong = bytearray(data)
+        struct.pack_into("<H", wrong, 4, version)
+        assert decoder.decode(bytes(wrong)) is None and decoder.refused["version"] == 1
+    if bad_kind != kind:
+        wrong = bytearray(data)
+        struct.pack_into("<H", wrong, 6, bad_kind)
+        assert decoder.decode(bytes(wrong)) is None
+    wrong = bytearray(data)
+    wrong[:4] = b"XXXX"
+    assert decoder.decode(bytes(wrong)) is None and decoder.refused["magic"] == 1
+    assert decoder.accepted == 0
+
+
+def test_a_decoder_refuses_kinds_it_does_not_expect():
+    decoder = Decoder(Kind.TORQUE_COMMAND)
+    assert decoder.decode(_message(Kind.ARM_STATE)) is None and decoder.refused["kind"] == 1
+    assert decoder.decode(_message(Kind.TORQUE_COMMAND)) is not None
+
+
+@pytest.mark.parametrize("kind", ARM_KINDS)
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_nonfinite_in_every_field_is_refused(kind, bad):
+    data = _message(kind)
+    decoder = Decoder()
+    n_values = (len(data) - HEADER.size - 8) // 8
+    for i in range(n_values):
+        wrong = bytearray(data)
+        struct.pack_into("<d", wrong, HEADER.size + 8 + 8 * i, bad)
+        assert decoder.decode(bytes(wrong)) is None
+    time_bad = bytearray(data)
+    struct.pack_into("<d", time_bad, 16, bad)
+    assert decoder.decode(bytes(time_bad)) is None
+    assert decoder.refused["nonfinite"] == n_values + 1 and decoder.accepted == 0
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_status_with_a_nonfinite_error_is_refused(bad):
+    data = bytearray(_message(Kind.STATUS))
+    struct.pack_into("<d", data, HEADER.size + 32, bad)
+    decoder = Decoder()
+    assert decoder.decode(bytes(data)) is None and decoder.refused["nonfinite"] == 1
+
+
+def test_encoder_refuses_bad_input():
+    with pytest.raises(ProtocolError, match="TORQUE_COMMAND.torques must have 6 numbers, got 5"):
+        encode(Kind.TORQUE_COMMAND, 0, 0.0, torques=np.zeros(5))
+    with pytest.raises(ProtocolError, match="finite"):
+        encode(Kind.TORQUE_COMMAND, 0, 0.0, torques=np.r_[np.zeros(5), np.nan])
+    with pytest.raises(ProtocolError, match="missing field 'dq'"):
+        encode(Kind.SENSOR_FRAME, 0, 0.0, q=np.zeros(6))
+
+
+def test_keys():
+    assert key("cell1", Kind.TORQUE_COMMAND, "up6") == "tandem/cell1/robot/up6/torques"
+    assert key("cell1", Kind.STATUS) == "tandem/cell1/service/status"
+    assert MAGIC == b"TNDM" and HEADER.size == 24
+    with pytest.raises(ValueError, match="per arm"):
+        key("cell1", Kind.ARM_STATE)
