@@ -120,3 +120,14 @@ def test_keys():
     assert MAGIC == b"TNDM" and HEADER.size == 24
     with pytest.raises(ValueError, match="per arm"):
         key("cell1", Kind.ARM_STATE)
+
+
+def test_the_reference_document_states_the_sizes_the_code_has():
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).parents[2] / "docs" / "protocol.md").read_text()
+    table = {int(code): int(size) for code, size in re.findall(r"\| [a-z ]+ \((\d)\) \| (\d+) \|", text)}
+    status = re.search(r"Status \(6\), (\d+) bytes", text)
+    table[6] = int(status.group(1))
+    assert table == {k.value: message_size(k) for k in Kind}
