@@ -60,7 +60,7 @@ def test_truncated_or_extended_is_refused(kind, cut):
 @settings(max_examples=200, deadline=None)
 def test_wrong_version_kind_or_magic_is_refused(kind, version, bad_kind):
     data = bytearray(_message(kind))
-    decoder = Decoder()
+    decoder = Decoder(kind)  # a receiver expects its kind; another kind of the same size is not it
     if version != VERSION:
         wrong = bytearray(data)
         struct.pack_into("<H", wrong, 4, version)
@@ -68,7 +68,7 @@ def test_wrong_version_kind_or_magic_is_refused(kind, version, bad_kind):
     if bad_kind != kind:
         wrong = bytearray(data)
         struct.pack_into("<H", wrong, 6, bad_kind)
-        assert decoder.decode(bytes(wrong)) is None
+        assert decoder.decode(bytes(wrong)) is None and decoder.refused["kind"] == 1
     wrong = bytearray(data)
     wrong[:4] = b"XXXX"
     assert decoder.decode(bytes(wrong)) is None and decoder.refused["magic"] == 1
