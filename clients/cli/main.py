@@ -246,6 +246,26 @@ def bench_cycle_cmd(
                   f"QP fast path in {100 * report['qp_fast_path_share']:.0f} % of cycles")
 
 
+@bench_app.command("protocol")
+def bench_protocol_cmd(
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+) -> None:
+    """Encoding and decoding cost per message of the wire protocol, every kind."""
+    from clients.bench_protocol import bench_protocol
+
+    report = bench_protocol()
+    if as_json:
+        print(json.dumps(report))
+        return
+    table = Table(title=f"wire protocol, {report['repeats']} messages a kind")
+    for col in ("kind", "bytes", "encode median [us]", "encode p99 [us]", "decode median [us]", "decode p99 [us]"):
+        table.add_column(escape(col))
+    for kind, r in report["kinds"].items():
+        table.add_row(kind, str(r["bytes"]), f"{r['encode_median_us']:.1f}", f"{r['encode_p99_us']:.1f}",
+                      f"{r['decode_median_us']:.1f}", f"{r['decode_p99_us']:.1f}")
+    console.print(table)
+
+
 @app.command("run")
 def run_cmd(
     task: Annotated[str, typer.Argument(help="rectangle, wall, frictional, hold, or a task file (.toml, .yaml)")] = "rectangle",

@@ -131,3 +131,13 @@ def test_the_reference_document_states_the_sizes_the_code_has():
     status = re.search(r"Status \(6\), (\d+) bytes", text)
     table[6] = int(status.group(1))
     assert table == {k.value: message_size(k) for k in Kind}
+
+
+def test_protocol_benchmark_reports_every_kind():
+    from clients.bench_protocol import bench_protocol
+
+    report = bench_protocol(repeats=200)
+    assert set(report["kinds"]) == {k.name.lower() for k in Kind}
+    for r in report["kinds"].values():
+        assert 0 < r["encode_median_us"] <= r["encode_p99_us"] and 0 < r["decode_median_us"] <= r["decode_p99_us"]
+        assert r["bytes"] in {message_size(k) for k in Kind}
