@@ -246,6 +246,50 @@ def bench_cycle_cmd(
                   f"QP fast path in {100 * report['qp_fast_path_share']:.0f} % of cycles")
 
 
+@bench_app.command("solvers")
+def bench_solvers_cmd(
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    out: Annotated[str, typer.Option(help="folder for the report (JSON and plot)")] = "runs/bench_solvers",
+    tolerance: Annotated[str, typer.Option(help="tolerance profile: low, mid, high")] = "mid",
+    backend: Annotated[list[str] | None, typer.Option(help="backends to run (repeat); default: all installed")] = None,
+    stride: Annotated[int, typer.Option(help="record every n-th cycle of the runs", min=1, max=1000)] = 5,
+    generated: Annotated[int, typer.Option(help="generated problems per arm count", min=1, max=10000)] = 100,
+) -> None:
+    """Every QP backend on the loop's recorded problems and on generated ones, side by side."""
+    from pathlib import Path
+
+    from clients.bench_solvers import bench_solvers, plot_times
+    from solvers.backends import TOLERANCES
+
+    if tolerance not in TOLERANCES:
+        fail(f"tolerance must be one of {', '.join(TOLERANCES)}, got {tolerance!r}")
+    folder = Path(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    with console.status("recording and solving...") as status:
+        report = bench_solvers(backend, tolerance, stride, generated, progress=status.update)
+    plot_times(report, str(folder / "solvers.png"))
+    slim = {**report, "results": [{k: v for k, v in r.items() if k != "times_us"} for r in report["results"]]}
+    (folder / "solvers.json").write_text(json.dumps(slim, indent=2))
+    if as_json:
+        print(json.dumps(slim))
+        return
+    table = Table(title=f"distribution QPs, tolerance {tolerance}, QP stages forced")
+    for col in ("problem set", "backend", "median [us]", "p99 [us]", "sgm [us]", "update+solve p99 [us]",
+                "failures", "max primal res"):
+        table.add_column(escape(col))
+    for r in slim["results"]:
+        if "median_us" not in r:
+            table.add_row(r["problem_set"], r["backend"], "-", "-", "-", "-", str(r["failures"]), "-")
+            continue
+        table.add_row(r["problem_set"], r["backend"], f"{r['median_us']:.1f}", f"{r['p99_us']:.1f}",
+                      f"{r['sgm_us']:.1f}", f"{r['update_solve_p99_us']:.1f}", str(r["failures"]),
+                      f"{r['primal_residual_max']:.1e}")
+    console.print(table)
+    for name, t in slim["fast_path"].items():
+        console.print(f"fast path on {name}: median {t['median_us']:.1f} us, p99 {t['p99_us']:.1f} us")
+    console.print(f"report: {folder / 'solvers.json'}, {folder / 'solvers.png'}")
+
+
 @bench_app.command("protocol")
 def bench_protocol_cmd(
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,

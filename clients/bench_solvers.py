@@ -1,0 +1,174 @@
+"""The solver benchmark: every backend on the distribution QPs of the real loop and on generated ones.
+
+Problem sets
+- recorded: the distribution problems the loop posed, cycle by cycle, in a
+  short rectangle run (rigid grasp) and a short frictional run (the friction
+  pyramid binding), sampled every `stride` cycles;
+- generated: random grasp geometries and loads for N = 2, 4, 8 arms, with
+  capacity limits tight enough that some bind.
+
+Each backend solves every problem in sequence (warm starts carry over, as in
+the loop) with the QP stages forced (no fast path); the fast path's own time
+is reported beside them. Times: the backends' solve time, and the wall time
+of the whole distribution (building the stages, updating, solving).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from clients.runner import InProcessCell, plant_config_for
+from service.distributor import LoadDistributor
+from service.messages import ArmState
+from service.task import RectanglePath, TaskConfig, builtin_task
+from solvers.backends import available_backends, make_backend
+from solvers.distribution import DistributionData, equality_solution, solve_distribution
+
+SHIFT_US = 10.0
+"""Shift of the shifted geometric mean [us]."""
+
+
+def record_problems(task: TaskConfig, stride: int = 5) -> list[DistributionData]:
+    """The distribution problems a run of `task` posed, every `stride`-th cycle."""
+    cell = InProcessCell(task, plant_config_for(task))
+    recorded: list[DistributionData] = []
+    distributor = cell.service.distributor
+    original = distributor._data
+    count = [0]
+
+    def spy(*args, **kwargs):
+        data = original(*args, **kwargs)
+        if count[0] % stride == 0:
+            recorded.append(data)
+        count[0] += 1
+        return data
+
+    distributor._data = spy
+    cell.run()
+    return recorded
+
+
+def generated_problems(n_arms: int, count: int, seed: int = 0) -> list[DistributionData]:
+    """Random grasps on a 0.1-0.3 m object, random loads, capacities 1-6 kg: some limits bind."""
+    rng = np.random.default_rng(seed)
+    problems = []
+    for _ in range(count):
+        capacities = rng.uniform(1.0, 6.0, n_arms)
+        dist = LoadDistributor(list(capacities), None)
+        angles = np.sort(rng.uniform(0, 2 * np.pi, n_arms))
+        radius = rng.uniform(0.05, 0.15)
+        points = np.stack([radius * np.cos(angles), radius * np.sin(angles), rng.normal(0, 0.02, n_arms)], axis=1)
+        states = []
+        for p in points:
+            pose = np.eye(4)
+            pose[:3, 3] = p
+            states.append(ArmState(pose, np.zeros(6), np.zeros(6), np.eye(6), -1e3 * np.ones(6), 1e3 * np.ones(6)))
+        wrench = np.r_[rng.normal(0, 5, 3) + [0, 0, rng.uniform(5, 40)], rng.normal(0, 0.3, 3)]
+        internal = np.zeros(4 * (n_arms - 1))
+        internal[0::4] = rng.uniform(0, 20, n_arms - 1)
+        problems.append(dist._data(states, points.mean(axis=0), wrench, internal, "hic_first", (1.0, 1.0)))
+    return problems
+
+
+def problem_sets(stride: int = 5, generated: int = 100) -> dict[str, list[DistributionData]]:
+    short = RectanglePath(width=0.04, height=0.03)
+    frictional = builtin_task("frictional").model_copy(update={"path": short})
+    sets = {
+        "rectangle": record_problems(TaskConfig(path=short), stride),
+        "frictional": record_problems(frictional, stride),
+    }
+    for n in (2, 4, 8):
+        sets[f"generated_{n}_arms"] = generated_problems(n, generated, seed=n)
+    return sets
+
+
+def _sgm(values_us: np.ndarray) -> float:
+    return float(np.exp(np.mean(np.log(values_us + SHIFT_US))) - SHIFT_US)
+
+
+def bench_backend(name: str, problems: list[DistributionData], tolerance: str = "mid") -> dict:
+    backend = make_backend(name, tolerance)
+    solve, total, iterations, primal, dual = [], [], [], [], []
+    failures = 0
+    for data in problems:
+        t0 = time.perf_counter()
+        try:
+            result = solve_distribution(data, backend, allow_fast_path=False)
+        except Exception:
+            failures += 1
+            continue
+        total.append((time.perf_counter() - t0) * 1e6)
+        if not result.ok:
+            failures += 1
+        solve.append(result.solve_time_us)
+        iterations.append(result.iterations)
+        kkt = result.kkt()
+        primal.append(max(k["primal"] for k in kkt))
+        dual.append(max(k["dual"] for k in kkt))
+    solve, total = np.array(solve), np.array(total)
+    stats = {"backend": name, "tolerance": tolerance, "problems": len(problems), "failures": failures}
+    if solve.size:
+        stats.update({
+            "median_us": float(np.median(solve)), "p99_us": float(np.percentile(solve, 99)),
+            "max_us": float(solve.max()), "sgm_us": _sgm(solve),
+            "update_solve_median_us": float(np.median(total)), "update_solve_p99_us": float(np.percentile(total, 99)),
+            "update_solve_max_us": float(total.max()),
+            "iterations_median": float(np.median(iterations)), "primal_residual_max": float(max(primal)),
+            "dual_residual_max": float(max(dual)), "times_us": solve.tolist(),
+        })
+    return stats
+
+
+def fast_path_times(problems: list[DistributionData]) -> dict:
+    times = []
+    for data in problems:
+        t0 = time.perf_counter()
+        equality_solution(data)
+        times.append((time.perf_counter() - t0) * 1e6)
+    t = np.array(times)
+    return {"median_us": float(np.median(t)), "p99_us": float(np.percentile(t, 99))}
+
+
+def bench_solvers(backends: list[str] | None = None, tolerance: str = "mid", stride: int = 5,
+                  generated: int = 100, progress=None) -> dict:
+    """Every backend on every problem set, side by side."""
+    sets = problem_sets(stride, generated)
+    backends = backends or available_backends()
+    results = []
+    for set_name, problems in sets.items():
+        for name in backends:
+            if progress:
+                progress(f"{name} on {set_name} ({len(problems)} problems)")
+            stats = bench_backend(name, problems, tolerance)
+            stats["problem_set"] = set_name
+            results.append(stats)
+    return {
+        "benchmark": "solvers",
+        "tolerance": tolerance,
+        "problem_sets": {k: len(v) for k, v in sets.items()},
+        "fast_path": {k: fast_path_times(v) for k, v in sets.items()},
+        "results": results,
+    }
+
+
+def plot_times(report: dict, path: str) -> None:
+    """Box plots of solve times per backend, one panel per problem set."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sets = list(report["problem_sets"])
+    fig, axes = plt.subplots(len(sets), 1, figsize=(11, 3 * len(sets)), squeeze=False)
+    for ax, set_name in zip(axes[:, 0], sets):
+        rows = [r for r in report["results"] if r["problem_set"] == set_name and r.get("times_us")]
+        ax.boxplot([r["times_us"] for r in rows], tick_labels=[r["backend"] for r in rows], showfliers=False)
+        ax.set_yscale("log")
+        ax.set(ylabel="solve [us]", title=f"{set_name}: {report['problem_sets'][set_name]} problems")
+        ax.tick_params(axis="x", labelsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
