@@ -1,6 +1,7 @@
 """The solver benchmark's pieces on a few generated problems (the full suite is `tandem bench solvers`)."""
 
 import numpy as np
+import pytest
 
 from clients.bench_solvers import _sgm, bench_backend, fast_path_times, generated_problems
 
@@ -23,5 +24,5 @@ def test_bench_backend_reports_times_failures_and_residuals():
 
 
 def test_shifted_geometric_mean():
-    assert _sgm(np.array([10.0, 10.0])) == 10.0
-    assert _sgm(np.array([0.0, 30.0])) == np.sqrt(10.0 * 40.0) - 10.0
+    assert _sgm(np.array([10.0, 10.0])) == pytest.approx(10.0)
+    assert _sgm(np.array([0.0, 30.0])) == pytest.approx(np.sqrt(10.0 * 40.0) - 10.0)
