@@ -86,6 +86,7 @@ class CoordinationService:
         self._blend_start = 0.0
         self._hold_pose: np.ndarray | None = None
         self.t0 = 0.0
+        self._elapsed = 0.0  # [s] since start(), as of the last cycle
 
     def start(self, t: float, states: list[ArmState]) -> None:
         """Begin the task at time t [s] from the arms' current states."""
@@ -105,8 +106,6 @@ class CoordinationService:
     @property
     def done(self) -> bool:
         return self.supervisor is not None and self.supervisor.phase(self._elapsed) == "done"
-
-    _elapsed = 0.0
 
     def _reference(self, phase: str, elapsed: float, pose: np.ndarray):
         sup = self.supervisor
