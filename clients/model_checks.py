@@ -15,7 +15,7 @@ import numpy as np
 
 from clients.plant.plant import Plant, PlantConfig
 from clients.plant.sensors import SensorConfig
-from clients.robot.arm_model import ArmModel
+from clients.robot.arm_model import cell_arm_models
 from clients.robot.gravity_hold import GravityHold, run_hold
 from models.arms import ARMS, GRAVITY
 from models.cell import Cell, CellConfig, WallConfig
@@ -83,14 +83,10 @@ def check_compile_and_step(seed: int = 0, duration: float = 1.0) -> list[CheckRe
     return results
 
 
-def _cell_models(plant: Plant) -> list[ArmModel]:
-    return [ArmModel(spec, plant.cell.world_T_base(k)) for k, spec in enumerate(plant.cell.specs)]
-
-
 def check_pinocchio_vs_mujoco(samples: int = 100, seed: int = 1) -> list[CheckResult]:
     """Pinocchio (controller side) against MuJoCo (plant) at random joint states, arm by arm in the cell."""
     plant = Plant(PlantConfig(sensors=SensorConfig.exact()))
-    arms = _cell_models(plant)
+    arms = cell_arm_models(plant.cell)
     m, d = plant.model, plant.data
     rng = np.random.default_rng(seed)
     worst = {"pose": 0.0, "jacobian": 0.0, "mass matrix": 0.0, "bias": 0.0}
@@ -155,7 +151,7 @@ def check_jacobians_fd(samples: int = 20, seed: int = 3, step: float = 1e-6) -> 
     plant = Plant(PlantConfig(sensors=SensorConfig.exact()))
     rng = np.random.default_rng(seed)
     results = []
-    for k, arm in enumerate(_cell_models(plant)):
+    for k, arm in enumerate(cell_arm_models(plant.cell)):
         spec = arm.spec
         worst_pin, worst_dh = 0.0, 0.0
         tool = plant.cell.flange_T_grasp(k)

@@ -91,9 +91,8 @@ def compare_estimators(result: RunResult, kinds=("eq5", "eq6", "filtered", "obse
     from models.box import BoxSpec
 
     box = BoxSpec()
-    truth_z = log["env_true"] if result.task.wall is not None else np.zeros(len(log["t"]))
-    if result.task.wall is not None:
-        truth_z = log["env_true"] * result.task.wall.normal[2]
+    wall = result.task.wall
+    truth_z = log["env_true"] * wall.normal[2] if wall is not None else np.zeros(len(log["t"]))
     rot0 = log["measured_rotation"][0]
     out, series = {}, {}
     for kind in kinds:

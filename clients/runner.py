@@ -15,7 +15,7 @@ import numpy as np
 
 from clients.plant.plant import Plant, PlantConfig
 from clients.plant.sensors import SensorConfig
-from clients.robot.arm_model import ArmModel
+from clients.robot.arm_model import cell_arm_models
 from clients.robot.controller import RobotController
 from models.cell import CellConfig, MismatchConfig
 from models.grasp import internal_map, squeeze_directions
@@ -74,8 +74,7 @@ class InProcessCell:
         period = plant_config.control_period
         g = task.gains
         self.robots = [
-            RobotController(k, ArmModel(spec, cell.world_T_base(k)), period, g.kp, g.kv, g.ki)
-            for k, spec in enumerate(cell.specs)
+            RobotController(k, model, period, g.kp, g.kv, g.ki) for k, model in enumerate(cell_arm_models(cell))
         ]
         friction = None
         if task.grasp == "frictional":

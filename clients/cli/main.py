@@ -31,6 +31,16 @@ def fail(message: str) -> None:
     raise typer.Exit(code=2)
 
 
+def emit_report(report: dict, out: str | None, as_json: bool) -> bool:
+    """Write the JSON report to `out` if given; print it if --json. True when the caller is done."""
+    if out:
+        with open(out, "w") as f:
+            json.dump(report, f, indent=2)
+    if as_json:
+        print(json.dumps(report))
+    return as_json
+
+
 def parse_angles(values: list[str], count: int) -> np.ndarray:
     """Joint angles [rad] from command-line words: exactly `count` finite numbers."""
     if len(values) != count:
@@ -120,11 +130,7 @@ def bench_plant(
     from clients.bench_plant import bench_plant as run
 
     report = run(seconds)
-    if out:
-        with open(out, "w") as f:
-            json.dump(report, f, indent=2)
-    if as_json:
-        print(json.dumps(report))
+    if emit_report(report, out, as_json):
         return
     table = Table(title=f"plant step, {report['steps']} steps of {report['control_period_s'] * 1e3:g} ms")
     for col in ("median [us]", "p99 [us]", "max [us]", "goal median [us]", "substeps"):
@@ -225,11 +231,7 @@ def bench_cycle_cmd(
 
     with console.status("running a short rectangle and timing every part of each cycle..."):
         report = bench_cycle()
-    if out:
-        with open(out, "w") as f:
-            json.dump(report, f, indent=2)
-    if as_json:
-        print(json.dumps(report))
+    if emit_report(report, out, as_json):
         return
     table = Table(title=f"control cycle, {report['cycles']} cycles")
     for col in ("part", "median [us]", "p99 [us]", "max [us]", "goal p99 [us]"):

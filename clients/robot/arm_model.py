@@ -144,3 +144,8 @@ class ArmModel:
     def torques_for_wrench(self, wrench_world: np.ndarray) -> np.ndarray:
         """Joint torques [N m] that apply `wrench_world` at the grasp frame: J^T F."""
         return self.jacobian.T @ wrench_world
+
+
+def cell_arm_models(cell) -> list[ArmModel]:
+    """One ArmModel per arm of a models.cell.Cell, each mounted where the cell places its base."""
+    return [ArmModel(spec, cell.world_T_base(k)) for k, spec in enumerate(cell.specs)]

@@ -15,7 +15,7 @@ import numpy as np
 
 from clients.plant.plant import Plant
 from clients.plant.sensors import SensorFrame
-from clients.robot.arm_model import ArmModel
+from clients.robot.arm_model import cell_arm_models
 from models.arms import GRAVITY
 
 
@@ -24,7 +24,7 @@ class GravityHold:
 
     def __init__(self, plant: Plant):
         cell = plant.cell
-        self.arms = [ArmModel(spec, cell.world_T_base(k)) for k, spec in enumerate(cell.specs)]
+        self.arms = cell_arm_models(cell)
         share = cell.box.mass * GRAVITY / len(self.arms)
         self.wrench_share = np.array([0.0, 0.0, share, 0.0, 0.0, 0.0])
 

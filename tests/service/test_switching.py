@@ -35,14 +35,24 @@ def _states(cell, tangential):
     return out
 
 
-def test_near_slip_switches_to_internal_first_and_blends():
-    task = builtin_task("frictional")
+SLOPE = 0.6 / np.sqrt(2.0)
+"""The friction pyramid's slope for the pads' mu of 0.6."""
+
+
+def _service(task):
+    """A coordination service for the frictional cell whose distributor says which mode asked."""
     cell = Cell(CellConfig(grasp="frictional"))
     friction = FrictionSpec(mu=0.6, torsion=0.01, pad_half_size=0.03, min_normal=2.0)
     service = CoordinationService(task, cell.box, [cell.box_T_grasp(k) for k in range(2)], [3.0, 6.0], PERIOD,
                                   friction)
     service.distributor = ModeStub()
-    slope = 0.6 / np.sqrt(2.0)
+    return cell, service
+
+
+def test_near_slip_switches_to_internal_first_and_blends():
+    task = builtin_task("frictional")
+    cell, service = _service(task)
+    slope = SLOPE
     safe, near_slip = _states(cell, 0.3 * slope * 20.0), _states(cell, 0.9 * slope * 20.0)
     service.start(0.0, safe)
     t = 0.0
@@ -64,12 +74,8 @@ def test_near_slip_switches_to_internal_first_and_blends():
 
 def test_no_switch_when_the_desired_squeeze_is_below_what_the_load_needs():
     task = builtin_task("frictional").model_copy(update={"internal_force": 5.0})
-    cell = Cell(CellConfig(grasp="frictional"))
-    friction = FrictionSpec(mu=0.6, torsion=0.01, pad_half_size=0.03, min_normal=2.0)
-    service = CoordinationService(task, cell.box, [cell.box_T_grasp(k) for k in range(2)], [3.0, 6.0], PERIOD,
-                                  friction)
-    service.distributor = ModeStub()
-    slope = 0.6 / np.sqrt(2.0)
+    cell, service = _service(task)
+    slope = SLOPE
     near_slip = _states(cell, 0.9 * slope * 20.0)
     service.start(0.0, near_slip)
     for k in range(800):
