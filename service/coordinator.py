@@ -21,10 +21,11 @@ from service.force_estimation import make_estimator
 from service.hic import HybridImpedanceController
 from service.internal_force import InternalForceController, measured_internal
 from service.messages import ArmSetpoint, ArmState
-from service.planner import PathPlanner, rectangle_moves, waypoint_moves
-from service.supervisor import Supervisor
+from models.errors import ConfigError
+from service.planner import PathPlanner, rectangle_moves, time_scaled, waypoint_moves
+from service.supervisor import Supervisor, TaskClock
 from service.synthesizers import synthesize_forces, synthesize_motion
-from service.task import TaskConfig
+from service.task import TaskConfig, task_from_dict
 from solvers.backends import make_backend
 
 INTERNAL_TOLERANCE = 1e-3
@@ -35,6 +36,13 @@ BLEND_TIME = 0.05
 
 SLIP_ON, SLIP_OFF = 0.8, 0.6
 """Switched priority: shares of the friction pyramid's slope where a pad is near slip, and safe again."""
+
+CHANGEABLE = {
+    "priority": None, "weight_hic": None, "weight_internal": None, "internal_force": None,
+    "gains": ("internal_kp", "internal_ki", "relative_damping"), "limits": None,
+}
+"""Task settings an operator may change while the task runs (applied at a cycle boundary); for a nested
+section, the fields of it that may change (None: all of them). The rest is fixed for the task's life."""
 
 
 @dataclass
@@ -85,11 +93,14 @@ class CoordinationService:
         self._blend_from: str | None = None
         self._blend_start = 0.0
         self._hold_pose: np.ndarray | None = None
-        self.t0 = 0.0
-        self._elapsed = 0.0  # [s] since start(), as of the last cycle
+        self.clock = TaskClock()
+        self._elapsed = 0.0  # [s] task time as of the last cycle
 
-    def start(self, t: float, states: list[ArmState]) -> None:
-        """Begin the task at time t [s] from the arms' current states."""
+    def start(self, t: float, states: list[ArmState], running: bool = True) -> None:
+        """Take the arms' current states as the task's start; run at once, or wait for `command("start")`.
+
+        Waiting, the task clock stands still in the hold phase: the box is held where it is.
+        """
         pose, twist = synthesize_motion([s.pose for s in states], self.box_T_grasps, [s.twist for s in states])
         path = self.task.path
         if path.kind == "rectangle":
@@ -101,7 +112,85 @@ class CoordinationService:
         self.hic.reset(pose)
         self.estimator.reset()
         self.internal.reset()
-        self.t0 = t
+        self.clock = TaskClock(running)
+        self._started = running
+
+    @property
+    def state(self) -> str:
+        """waiting (for start), running, paused, stopped (safe stop, holding), done; idle before start()."""
+        if self.supervisor is None:
+            return "idle"
+        if self.supervisor.phase(self._elapsed) == "done":
+            return "done"
+        if self.supervisor.stop_reason is not None:
+            return "stopped"
+        if not self.clock.running:
+            return "paused" if self._started else "waiting"
+        return "running"
+
+    def command(self, t: float, name: str) -> str:
+        """An operator's command between cycles at time t [s]: start, pause, resume or stop; the new state.
+
+        ConfigError when the command does not apply to the current state (nothing changes then).
+        """
+        allowed = {"start": ("waiting",), "pause": ("running",), "resume": ("paused",),
+                   "stop": ("waiting", "running", "paused")}
+        if name not in allowed:
+            raise ConfigError(f"command must be one of {', '.join(allowed)}, got {name!r}")
+        state = self.state
+        if state not in allowed[name]:
+            raise ConfigError(f"cannot {name}: the task is {state} ({name} applies when {' or '.join(allowed[name])})")
+        if name == "stop":
+            self.supervisor.stop(self._elapsed, "operator stop")
+            self.clock.set_running(True)  # the stopped task's final hold runs on the task clock
+        else:
+            self.clock.set_running(name != "pause")
+            self._started = True
+        return self.state
+
+    def settings(self) -> dict:
+        """The task settings an operator may change (see CHANGEABLE), as plain data."""
+        data = self.task.model_dump(mode="json")
+        out = {}
+        for key, fields in CHANGEABLE.items():
+            out[key] = data[key] if fields is None else {f: data[key][f] for f in fields}
+        return out
+
+    def change_settings(self, changes: dict) -> dict:
+        """Validate and apply `changes` (a subset of settings()) at once; the new settings.
+
+        ConfigError names the first bad field; then nothing is applied.
+        """
+        if not isinstance(changes, dict):
+            raise ConfigError("settings: expected an object of field names and values")
+        data = self.task.model_dump(mode="json")
+        for key, value in changes.items():
+            if key not in CHANGEABLE:
+                raise ConfigError(f"settings: {key} cannot change while the task runs; "
+                                  f"changeable: {', '.join(CHANGEABLE)}")
+            fields = CHANGEABLE[key]
+            if fields is None and not isinstance(value, dict):
+                data[key] = value
+                continue
+            if not isinstance(value, dict):
+                raise ConfigError(f"settings: {key} is a section: give an object of its fields")
+            for field_name, field_value in value.items():
+                if (fields is not None and field_name not in fields) or field_name not in data[key]:
+                    allowed = fields if fields is not None else tuple(data[key])
+                    raise ConfigError(f"settings: {key}.{field_name} cannot change while the task runs; "
+                                      f"changeable in {key}: {', '.join(allowed)}")
+                data[key][field_name] = field_value
+        task = task_from_dict(data, "settings")
+        old_priority = self.task.priority
+        self.task = task
+        self.internal.kp, self.internal.ki = task.gains.internal_kp, task.gains.internal_ki
+        if self.supervisor is not None:
+            self.supervisor.task = task
+        if task.priority != old_priority:
+            new_mode = task.priority if task.priority != "switched" else "hic_first"
+            if new_mode != self.mode:
+                self._blend_from, self._blend_start, self.mode = self.mode, self.clock.real_time, new_mode
+        return self.settings()
 
     @property
     def done(self) -> bool:
@@ -145,12 +234,12 @@ class CoordinationService:
             elif worst < SLIP_OFF or squeeze_desired < needed:
                 wanted = "hic_first"
         if wanted != self.mode:
-            self._blend_from, self._blend_start, self.mode = self.mode, elapsed, wanted
+            self._blend_from, self._blend_start, self.mode = self.mode, self.clock.real_time, wanted
         return self.mode
 
     def cycle(self, t: float, states: list[ArmState]) -> tuple[list[ArmSetpoint], CycleRecord]:
         """One control cycle at time t [s]."""
-        elapsed = t - self.t0
+        elapsed = self.clock.time
         self._elapsed = elapsed
         sup = self.supervisor
         grasp_poses = [s.pose for s in states]
@@ -165,6 +254,8 @@ class CoordinationService:
         ramp = sup.ramp(elapsed)
         ref = self._reference(phase, elapsed, pose)
         env_command = ramp * ref.env_force
+        if phase == "move":
+            ref = time_scaled(ref, *self.clock.rate(), self.box.mass)
         ref = type(ref)(ref.position, ref.velocity, ref.acceleration, ref.rotation, ref.angular_velocity,
                         ref.angular_acceleration, ref.wrench_ff, env_command)
         hic = self.hic.update(ref, pose, twist, env_estimate)
@@ -181,7 +272,7 @@ class CoordinationService:
         wrenches, result, fallback = self.distributor.distribute(states, pose[:3, 3], hic.wrench, internal_target,
                                                                  mode, weights)
         if self._blend_from is not None:
-            alpha = (elapsed - self._blend_start) / BLEND_TIME
+            alpha = (self.clock.real_time - self._blend_start) / BLEND_TIME
             if alpha >= 1.0:
                 self._blend_from = None
             else:
@@ -213,4 +304,5 @@ class CoordinationService:
             qp_time_us=result.solve_time_us if result is not None else 0.0,
             fallback=fallback,
         )
+        self.clock.advance(self.period)
         return setpoints, record

@@ -56,6 +56,22 @@ class Reference:
         return np.concatenate([self.acceleration, self.angular_acceleration])
 
 
+def time_scaled(ref: Reference, rate: float, rate_dot: float, mass: float) -> Reference:
+    """The reference when path time runs at `rate` [1] of real time, changing at `rate_dot` [1/s].
+
+    With path time s(t): velocity v(s) s', acceleration a(s) s'^2 + v(s) s''; the feedforward follows
+    the new acceleration. Used to pause and resume a task smoothly.
+    """
+    if rate == 1.0 and rate_dot == 0.0:
+        return ref
+    velocity = ref.velocity * rate
+    acceleration = ref.acceleration * rate**2 + ref.velocity * rate_dot
+    wrench = ref.wrench_ff.copy()
+    wrench[:3] += mass * (acceleration - ref.acceleration)
+    return Reference(ref.position, velocity, acceleration, ref.rotation, ref.angular_velocity * rate,
+                     ref.angular_acceleration * rate**2 + ref.angular_velocity * rate_dot, wrench, ref.env_force)
+
+
 def _min_jerk(tau: np.ndarray | float) -> tuple[float, float, float]:
     """sigma, sigma', sigma'' at tau in [0, 1] (0 before, 1 after)."""
     t = min(max(float(tau), 0.0), 1.0)

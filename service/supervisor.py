@@ -16,11 +16,60 @@ from service.task import TaskConfig
 
 PHASES = ("hold", "squeeze", "move", "settle", "final_hold", "done", "stopped")
 
+PAUSE_TIME = 0.5
+"""[s] over which a pause slows the task to a stop, and a resume brings it back to full speed."""
+
 
 def smooth_ramp(x: float) -> float:
     """0 -> 1 with zero slope at both ends (min-jerk), x clipped to [0, 1]."""
     x = min(max(x, 0.0), 1.0)
     return x**3 * (10.0 - 15.0 * x + 6.0 * x**2)
+
+
+def smooth_ramp_slope(x: float) -> float:
+    """d smooth_ramp / dx."""
+    if x <= 0.0 or x >= 1.0:
+        return 0.0
+    return 30.0 * x**2 * (1.0 - x) ** 2
+
+
+class TaskClock:
+    """The task's time [s]: it runs at `rate` of real time, 1 when running and 0 when paused or waiting.
+
+    A pause or a resume moves the rate between 0 and 1 along a min-jerk ramp
+    over PAUSE_TIME, so the reference slows down along its path and stops
+    without a jump in velocity or acceleration.
+    """
+
+    def __init__(self, running: bool = True):
+        self.time = 0.0
+        self._from = self._to = 1.0 if running else 0.0
+        self.real_time = 0.0  # [s] real (simulated) time since the start, whatever the rate
+        self._since = 0.0  # [s] real time of the last change
+
+    @property
+    def running(self) -> bool:
+        """True once asked to run (the rate may still be ramping up)."""
+        return self._to == 1.0
+
+    def rate(self) -> tuple[float, float]:
+        """The rate [1] and its derivative [1/s] now."""
+        x = (self.real_time - self._since) / PAUSE_TIME
+        if x >= 1.0:
+            return self._to, 0.0
+        span = self._to - self._from
+        return self._from + span * smooth_ramp(x), span * smooth_ramp_slope(x) / PAUSE_TIME
+
+    def set_running(self, running: bool) -> None:
+        self._from, _ = self.rate()
+        self._to = 1.0 if running else 0.0
+        self._since = self.real_time
+
+    def advance(self, period: float) -> None:
+        """One control period [s] of real time has passed."""
+        rate, _ = self.rate()
+        self.time += rate * period
+        self.real_time += period
 
 
 @dataclass
@@ -65,6 +114,12 @@ class Supervisor:
         a, b = self.boundaries["squeeze"]
         return smooth_ramp((t - a) / (b - a))
 
+    def stop(self, t: float, reason: str) -> None:
+        """Stop safely now (an operator's stop, a lost arm); the first reason is kept."""
+        if self.stop_reason is None:
+            self.stop_reason = f"{reason} at t = {t:.3f} s"
+            self.stopped_at = t
+
     def watch(self, t: float, position_error: float, orientation_error: float, internal_error: float) -> None:
         """Stop safely the first time an error passes its limit (measured values)."""
         if self.stop_reason is not None:
@@ -78,6 +133,5 @@ class Supervisor:
             checks.append((internal_error, lim.internal_force_error, "internal force error", "N"))
         for value, limit, what, unit in checks:
             if not np.isfinite(value) or value > limit:
-                self.stop_reason = f"{what} {value:.4g} {unit} passed its limit {limit:g} {unit} at t = {t:.3f} s"
-                self.stopped_at = t
+                self.stop(t, f"{what} {value:.4g} {unit} passed its limit {limit:g} {unit}")
                 return

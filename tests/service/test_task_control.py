@@ -1,0 +1,110 @@
+"""Operator control of a running task: start, pause, resume, stop, and settings changed between cycles."""
+
+import numpy as np
+import pytest
+
+from models.cell import Cell, CellConfig
+from models.errors import ConfigError
+from service.coordinator import CoordinationService
+from service.messages import ArmState
+from service.planner import PathPlanner, rectangle_moves, time_scaled
+from service.supervisor import PAUSE_TIME, TaskClock
+from service.task import builtin_task
+
+PERIOD = 0.001
+
+
+def test_clock_pauses_smoothly_and_resumes():
+    clock = TaskClock(running=True)
+    for _ in range(100):
+        clock.advance(PERIOD)
+    assert clock.time == pytest.approx(0.1)
+    clock.set_running(False)
+    rates = []
+    for _ in range(int(2 * PAUSE_TIME / PERIOD)):
+        rates.append(clock.rate())
+        clock.advance(PERIOD)
+    rate = np.array([r for r, _ in rates])
+    slope = np.array([d for _, d in rates])
+    assert rate[0] == pytest.approx(1.0) and rate[-1] == 0.0
+    assert np.all(np.diff(rate) <= 1e-15), "the rate falls monotonically"
+    assert np.max(np.abs(np.diff(rate))) < 2.0 * PERIOD / PAUSE_TIME, "no jump in the rate"
+    assert np.allclose(np.gradient(rate, PERIOD)[5:-5], slope[5:-5], atol=1e-2), "rate_dot is the rate's slope"
+    # the task time stops about half a ramp's worth after the pause
+    stopped = clock.time
+    assert stopped == pytest.approx(0.1 + PAUSE_TIME / 2, abs=2 * PERIOD)
+    clock.advance(PERIOD)
+    assert clock.time == stopped
+    clock.set_running(True)
+    for _ in range(int(PAUSE_TIME / PERIOD) + 1):
+        clock.advance(PERIOD)
+    assert clock.rate() == (1.0, 0.0)
+
+
+def test_time_scaled_reference_is_the_derivative_of_the_scaled_path():
+    """With s(t) moving at a ramping rate, the scaled velocity and acceleration are ds/dt and d2s/dt2 of p(s)."""
+    planner = PathPlanner(np.zeros(3), rectangle_moves(0.2, 0.15, 0.1, 0.2, 1), np.eye(3), 1.3)
+    clock = TaskClock(running=True)
+    for _ in range(1500):
+        clock.advance(PERIOD)
+    clock.set_running(False)
+    positions, velocities, accelerations = [], [], []
+    for _ in range(400):
+        ref = time_scaled(planner.reference(clock.time), *clock.rate(), 1.3)
+        positions.append(ref.position)
+        velocities.append(ref.velocity)
+        accelerations.append(ref.acceleration)
+        clock.advance(PERIOD)
+    p, v, a = map(np.array, (positions, velocities, accelerations))
+    assert np.allclose(np.gradient(p, PERIOD, axis=0)[2:-2], v[2:-2], atol=2e-4)
+    assert np.allclose(np.gradient(v, PERIOD, axis=0)[2:-2], a[2:-2], atol=5e-3)
+
+
+def _service(task=None):
+    cell = Cell(CellConfig())
+    service = CoordinationService(task or builtin_task("rectangle"), cell.box,
+                                  [cell.box_T_grasp(k) for k in range(2)], [3.0, 6.0], PERIOD)
+    states = []
+    for k in range(2):
+        pose = cell.world_T_box_nominal() @ cell.box_T_grasp(k)
+        states.append(ArmState(pose, np.zeros(6), np.zeros(6), np.eye(6), -1e3 * np.ones(6), 1e3 * np.ones(6)))
+    return service, states
+
+
+def test_commands_follow_the_task_state():
+    service, states = _service()
+    service.start(0.0, states, running=False)
+    assert service.state == "waiting"
+    for _ in range(50):
+        service.cycle(0.0, states)
+    assert service.clock.time == 0.0, "waiting, the task clock stands still"
+    with pytest.raises(ConfigError, match="cannot pause: the task is waiting"):
+        service.command(0.05, "pause")
+    with pytest.raises(ConfigError, match="command must be one of"):
+        service.command(0.05, "jump")
+    assert service.command(0.05, "start") == "running"
+    assert service.command(0.05, "pause") == "paused"
+    with pytest.raises(ConfigError, match="cannot start"):
+        service.command(0.05, "start")
+    assert service.command(0.05, "resume") == "running"
+    assert service.command(0.05, "stop") == "stopped"
+    assert service.supervisor.stop_reason.startswith("operator stop")
+    with pytest.raises(ConfigError, match="cannot stop: the task is stopped"):
+        service.command(0.05, "stop")
+
+
+def test_settings_change_is_validated_and_all_or_nothing():
+    service, states = _service()
+    service.start(0.0, states)
+    before = service.settings()
+    with pytest.raises(ConfigError, match=r"settings: gains.internal_ki: .*less than or equal to 1500"):
+        service.change_settings({"priority": "weighted", "gains": {"internal_ki": 5000.0}})
+    assert service.settings() == before and service.task.priority == "hic_first", "nothing half-applied"
+    with pytest.raises(ConfigError, match="gains.kp cannot change while the task runs"):
+        service.change_settings({"gains": {"kp": 10.0}})
+    with pytest.raises(ConfigError, match="grasp cannot change"):
+        service.change_settings({"grasp": "frictional"})
+    after = service.change_settings({"priority": "weighted", "gains": {"internal_ki": 400.0}})
+    assert after["priority"] == "weighted" and after["gains"]["internal_ki"] == 400.0
+    assert service.internal.ki == 400.0 and service.mode == "weighted"
+    assert service._blend_from == "hic_first", "a priority change blends the commanded wrenches"
