@@ -13,11 +13,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from clients.plant.plant import Plant, PlantConfig
+from clients.plant.plant import Plant, PlantConfig, TrueState
 from clients.plant.sensors import SensorConfig
-from clients.robot.arm_model import cell_arm_models
+from clients.robot.arm_model import ArmModel, cell_arm_models
 from clients.robot.controller import RobotController
-from models.cell import CellConfig, MismatchConfig
+from models.cell import Cell, CellConfig, MismatchConfig
 from models.grasp import internal_map, squeeze_directions
 from models.so3 import rotation_error
 from service.coordinator import CoordinationService
@@ -51,6 +51,44 @@ class RunLog:
         return {k: np.asarray(v) for k, v in self.columns.items()}
 
 
+def plant_columns(truth: TrueState, torques: np.ndarray) -> dict:
+    """The plant's part of one cycle's log row: the exact state before the step, and the torques applied."""
+    return {
+        "true_position": truth.box_position, "true_rotation": truth.box_rotation, "true_twist": truth.box_twist,
+        "true_q": truth.q, "wrench_sensor_true": truth.wrench_sensor, "env_true": truth.wall_force,
+        "torques": torques,
+    }
+
+
+def derive_truth(log: dict[str, np.ndarray], cell: Cell) -> dict[str, np.ndarray]:
+    """Add the true values that take the arms' kinematics, after the run (from the true joint angles):
+
+    grasp_true (n, arms, 6) each claw's wrench on the box at its grasp point; internal_true E# F_C;
+    squeeze_true along the grasp line [N]; ref_rotation_error [rad] between reference and true rotation.
+    """
+    models = cell_arm_models(cell)
+    e_hash = internal_map(len(models))
+    grasp, internal, squeeze = [], [], []
+    for q, sensor in zip(log["true_q"], log["wrench_sensor_true"]):
+        wrenches = []
+        for k, model in enumerate(models):
+            model.update_kinematics(q[k])
+            wrenches.append(model.grasp_wrench_from_sensor(sensor[k]))
+        wrenches = np.array(wrenches)
+        e = squeeze_directions(np.array([m.position for m in models]))[0]
+        grasp.append(wrenches)
+        internal.append(e_hash @ wrenches.ravel())
+        squeeze.append(float(internal[-1][:3] @ e))
+    out = dict(log)
+    out["grasp_true"] = np.array(grasp)
+    out["internal_true"] = np.array(internal)
+    out["squeeze_true"] = np.array(squeeze)
+    out["ref_rotation_error"] = np.array(
+        [rotation_error(r, t) for r, t in zip(log["ref_rotation"], log["true_rotation"])]
+    ).reshape(-1, 3)
+    return out
+
+
 @dataclass
 class RunResult:
     task: TaskConfig
@@ -64,6 +102,24 @@ class RunResult:
     saturated_cycles: list[int]
 
 
+def build_robot(task: TaskConfig, cell: Cell, index: int, period: float) -> RobotController:
+    """Arm `index`'s controller with the task's gains, on its Pinocchio model."""
+    g = task.gains
+    return RobotController(index, ArmModel(cell.specs[index], cell.world_T_base(index)), period, g.kp, g.kv, g.ki)
+
+
+def build_service(task: TaskConfig, cell: Cell, period: float) -> CoordinationService:
+    """The coordination service for `task` on `cell`: grasp frames, capacities and, for pads, friction."""
+    friction = None
+    if task.grasp == "frictional":
+        claw = cell.specs[0].claw
+        # the distributor plans with FRICTION_MARGIN of the pads' mu: the internal-force loop is not exact
+        friction = FrictionSpec(mu=FRICTION_MARGIN * cell.config.pad_friction, torsion=0.01,
+                                pad_half_size=claw.pad_half_size, min_normal=2.0)
+    return CoordinationService(task, cell.box, [cell.box_T_grasp(k) for k in range(len(cell.specs))],
+                               [s.rated_payload for s in cell.specs], period, friction)
+
+
 class InProcessCell:
     """The whole system in one process: build it, then `run()`."""
 
@@ -72,20 +128,8 @@ class InProcessCell:
         self.plant = Plant(plant_config)
         cell = self.plant.cell
         period = plant_config.control_period
-        g = task.gains
-        self.robots = [
-            RobotController(k, model, period, g.kp, g.kv, g.ki) for k, model in enumerate(cell_arm_models(cell))
-        ]
-        friction = None
-        if task.grasp == "frictional":
-            claw = cell.specs[0].claw
-            # the distributor plans with FRICTION_MARGIN of the pads' mu: the internal-force loop is not exact
-            friction = FrictionSpec(mu=FRICTION_MARGIN * cell.config.pad_friction, torsion=0.01,
-                                    pad_half_size=claw.pad_half_size, min_normal=2.0)
-        self.service = CoordinationService(
-            task, cell.box, [cell.box_T_grasp(k) for k in range(len(cell.specs))],
-            [s.rated_payload for s in cell.specs], period, friction,
-        )
+        self.robots = [build_robot(task, cell, k, period) for k in range(len(cell.specs))]
+        self.service = build_service(task, cell, period)
         self.period = period
 
     def run(self, progress: Callable[[float, float, str], None] | None = None, max_seconds: float = 600.0) -> RunResult:
@@ -97,48 +141,12 @@ class InProcessCell:
         states = [r.state(frame) for r in robots]
         service.start(frame.time, states)
         log = RunLog()
-        e_hash = internal_map(len(robots))
         total = service.supervisor.total
         cycles = 0
         while not service.done and frame.time < max_seconds:
             setpoints, rec = service.cycle(frame.time, states)
             torques = np.array([r.command(sp) for r, sp in zip(robots, setpoints)])
-            truth = plant.true_state()
-            true_wrenches = np.array(
-                [r.model.grasp_wrench_from_sensor(truth.wrench_sensor[k]) for k, r in enumerate(robots)]
-            )
-            points = np.array([s.pose[:3, 3] for s in states])
-            e = squeeze_directions(points)[0]
-            true_internal = e_hash @ true_wrenches.ravel()
-            log.add(
-                t=frame.time,
-                phase=rec.phase,
-                mode=rec.mode,
-                ref_position=rec.ref_position,
-                ref_rotation_error=rotation_error(rec.ref_rotation, truth.box_rotation),
-                true_position=truth.box_position,
-                measured_position=rec.object_position,
-                measured_rotation=rec.object_rotation,
-                measured_twist=rec.object_twist,
-                measured_object_wrench=rec.object_wrench,
-                true_twist=truth.box_twist,
-                grasp_command=rec.grasp_command,
-                grasp_measured=rec.grasp_measured,
-                grasp_true=true_wrenches,
-                squeeze_desired=rec.squeeze_desired,
-                squeeze_measured=rec.squeeze_measured,
-                squeeze_true=float(true_internal[:3] @ e),
-                internal_true=true_internal,
-                env_command=rec.env_command,
-                env_estimate=rec.env_estimate,
-                env_true=truth.wall_force,
-                wrench_command=rec.wrench_command,
-                qp_status=rec.qp_status,
-                qp_iterations=rec.qp_iterations,
-                qp_time_us=rec.qp_time_us,
-                fallback=rec.fallback,
-                torques=torques,
-            )
+            log.add(t=frame.time, **rec.columns(), **plant_columns(plant.true_state(), torques))
             frame = plant.step(torques)
             states = [r.state(frame) for r in robots]
             cycles += 1
@@ -146,7 +154,7 @@ class InProcessCell:
                 progress(frame.time, total, rec.phase)
         c = service.distributor.counters
         return RunResult(
-            task=self.task, log=log.arrays(), cycles=cycles, qp_solves=c.solves, qp_failures=c.failures,
+            task=self.task, log=derive_truth(log.arrays(), plant.cell), cycles=cycles, qp_solves=c.solves, qp_failures=c.failures,
             qp_fallbacks=c.fallbacks, qp_fast=c.fast, stop_reason=service.supervisor.stop_reason,
             saturated_cycles=[r.saturated for r in robots],
         )

@@ -69,6 +69,20 @@ class CycleRecord:
     qp_time_us: float
     fallback: bool
 
+    def columns(self) -> dict:
+        """The record as the run log's named columns (one row per cycle)."""
+        return {
+            "phase": self.phase, "mode": self.mode, "ref_position": self.ref_position,
+            "ref_rotation": self.ref_rotation, "measured_position": self.object_position,
+            "measured_rotation": self.object_rotation, "measured_twist": self.object_twist,
+            "measured_object_wrench": self.object_wrench, "grasp_command": self.grasp_command,
+            "grasp_measured": self.grasp_measured, "squeeze_desired": self.squeeze_desired,
+            "squeeze_measured": self.squeeze_measured, "env_command": self.env_command,
+            "env_estimate": self.env_estimate, "wrench_command": self.wrench_command,
+            "qp_status": self.qp_status, "qp_iterations": self.qp_iterations, "qp_time_us": self.qp_time_us,
+            "fallback": self.fallback,
+        }
+
 
 class CoordinationService:
     """The coordination layer for one task, fed arm states and returning arm setpoints."""

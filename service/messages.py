@@ -1,10 +1,29 @@
-"""What crosses the service's boundary each cycle: arm states in, arm setpoints out (world frame, SI units)."""
+"""What crosses the service's boundary each cycle: arm states in, arm setpoints out (world frame, SI units).
+
+Each has `wire()` (the protocol's named fields, see service/protocol.py) and `from_wire()`; poses travel
+as position and a unit quaternion [w, x, y, z].
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+
+from models.so3 import matrix_from_quaternion, quaternion_from_matrix
+
+
+def pose_to_wire(pose: np.ndarray) -> np.ndarray:
+    """4x4 pose -> [x, y, z, qw, qx, qy, qz]."""
+    return np.concatenate([pose[:3, 3], quaternion_from_matrix(pose[:3, :3])])
+
+
+def pose_from_wire(values: np.ndarray) -> np.ndarray:
+    """[x, y, z, qw, qx, qy, qz] -> 4x4 pose."""
+    pose = np.eye(4)
+    pose[:3, 3] = values[:3]
+    pose[:3, :3] = matrix_from_quaternion(values[3:7])
+    return pose
 
 
 @dataclass(frozen=True)
@@ -24,6 +43,15 @@ class ArmState:
     torque_low: np.ndarray
     torque_high: np.ndarray
 
+    def wire(self) -> dict:
+        return {"pose": pose_to_wire(self.pose), "twist": self.twist, "wrench": self.wrench,
+                "torque_map": self.torque_map, "torque_low": self.torque_low, "torque_high": self.torque_high}
+
+    @classmethod
+    def from_wire(cls, values: dict) -> "ArmState":
+        return cls(pose_from_wire(values["pose"]), values["twist"], values["wrench"],
+                   values["torque_map"].reshape(6, 6), values["torque_low"], values["torque_high"])
+
 
 @dataclass(frozen=True)
 class ArmSetpoint:
@@ -33,3 +61,11 @@ class ArmSetpoint:
     twist: np.ndarray
     acceleration: np.ndarray
     wrench: np.ndarray
+
+    def wire(self) -> dict:
+        return {"pose": pose_to_wire(self.pose), "twist": self.twist, "acceleration": self.acceleration,
+                "wrench": self.wrench}
+
+    @classmethod
+    def from_wire(cls, values: dict) -> "ArmSetpoint":
+        return cls(pose_from_wire(values["pose"]), values["twist"], values["acceleration"], values["wrench"])

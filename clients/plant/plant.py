@@ -55,10 +55,11 @@ class TrueState:
 
     box_position [m] and box_rotation (3x3) in the world; box_twist [m/s; rad/s]
     (world); wrench_sensor (n_arms, 6) exact sensor wrenches; wall_force [N]
-    the wall's normal push on the box.
+    the wall's normal push on the box; q (n_arms, dof) the joint angles [rad].
     """
 
     time: float
+    q: np.ndarray
     box_position: np.ndarray
     box_rotation: np.ndarray
     box_twist: np.ndarray
@@ -206,6 +207,7 @@ class Plant:
         twist = np.concatenate([qv[:3], rot @ qv[3:]])
         return TrueState(
             time=float(d.time),
+            q=d.qpos[self.qpos_adr],
             box_position=d.xpos[self._box_body].copy(),
             box_rotation=rot,
             box_twist=twist,

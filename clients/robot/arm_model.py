@@ -87,6 +87,13 @@ class ArmModel:
         self.flange_pose = self.world_T_base @ d.oMf[self.flange_frame].homogeneous
         self._op = None
 
+    def update_kinematics(self, q: np.ndarray) -> None:
+        """Only the poses (pose, flange_pose) for joint angles q [rad]: for evaluating logs, not for control."""
+        m, d = self.model, self.data
+        pin.framesForwardKinematics(m, d, np.asarray(q, dtype=float))
+        self.pose = self.world_T_base @ d.oMf[self.grasp_frame].homogeneous
+        self.flange_pose = self.world_T_base @ d.oMf[self.flange_frame].homogeneous
+
     def _operational(self) -> tuple[np.ndarray, np.ndarray]:
         if self._op is None:
             minv_jt = np.linalg.solve(self.mass_matrix, self.jacobian.T)

@@ -41,14 +41,19 @@ class RobotController:
         self.saturated = 0
 
     def state(self, frame: SensorFrame) -> ArmState:
-        """Update the model from the sensors and report the arm's state (world frame)."""
-        k, arm = self.index, self.model
-        arm.update(frame.q[k], frame.dq[k])
+        """Update the model from the cell's sensor frame and report the arm's state (world frame)."""
+        k = self.index
+        return self.state_from(frame.q[k], frame.dq[k], frame.wrench_sensor[k])
+
+    def state_from(self, q: np.ndarray, dq: np.ndarray, wrench_sensor: np.ndarray) -> ArmState:
+        """The same from this arm's own readings: q [rad], dq [rad/s], the wrist sensor's wrench [N; N m]."""
+        arm = self.model
+        arm.update(q, dq)
         limits = arm.torque_limits
         return ArmState(
             pose=arm.pose.copy(),
             twist=arm.twist.copy(),
-            wrench=arm.grasp_wrench_from_sensor(frame.wrench_sensor[k]),
+            wrench=arm.grasp_wrench_from_sensor(wrench_sensor),
             torque_map=arm.jacobian.T.copy(),
             torque_low=-limits - self._motion_torque,
             torque_high=limits - self._motion_torque,

@@ -141,3 +141,35 @@ def test_protocol_benchmark_reports_every_kind():
     for r in report["kinds"].values():
         assert 0 < r["encode_median_us"] <= r["encode_p99_us"] and 0 < r["decode_median_us"] <= r["decode_p99_us"]
         assert r["bytes"] in {message_size(k) for k in Kind}
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(-4.0, 4.0), min_size=3, max_size=3))
+def test_poses_survive_the_wire(rotvec):
+    """Quaternion on the wire: every rotation (near pi too) comes back to 1e-15, w >= 0."""
+    from models.so3 import exp, matrix_from_quaternion, quaternion_from_matrix
+    from service.messages import pose_from_wire, pose_to_wire
+
+    rotation = exp(np.array(rotvec))
+    q = quaternion_from_matrix(rotation)
+    assert q[0] >= 0.0 and abs(np.linalg.norm(q) - 1.0) < 1e-15
+    np.testing.assert_allclose(matrix_from_quaternion(q), rotation, atol=2e-15)
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = rotation, [0.1, -0.2, 0.3]
+    np.testing.assert_allclose(pose_from_wire(pose_to_wire(pose)), pose, atol=2e-15)
+
+
+def test_arm_messages_round_trip_through_the_decoder():
+    from service.messages import ArmSetpoint, ArmState
+
+    rng = np.random.default_rng(3)
+    pose = np.eye(4)
+    pose[:3, 3] = rng.normal(size=3)
+    state = ArmState(pose, rng.normal(size=6), rng.normal(size=6), rng.normal(size=(6, 6)), -np.ones(6), np.ones(6))
+    back = ArmState.from_wire(Decoder(Kind.ARM_STATE).decode(encode(Kind.ARM_STATE, 1, 0.0, 1, **state.wire())).values)
+    for a, b in zip((state.pose, state.twist, state.wrench, state.torque_map), (back.pose, back.twist, back.wrench,
+                                                                                back.torque_map)):
+        np.testing.assert_array_equal(a, b)
+    setpoint = ArmSetpoint(pose, rng.normal(size=6), rng.normal(size=6), rng.normal(size=6))
+    msg = Decoder(Kind.ARM_SETPOINT).decode(encode(Kind.ARM_SETPOINT, 1, 0.0, 0, **setpoint.wire()))
+    np.testing.assert_array_equal(ArmSetpoint.from_wire(msg.values).wrench, setpoint.wrench)
