@@ -21,12 +21,7 @@ from models.cell import Cell, CellConfig, MismatchConfig
 from models.grasp import internal_map, squeeze_directions
 from models.so3 import rotation_error
 from service.coordinator import CoordinationService
-from service.distributor import FrictionSpec
 from service.task import TaskConfig
-
-FRICTION_MARGIN = 0.6
-"""Share of the pads' friction coefficient the load distributor may plan with."""
-
 
 def plant_config_for(task: TaskConfig, noise: bool = True, mismatch: bool = True, seed: int = 0) -> PlantConfig:
     """The plant a task runs on: its grasp and wall, sensor noise and the nominal mismatch (both on by default)."""
@@ -108,18 +103,6 @@ def build_robot(task: TaskConfig, cell: Cell, index: int, period: float) -> Robo
     return RobotController(index, ArmModel(cell.specs[index], cell.world_T_base(index)), period, g.kp, g.kv, g.ki)
 
 
-def build_service(task: TaskConfig, cell: Cell, period: float) -> CoordinationService:
-    """The coordination service for `task` on `cell`: grasp frames, capacities and, for pads, friction."""
-    friction = None
-    if task.grasp == "frictional":
-        claw = cell.specs[0].claw
-        # the distributor plans with FRICTION_MARGIN of the pads' mu: the internal-force loop is not exact
-        friction = FrictionSpec(mu=FRICTION_MARGIN * cell.config.pad_friction, torsion=0.01,
-                                pad_half_size=claw.pad_half_size, min_normal=2.0)
-    return CoordinationService(task, cell.box, [cell.box_T_grasp(k) for k in range(len(cell.specs))],
-                               [s.rated_payload for s in cell.specs], period, friction)
-
-
 class InProcessCell:
     """The whole system in one process: build it, then `run()`."""
 
@@ -129,7 +112,7 @@ class InProcessCell:
         cell = self.plant.cell
         period = plant_config.control_period
         self.robots = [build_robot(task, cell, k, period) for k in range(len(cell.specs))]
-        self.service = build_service(task, cell, period)
+        self.service = CoordinationService.for_cell(task, cell, period)
         self.period = period
 
     def run(self, progress: Callable[[float, float, str], None] | None = None, max_seconds: float = 600.0) -> RunResult:

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from models.box import BoxSpec
+from models.cell import Cell
 from models.so3 import rotation_error
 from service.decomposer import decompose
 from service.distributor import FrictionSpec, LoadDistributor
@@ -36,6 +37,10 @@ BLEND_TIME = 0.05
 
 SLIP_ON, SLIP_OFF = 0.8, 0.6
 """Switched priority: shares of the friction pyramid's slope where a pad is near slip, and safe again."""
+
+FRICTION_MARGIN = 0.6
+"""Share of the pads' friction coefficient the load distributor may plan with (the internal-force loop is
+not exact)."""
 
 CHANGEABLE = {
     "priority": None, "weight_hic": None, "weight_internal": None, "internal_force": None,
@@ -109,6 +114,18 @@ class CoordinationService:
         self._hold_pose: np.ndarray | None = None
         self.clock = TaskClock()
         self._elapsed = 0.0  # [s] task time as of the last cycle
+        self.last_errors = (0.0, 0.0, 0.0)  # position [m], orientation [rad], internal force [N], measured
+
+    @classmethod
+    def for_cell(cls, task: TaskConfig, cell: Cell, period: float) -> "CoordinationService":
+        """The service for `task` on `cell`: its grasp frames, the arms' capacities and, for pads, friction."""
+        friction = None
+        if task.grasp == "frictional":
+            claw = cell.specs[0].claw
+            friction = FrictionSpec(mu=FRICTION_MARGIN * cell.config.pad_friction, torsion=0.01,
+                                    pad_half_size=claw.pad_half_size, min_normal=2.0)
+        return cls(task, cell.box, [cell.box_T_grasp(k) for k in range(len(cell.specs))],
+                   [s.rated_payload for s in cell.specs], period, friction)
 
     def start(self, t: float, states: list[ArmState], running: bool = True) -> None:
         """Take the arms' current states as the task's start; run at once, or wait for `command("start")`.
@@ -305,7 +322,9 @@ class CoordinationService:
         selected = np.diag(self.task.S)
         pos_err = float(np.linalg.norm(selected[:3] * (ref.position - pose[:3, 3])))
         rot_err = float(np.linalg.norm(selected[3:] * rotation_error(ref.rotation, pose[:3, :3])))
-        sup.watch(elapsed, pos_err, rot_err, float(np.max(np.abs(squeezes - squeeze_desired))))
+        internal_err = float(np.max(np.abs(squeezes - squeeze_desired)))
+        self.last_errors = (pos_err, rot_err, internal_err)
+        sup.watch(elapsed, pos_err, rot_err, internal_err)
         record = CycleRecord(
             phase=phase, mode=mode, ref_position=ref.position, ref_rotation=ref.rotation,
             object_position=pose[:3, 3].copy(), object_rotation=pose[:3, :3].copy(),

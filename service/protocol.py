@@ -85,6 +85,16 @@ def key(cell: str, kind: Kind, arm: str | None = None) -> str:
     return f"tandem/{cell}/{paths[kind]}"
 
 
+QUERIES = ("status", "config", "command")
+
+
+def query_key(cell: str, role: str, name: str) -> str:
+    """Key of a queryable: role plant, service or robot/<arm>; name status (all), config and command (service)."""
+    if name not in QUERIES:
+        raise ValueError(f"query must be one of {', '.join(QUERIES)}, got {name!r}")
+    return f"tandem/{cell}/{role}/query/{name}"
+
+
 class ProtocolError(TandemError):
     """A message that cannot be encoded (bad shape or a non-finite value)."""
 

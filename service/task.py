@@ -6,6 +6,7 @@ value is refused with the field's path and its allowed range (pydantic).
 
 from __future__ import annotations
 
+import json
 import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
@@ -166,7 +167,7 @@ def _format_error(err: ValidationError, source: str) -> str:
 
 
 def load_task(path: str | Path) -> TaskConfig:
-    """Read a TOML (.toml) or YAML (.yaml, .yml) task file; ConfigError names the bad field."""
+    """Read a TOML (.toml), YAML (.yaml, .yml) or JSON (.json) task file; ConfigError names the bad field."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -177,9 +178,11 @@ def load_task(path: str | Path) -> TaskConfig:
             raw = tomllib.loads(text)
         elif path.suffix in (".yaml", ".yml"):
             raw = yaml.safe_load(text) or {}
+        elif path.suffix == ".json":
+            raw = json.loads(text)
         else:
-            raise ConfigError(f"{path}: a task file must end in .toml, .yaml or .yml")
-    except (tomllib.TOMLDecodeError, yaml.YAMLError) as err:
+            raise ConfigError(f"{path}: a task file must end in .toml, .yaml, .yml or .json")
+    except (tomllib.TOMLDecodeError, yaml.YAMLError, json.JSONDecodeError) as err:
         raise ConfigError(f"{path}: not valid {path.suffix[1:].upper()}: {err}") from err
     return task_from_dict(raw, str(path))
 

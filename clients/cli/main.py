@@ -16,11 +16,14 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from clients.cli.network import register as register_network
+
 app = typer.Typer(no_args_is_help=True, add_completion=False, help="tandem: two arms carrying one object.")
 models_app = typer.Typer(no_args_is_help=True, help="The arm and cell models.")
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks that write reports.")
 app.add_typer(models_app, name="models")
 app.add_typer(bench_app, name="bench")
+register_network(app)
 
 console = Console()
 
@@ -321,10 +324,16 @@ def run_cmd(
     mismatch: Annotated[bool, typer.Option(help="plant differs from the controllers' models (10 % mass, friction)")] = True,
     seed: Annotated[int, typer.Option(help="seed of the sensors' noise", min=0)] = 0,
     seconds: Annotated[float, typer.Option(help="hold only: how long [s]", min=0.01, max=600.0)] = 3.0,
+    distributed: Annotated[bool, typer.Option(help="plant, robot controllers and service as separate processes "
+                                                   "over Zenoh (loopback, no router)")] = False,
+    mode: Annotated[str, typer.Option(help="distributed only: lockstep or realtime")] = "lockstep",
 ) -> None:
-    """Run a task on the simulated cell in one process; write the run folder and print the summary."""
+    """Run a task on the simulated cell, in one process or as four over Zenoh; write the run folder."""
     if task == "hold":
         _run_hold(seconds, noise, as_json)
+        return
+    if distributed:
+        _run_distributed(task, as_json, out, noise, mismatch, seed, mode)
         return
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -350,6 +359,41 @@ def run_cmd(
         print(json.dumps(summary))
     else:
         print_summary(summary)
+
+
+def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: bool, seed: int, mode: str) -> None:
+    import time
+    from pathlib import Path
+
+    from clients.distributed import LaunchError, run_distributed
+    from clients.report import write_run
+
+    if mode not in ("lockstep", "realtime"):
+        fail(f"mode must be lockstep or realtime, got {mode!r}")
+    config = _task(task)
+    name = f"{config.name}-distributed-{time.strftime('%Y%m%d-%H%M%S')}"
+    folder = Path(out) / name
+    try:
+        if as_json:
+            result, processes = run_distributed(config, folder / "processes", mode, noise, mismatch, seed)
+        else:
+            with console.status(f"task {config.name} on four processes ({mode})...") as status:
+                result, processes = run_distributed(
+                    config, folder / "processes", mode, noise, mismatch, seed,
+                    progress=lambda t, phase: status.update(f"task {config.name}, {mode}: t = {t:.2f} s, {phase}"))
+    except LaunchError as err:
+        fail(str(err))
+    run_dir, summary = write_run(result, out, name)
+    summary["distributed"] = {"mode": mode, "wall_s": processes["wall_s"], "plant": processes["plant"],
+                              "exit_codes": processes["exit_codes"]}
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    if as_json:
+        print(json.dumps(summary))
+        return
+    print_summary(summary)
+    p = processes["plant"]
+    console.print(f"distributed ({mode}): {processes['wall_s']:.1f} s of wall time, {p['cycles_per_s']:.0f} "
+                  f"cycles/s at the plant; misses {p['misses']}, late {p['late']}")
 
 
 stability_app = typer.Typer(no_args_is_help=True, help="Stability of the target impedance (the paper's section 4).")

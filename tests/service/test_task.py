@@ -46,9 +46,9 @@ def test_unreadable_and_malformed_files(tmp_path):
     bad.write_text("name = ")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_task(bad)
-    other = tmp_path / "task.json"
+    other = tmp_path / "task.ini"
     other.write_text("{}")
-    with pytest.raises(ConfigError, match="must end in .toml, .yaml or .yml"):
+    with pytest.raises(ConfigError, match="must end in .toml, .yaml, .yml or .json"):
         load_task(other)
 
 

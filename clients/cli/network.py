@@ -1,0 +1,275 @@
+"""`tandem plant|robot|serve|router|status|task|config|monitor`: the cell's processes and their operator verbs.
+
+Every verb takes --cell (the name under tandem/<cell>/), --listen and
+--connect (Zenoh locators, repeatable) and --multicast (scouting; by default
+on only when no endpoint is given, so that processes on one machine find
+each other with no arguments).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.live import Live
+from rich.markup import escape
+from rich.table import Table
+
+console = Console()
+
+Cell = Annotated[str, typer.Option(help="the cell's name: keys live under tandem/<cell>/")]
+Listen = Annotated[list[str] | None, typer.Option(help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 "
+                                                       "(repeat)")]
+Connect = Annotated[list[str] | None, typer.Option(help="Zenoh endpoint to connect to (repeat)")]
+Multicast = Annotated[bool | None, typer.Option(help="Zenoh multicast scouting (default: on when no endpoint "
+                                                     "is given)")]
+TaskOpt = Annotated[str, typer.Option("--task", help="rectangle, wall, frictional, or a task file")]
+Record = Annotated[Path | None, typer.Option(help="folder to write this process's record to at exit")]
+
+
+def _fail(message: str) -> None:
+    print(f"tandem: {message}", file=sys.stderr)
+    raise typer.Exit(code=2)
+
+
+def endpoints(listen, connect, multicast, mode: str = "peer"):
+    from service.transport import Endpoints, zenoh_config
+    from models.errors import ConfigError
+
+    listen, connect = tuple(listen or ()), tuple(connect or ())
+    e = Endpoints(listen, connect, multicast if multicast is not None else not (listen or connect), mode)
+    try:
+        zenoh_config(e)
+    except ConfigError as err:
+        _fail(str(err))
+    return e
+
+
+def _task(name: str):
+    from models.errors import ConfigError
+    from service.task import builtin_task, load_task
+
+    try:
+        return builtin_task(name) if name in ("rectangle", "wall", "frictional") else load_task(name)
+    except ConfigError as err:
+        _fail(str(err))
+
+
+def _run_process(main, config) -> None:
+    from models.errors import TandemError
+
+    try:
+        code = main(config)
+    except TandemError as err:
+        _fail(str(err))
+    raise typer.Exit(code=code)
+
+
+def register(app: typer.Typer) -> None:
+    """Add the network verbs to the `tandem` app."""
+
+    @app.command("plant")
+    def plant_cmd(
+        task: TaskOpt = "rectangle", cell: Cell = "cell", listen: Listen = None, connect: Connect = None,
+        multicast: Multicast = None,
+        mode: Annotated[str, typer.Option(help="lockstep (the plant is the clock) or realtime (1 kHz wall clock)")]
+        = "lockstep",
+        noise: Annotated[bool, typer.Option(help="sensor noise, bias and quantization")] = True,
+        mismatch: Annotated[bool, typer.Option(help="plant differs from the controllers' models")] = True,
+        seed: Annotated[int, typer.Option(help="seed of the sensors' noise", min=0)] = 0,
+        deadline: Annotated[float, typer.Option(help="lockstep: [s] to wait for an arm's torques (a miss after)",
+                                                min=0.001, max=60.0)] = 2.0,
+        startup_timeout: Annotated[float, typer.Option(help="[s] to wait for the other processes", min=0.1)] = 60.0,
+        max_seconds: Annotated[float, typer.Option(help="[s] of simulated time, then exit", min=0.001)] = 600.0,
+        record: Record = None,
+    ) -> None:
+        """The simulated cell (MuJoCo): sensor frames out, torques in."""
+        from clients.plant.node import PlantNodeConfig, main
+
+        if mode not in ("lockstep", "realtime"):
+            _fail(f"mode must be lockstep or realtime, got {mode!r}")
+        _run_process(main, PlantNodeConfig(
+            task=_task(task), cell=cell, endpoints=endpoints(listen, connect, multicast), mode=mode, noise=noise,
+            mismatch=mismatch, seed=seed, deadline=deadline, startup_timeout=startup_timeout, record=record,
+            max_seconds=max_seconds))
+
+    @app.command("robot")
+    def robot_cmd(
+        arm: Annotated[str, typer.Argument(help="the arm: sv3x or up6")],
+        task: TaskOpt = "rectangle", cell: Cell = "cell", listen: Listen = None, connect: Connect = None,
+        multicast: Multicast = None,
+        hold_after: Annotated[float, typer.Option(help="[s] without a setpoint before the safe hold",
+                                                  min=0.002, max=60.0)] = 1.0,
+        record: Record = None,
+    ) -> None:
+        """One arm's controller (eqs. 14-15): sensor frames and setpoints in, arm state and torques out."""
+        from clients.robot.node import RobotNodeConfig, main
+
+        config = _task(task)
+        names = ("sv3x", "up6")
+        if arm not in names:
+            _fail(f"arm must be one of {', '.join(names)}, got {arm!r}")
+        _run_process(main, RobotNodeConfig(task=config, arm=arm, cell=cell,
+                                           endpoints=endpoints(listen, connect, multicast), hold_after=hold_after,
+                                           record=record))
+
+    @app.command("serve")
+    def serve_cmd(
+        task: TaskOpt = "rectangle", cell: Cell = "cell", listen: Listen = None, connect: Connect = None,
+        multicast: Multicast = None,
+        autostart: Annotated[bool, typer.Option(help="start the task at once (else: tandem task start)")] = False,
+        record: Record = None,
+    ) -> None:
+        """The coordination service: arm states in, setpoints out; status, config and command queries."""
+        from service.node import ServeConfig, main
+
+        _run_process(main, ServeConfig(task=_task(task), cell=cell, endpoints=endpoints(listen, connect, multicast),
+                                       autostart=autostart, record=record))
+
+    @app.command("router")
+    def router_cmd(
+        listen: Listen = None, connect: Connect = None, multicast: Multicast = None,
+    ) -> None:
+        """A Zenoh router, for processes on several machines (clients and peers connect to it)."""
+        from service.transport import run_router
+
+        e = endpoints(listen or ["tcp/0.0.0.0:7447"], connect, multicast if multicast is not None else False,
+                      mode="router")
+        console.print(f"zenoh router listening on {', '.join(e.listen)}; Ctrl-C stops it")
+        raise typer.Exit(code=run_router(e))
+
+    @app.command("status")
+    def status_cmd(
+        cell: Cell = "cell", connect: Connect = None, multicast: Multicast = None,
+        as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+        timeout: Annotated[float, typer.Option(help="[s] to wait for answers", min=0.05, max=60.0)] = 2.0,
+    ) -> None:
+        """What every process of the cell says of itself: task state, phase, errors, counters, rates."""
+        answers = _ask(cell, connect, multicast, "**", "status", None, timeout)
+        if not answers:
+            _fail(f"no process of cell {cell!r} answered within {timeout:g} s")
+        if as_json:
+            print(json.dumps({"cell": cell, "processes": answers}))
+            return
+        console.print(_status_table(cell, answers))
+
+    @app.command("task")
+    def task_cmd(
+        command: Annotated[str, typer.Argument(help="start, pause, resume or stop")],
+        cell: Cell = "cell", connect: Connect = None, multicast: Multicast = None,
+        timeout: Annotated[float, typer.Option(help="[s] to wait for the service", min=0.05, max=60.0)] = 2.0,
+    ) -> None:
+        """Start, pause (slow to a stop on the path), resume or stop (safe hold) the cell's task."""
+        if command not in ("start", "pause", "resume", "stop"):
+            _fail(f"task command must be start, pause, resume or stop, got {command!r}")
+        answer = _ask_service(cell, connect, multicast, "command", {"command": command}, timeout)
+        console.print(f"task {command}: the task is now {answer['state']}")
+
+    @app.command("config")
+    def config_cmd(
+        changes: Annotated[list[str] | None, typer.Argument(help="FIELD=VALUE to change, e.g. priority=weighted "
+                                                                 "gains.internal_ki=400")] = None,
+        cell: Cell = "cell", connect: Connect = None, multicast: Multicast = None,
+        as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+        timeout: Annotated[float, typer.Option(help="[s] to wait for the service", min=0.05, max=60.0)] = 2.0,
+    ) -> None:
+        """Read the service's changeable settings, or change some (validated; applied at a cycle boundary)."""
+        request = _parse_changes(changes or [])
+        answer = _ask_service(cell, connect, multicast, "config", request or None, timeout)
+        if as_json:
+            print(json.dumps(answer))
+            return
+        for name, value in answer["settings"].items():
+            console.print(f"{name} = {json.dumps(value)}")
+        if request:
+            console.print(f"applied at cycle {answer['applied_at_cycle']}")
+
+    @app.command("monitor")
+    def monitor_cmd(
+        cell: Cell = "cell", connect: Connect = None, multicast: Multicast = None,
+        rate: Annotated[float, typer.Option(help="[Hz] refresh rate", min=0.2, max=20.0)] = 2.0,
+        seconds: Annotated[float | None, typer.Option(help="stop after this long [s] (default: Ctrl-C)",
+                                                      min=0.1)] = None,
+    ) -> None:
+        """A live table of the cell's processes: rates, errors, forces, counters."""
+        from service.transport import open_session, query
+
+        e = endpoints(None, connect, multicast)
+        end = time.monotonic() + seconds if seconds else float("inf")
+        with open_session(e) as session, Live(console=console, refresh_per_second=rate) as live:
+            try:
+                while time.monotonic() < end:
+                    answers = query(session, f"tandem/{cell}/**/query/status", timeout=min(1.0, 1.0 / rate))
+                    live.update(_status_table(cell, answers))
+                    time.sleep(1.0 / rate)
+            except KeyboardInterrupt:
+                pass
+
+
+def _parse_changes(words: list[str]) -> dict:
+    """FIELD=VALUE words as a nested dict (values as JSON when they parse, else strings)."""
+    out: dict = {}
+    for word in words:
+        name, sep, value = word.partition("=")
+        if not sep or not name:
+            _fail(f"a change must read FIELD=VALUE, got {word!r}")
+        try:
+            parsed = json.loads(value)
+        except json.JSONDecodeError:
+            parsed = value
+        parts = name.split(".")
+        node = out
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = parsed
+    return out
+
+
+def _ask(cell, connect, multicast, role, name, payload, timeout) -> list[dict]:
+    from service.transport import TransportError, open_session, query
+
+    try:
+        with open_session(endpoints(None, connect, multicast)) as session:
+            return query(session, f"tandem/{cell}/{role}/query/{name}", payload, timeout)
+    except TransportError as err:
+        _fail(str(err))
+
+
+def _ask_service(cell, connect, multicast, name, payload, timeout) -> dict:
+    answers = _ask(cell, connect, multicast, "service", name, payload, timeout)
+    if not answers:
+        _fail(f"no service of cell {cell!r} answered within {timeout:g} s")
+    answer = answers[0]
+    if "error" in answer:
+        _fail(answer["error"])
+    return answer
+
+
+def _status_table(cell: str, answers: list[dict]) -> Table:
+    table = Table(title=f"cell {cell}")
+    for col in ("process", "pid", "state / phase", "rate [1/s]", "errors", "counters"):
+        table.add_column(escape(col))
+    for a in sorted(answers, key=lambda a: a.get("role", "")):
+        role = a.get("role", "?")
+        if "error" in a:
+            table.add_row(role, "", "error", "", escape(a["error"]), "")
+        elif role == "service":
+            qp = a["qp"]
+            table.add_row(role, str(a["pid"]), f"{a['state']} / {a['phase']} ({a['task_time_s']:.2f} s)",
+                          f"{a['cycles_per_s']:.0f}", escape(a["stop_reason"] or "-"),
+                          f"QP {qp['solves']} solves, {qp['failures']} failures, {qp['fallbacks']} fallbacks; "
+                          f"mode {a['mode']}")
+        elif role == "plant":
+            table.add_row(role, str(a["pid"]), f"{a['mode']} t = {a['sim_time_s']:.2f} s",
+                          f"{a['cycles_per_s']:.0f}", f"misses {a['misses']} late {a['late']}",
+                          f"torque latency p99 {a['torque_latency_us']['p99']:.0f} us")
+        else:
+            table.add_row(role, str(a["pid"]), "safe hold" if a["safe_hold"] else "following",
+                          f"{a['rates']['commands_per_s']:.0f}", escape(a["hold_reason"] or "-"),
+                          f"late setpoints {a['late_setpoints']}, saturated {a['torque_saturated_cycles']}")
+    return table

@@ -1,0 +1,202 @@
+"""The simulated cell as a process (`tandem plant`): sensor frames out, torque commands in, over Zenoh.
+
+lockstep: the plant is the clock. It publishes tick k's sensor frames and
+steps when every arm's torques for tick k have arrived, or when `deadline`
+[s] of wall time has passed (a miss, counted per arm; that arm's last
+torques are applied).
+realtime: the plant steps on the wall clock every period with the newest
+torques it has; an arm whose torques for the previous tick had not arrived
+by then is counted late.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from clients.plant.plant import Plant
+from clients.runner import plant_columns, plant_config_for
+from service.protocol import Decoder, Kind, encode, key, query_key
+from service.task import TaskConfig
+from service.transport import (
+    Endpoints, Inbox, Presence, alive_key, open_session, reply_json, send_time, stop_on_signals, wait_for_subscribers,
+)
+
+
+@dataclass
+class PlantNodeConfig:
+    """The plant process. startup_timeout [s]: how long to wait for the robot controllers and the service."""
+
+    task: TaskConfig
+    cell: str = "cell"
+    endpoints: Endpoints = field(default_factory=Endpoints)
+    mode: Literal["lockstep", "realtime"] = "lockstep"
+    noise: bool = True
+    mismatch: bool = True
+    seed: int = 0
+    deadline: float = 2.0
+    startup_timeout: float = 60.0
+    record: Path | None = None
+    max_seconds: float = 600.0
+
+
+class PlantProcess:
+    """The plant and its bookkeeping: the torques received per tick, misses, lateness, the record."""
+
+    def __init__(self, config: PlantNodeConfig):
+        self.config = config
+        self.plant = Plant(plant_config_for(config.task, noise=config.noise, mismatch=config.mismatch,
+                                            seed=config.seed))
+        self.arms = [s.name for s in self.plant.cell.specs]
+        self.decoder = Decoder(Kind.TORQUE_COMMAND)
+        n, dof = self.plant.n_arms, self.plant.dof
+        self.torques = np.zeros((n, dof))  # the newest received, per arm
+        self.torque_tick = np.full(n, -1)  # the tick each of those answered
+        self.misses = np.zeros(n, dtype=int)
+        self.late = np.zeros(n, dtype=int)
+        self.overruns = 0  # realtime: ticks the plant itself started late
+        self.latency_us: list[float] = []  # torque message latency (send to receive)
+        self.cycle_us: list[float] = []  # realtime: wall time from publishing tick k to its last torques [us]
+        self.rows: list[dict] = []
+        self.frame = self.plant.reset()
+        self.started = time.monotonic()
+
+    def publish_frame(self, publishers: list) -> None:
+        f = self.frame
+        for k, pub in enumerate(publishers):
+            pub.put(encode(Kind.SENSOR_FRAME, f.tick, f.time, k, q=f.q[k], dq=f.dq[k],
+                           wrench_sensor=f.wrench_sensor[k], contact_force=f.contact_force),
+                    attachment=send_time())
+
+    def on_torques(self, payload: bytes, sent_ns: int | None) -> None:
+        msg = self.decoder.decode(payload)
+        if msg is None or msg.arm >= len(self.arms):
+            return
+        if sent_ns is not None:
+            self.latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
+        if msg.sequence >= self.torque_tick[msg.arm]:
+            self.torques[msg.arm] = msg.values["torques"]
+            self.torque_tick[msg.arm] = msg.sequence
+
+    def complete(self) -> bool:
+        """Every arm's torques for the current tick are in."""
+        return bool(np.all(self.torque_tick >= self.frame.tick))
+
+    def step(self) -> None:
+        """Record the row of this tick (true state, torques applied) and step one period."""
+        if self.config.record is not None:
+            self.rows.append({"tick": self.frame.tick, **plant_columns(self.plant.true_state(), self.torques.copy())})
+        self.frame = self.plant.step(self.torques)
+
+    def status(self) -> dict:
+        wall = time.monotonic() - self.started
+        lat = np.array(self.latency_us[-5000:]) if self.latency_us else np.zeros(1)
+        return {
+            "role": "plant", "pid": os.getpid(), "mode": self.config.mode, "tick": int(self.frame.tick),
+            "sim_time_s": self.frame.time, "cycles_per_s": self.frame.tick / max(wall, 1e-9),
+            "misses": dict(zip(self.arms, self.misses.tolist())), "late": dict(zip(self.arms, self.late.tolist())),
+            "overruns": self.overruns, "refused": dict(self.decoder.refused),
+            "torque_latency_us": {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99))},
+        }
+
+    def write_record(self) -> None:
+        folder = self.config.record
+        if folder is None:
+            return
+        folder.mkdir(parents=True, exist_ok=True)
+        columns = {k: np.array([r[k] for r in self.rows]) for k in (self.rows[0] if self.rows else {})}
+        np.savez(folder / "plant.npz", **columns, latency_us=np.array(self.latency_us),
+                 cycle_us=np.array(self.cycle_us))
+        (folder / "plant.json").write_text(json.dumps(self.status()))
+
+
+def main(config: PlantNodeConfig, ready=None) -> int:
+    """Run the plant until SIGTERM/SIGINT or max_seconds of simulated time; 0 on a clean stop."""
+    proc = PlantProcess(config)
+    inbox = Inbox()
+    stop = stop_on_signals(inbox)
+    cell = config.cell
+    with open_session(config.endpoints) as session:
+        subscribers = [session.declare_subscriber(key(cell, Kind.TORQUE_COMMAND, arm), inbox.samples("torques"))
+                       for arm in proc.arms]
+        status_query = session.declare_queryable(query_key(cell, "plant", "status"), inbox.queries("status"))
+        sensor_pubs = [session.declare_publisher(key(cell, Kind.SENSOR_FRAME, arm), express=True)
+                       for arm in proc.arms]
+        presence = Presence(session, cell)
+        token = session.liveliness().declare_token(alive_key(cell, "plant"))
+        if ready is not None:
+            ready()
+        try:
+            presence.wait_for(["service", *(f"robot/{a}" for a in proc.arms)], config.startup_timeout, stop)
+            wait_for_subscribers(sensor_pubs, config.startup_timeout, stop)
+            period = proc.plant.config.control_period
+            if config.mode == "lockstep":
+                _lockstep(proc, inbox, stop, sensor_pubs, cell)
+            else:
+                _realtime(proc, inbox, stop, sensor_pubs, cell, period)
+        finally:
+            proc.write_record()
+            token.undeclare()
+            presence.undeclare()
+            for entity in (*subscribers, status_query, *sensor_pubs):
+                entity.undeclare()
+    return 0
+
+
+def _handle(proc: PlantProcess, item, cell: str) -> None:
+    tag, payload, sent = item
+    if tag == "torques":
+        proc.on_torques(payload, sent)
+    elif tag == "status":
+        reply_json(payload, query_key(cell, "plant", "status"), proc.status())
+
+
+def _lockstep(proc: PlantProcess, inbox: Inbox, stop, publishers: list, cell: str) -> None:
+    deadline_s = proc.config.deadline
+    while not stop.is_set() and proc.frame.time < proc.config.max_seconds:
+        proc.publish_frame(publishers)
+        deadline = time.monotonic() + deadline_s
+        while not proc.complete() and not stop.is_set():
+            left = deadline - time.monotonic()
+            if left <= 0.0:
+                missing = proc.torque_tick < proc.frame.tick
+                proc.misses[missing] += 1
+                break
+            item = inbox.get(timeout=left)
+            if item is not None:
+                _handle(proc, item, cell)
+        if stop.is_set():
+            return
+        proc.step()
+
+
+def _realtime(proc: PlantProcess, inbox: Inbox, stop, publishers: list, cell: str, period: float) -> None:
+    next_tick = time.monotonic()
+    while not stop.is_set() and proc.frame.time < proc.config.max_seconds:
+        published = time.monotonic()
+        proc.publish_frame(publishers)
+        next_tick += period
+        answered = False
+        while True:
+            left = next_tick - time.monotonic()
+            if left <= 0.0:
+                break
+            item = inbox.get(timeout=left)
+            if item is not None:
+                _handle(proc, item, cell)
+                if not answered and proc.complete():
+                    proc.cycle_us.append((time.monotonic() - published) * 1e6)
+                    answered = True
+        while (item := inbox.get(timeout=0.0)) is not None:  # what arrived in the same instant
+            _handle(proc, item, cell)
+        proc.late[proc.torque_tick < proc.frame.tick] += 1
+        proc.step()
+        if time.monotonic() > next_tick + period:  # the plant itself fell a whole period behind: do not burst
+            proc.overruns += 1
+            next_tick = time.monotonic()

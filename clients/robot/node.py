@@ -1,0 +1,188 @@
+"""One robot controller as a process (`tandem robot ARM`): sensor frames in, arm state out, setpoints in,
+torques out, over Zenoh.
+
+Safe hold: when no setpoint answers a state within `hold_after` [s], or on
+SIGTERM, the controller holds its grasp frame where it is with the last
+commanded grasp wrench (so the box keeps its share of support and its
+squeeze), and stays so until it exits; it never waits for the service to
+send torques.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from clients.runner import build_robot
+from models.cell import Cell, CellConfig
+from service.messages import ArmSetpoint
+from service.protocol import Decoder, Kind, encode, key, query_key
+from service.task import TaskConfig
+from service.transport import Endpoints, Inbox, alive_key, open_session, reply_json, send_time, stop_on_signals
+
+HOLD_ON_EXIT = 0.2
+"""[s] a stopping controller keeps answering sensor frames with safe-hold torques before it exits."""
+
+
+@dataclass
+class RobotNodeConfig:
+    """One robot controller process. hold_after [s]: setpoint silence that triggers the safe hold."""
+
+    task: TaskConfig
+    arm: str
+    cell: str = "cell"
+    endpoints: Endpoints = field(default_factory=Endpoints)
+    hold_after: float = 1.0
+    record: Path | None = None
+    period: float = 0.001
+
+
+class RobotProcess:
+    """The controller and its bookkeeping between messages."""
+
+    def __init__(self, config: RobotNodeConfig):
+        cell = Cell(CellConfig(grasp=config.task.grasp, wall=config.task.wall))
+        names = [s.name for s in cell.specs]
+        if config.arm not in names:
+            raise ValueError(f"arm must be one of {', '.join(names)}, got {config.arm!r}")
+        self.config = config
+        self.index = names.index(config.arm)
+        self.controller = build_robot(config.task, cell, self.index, config.period)
+        self.sensors = Decoder(Kind.SENSOR_FRAME)
+        self.setpoints = Decoder(Kind.ARM_SETPOINT)
+        self.tick = -1  # of the last sensor frame
+        self.time = 0.0
+        self.awaiting_since: float | None = None  # wall time the state of self.tick went out, unanswered
+        self.hold: ArmSetpoint | None = None
+        self.hold_reason: str | None = None
+        self.last_wrench = np.zeros(6)
+        self.late = 0
+        self.commands = 0
+        self.latency_us: list[float] = []
+        self.started = time.monotonic()
+
+    def on_sensors(self, payload: bytes, sent_ns: int | None):
+        """The arm state to publish (and, holding, the torques at once), or None for a refused frame."""
+        msg = self.sensors.decode(payload)
+        if msg is None or msg.arm != self.index:
+            return None, None
+        if sent_ns is not None:
+            self.latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
+        v = msg.values
+        self.tick, self.time = msg.sequence, msg.sim_time
+        state = self.controller.state_from(v["q"], v["dq"], v["wrench_sensor"])
+        if self.hold is not None:
+            return state, self.controller.command(self.hold)
+        self.awaiting_since = time.monotonic()
+        return state, None
+
+    def on_setpoint(self, payload: bytes, sent_ns: int | None):
+        """Torques for a setpoint, or None (refused, holding, or no sensor frame yet)."""
+        msg = self.setpoints.decode(payload)
+        if msg is None or msg.arm != self.index or self.hold is not None or self.tick < 0:
+            return None
+        if sent_ns is not None:
+            self.latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
+        if msg.sequence != self.tick:
+            self.late += 1  # real time: the setpoint of an older tick, applied to the newest state
+        setpoint = ArmSetpoint.from_wire(msg.values)
+        self.last_wrench = setpoint.wrench
+        self.awaiting_since = None
+        self.commands += 1
+        return self.controller.command(setpoint)
+
+    def start_hold(self, reason: str) -> np.ndarray | None:
+        """Enter the safe hold at the current pose; torques for the unanswered tick, if one is waiting."""
+        if self.hold is None:
+            arm = self.controller.model
+            self.hold = ArmSetpoint(arm.pose.copy(), np.zeros(6), np.zeros(6), self.last_wrench.copy())
+            self.hold_reason = reason
+        if self.awaiting_since is not None and self.tick >= 0:
+            self.awaiting_since = None
+            return self.controller.command(self.hold)
+        return None
+
+    def status(self) -> dict:
+        lat = np.array(self.latency_us[-2000:]) if self.latency_us else np.zeros(1)
+        return {
+            "role": f"robot/{self.config.arm}", "pid": os.getpid(), "arm": self.config.arm, "tick": self.tick,
+            "commands": self.commands, "late_setpoints": self.late, "safe_hold": self.hold is not None,
+            "hold_reason": self.hold_reason, "torque_saturated_cycles": self.controller.saturated,
+            "refused": dict(self.sensors.refused + self.setpoints.refused),
+            "rates": {"commands_per_s": self.commands / max(time.monotonic() - self.started, 1e-9)},
+            "latency_us": {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99))},
+        }
+
+    def write_record(self) -> None:
+        if self.config.record is None:
+            return
+        self.config.record.mkdir(parents=True, exist_ok=True)
+        (self.config.record / f"robot-{self.config.arm}.json").write_text(json.dumps(self.status()))
+
+
+def main(config: RobotNodeConfig, ready=None) -> int:
+    """Run one robot controller until SIGTERM/SIGINT (then a short safe hold); 0 on a clean stop."""
+    proc = RobotProcess(config)
+    inbox = Inbox()
+    stop = stop_on_signals(inbox)
+    cell, arm, k = config.cell, config.arm, proc.index
+    with open_session(config.endpoints) as session:
+        subscribers = [
+            session.declare_subscriber(key(cell, Kind.SENSOR_FRAME, arm), inbox.samples("sensors")),
+            session.declare_subscriber(key(cell, Kind.ARM_SETPOINT, arm), inbox.samples("setpoint")),
+        ]
+        status_query = session.declare_queryable(query_key(cell, f"robot/{arm}", "status"), inbox.queries("status"))
+        state_pub = session.declare_publisher(key(cell, Kind.ARM_STATE, arm), express=True)
+        torque_pub = session.declare_publisher(key(cell, Kind.TORQUE_COMMAND, arm), express=True)
+        token = session.liveliness().declare_token(alive_key(cell, f"robot/{arm}"))
+
+        def send_torques(torques: np.ndarray) -> None:
+            torque_pub.put(encode(Kind.TORQUE_COMMAND, proc.tick, proc.time, k, torques=torques),
+                           attachment=send_time())
+
+        if ready is not None:
+            ready()
+        exit_at = None
+        try:
+            while exit_at is None or time.monotonic() < exit_at:
+                if stop.is_set() and exit_at is None:
+                    exit_at = time.monotonic() + HOLD_ON_EXIT
+                    torques = proc.start_hold("stopping")
+                    if torques is not None:
+                        send_torques(torques)
+                timeout = config.hold_after if proc.awaiting_since is None else max(
+                    0.0, proc.awaiting_since + config.hold_after - time.monotonic())
+                if exit_at is not None:
+                    timeout = min(timeout, max(0.0, exit_at - time.monotonic()))
+                item = inbox.get(timeout=timeout)
+                if item is None:
+                    if proc.awaiting_since is not None and time.monotonic() - proc.awaiting_since >= config.hold_after:
+                        torques = proc.start_hold(f"no setpoint for {config.hold_after:g} s after tick {proc.tick}")
+                        if torques is not None:
+                            send_torques(torques)
+                    continue
+                tag, payload, sent = item
+                if tag == "sensors":
+                    state, torques = proc.on_sensors(payload, sent)
+                    if state is not None:
+                        state_pub.put(encode(Kind.ARM_STATE, proc.tick, proc.time, k, **state.wire()),
+                                      attachment=send_time())
+                    if torques is not None:
+                        send_torques(torques)
+                elif tag == "setpoint":
+                    torques = proc.on_setpoint(payload, sent)
+                    if torques is not None:
+                        send_torques(torques)
+                elif tag == "status":
+                    reply_json(payload, query_key(cell, f"robot/{arm}", "status"), proc.status())
+        finally:
+            proc.write_record()
+            token.undeclare()
+            for entity in (*subscribers, status_query, state_pub, torque_pub):
+                entity.undeclare()
+    return 0

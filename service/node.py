@@ -1,0 +1,245 @@
+"""The coordination service as a process (`tandem serve`): arm states in over Zenoh, setpoints out.
+
+It cycles when every live arm's state for the same plant tick has arrived,
+so it needs no clock of its own: in lockstep the plant is the clock, in
+real time the newest complete tick is taken. It owns its cell (a second
+service is refused), answers status, config and command queries between
+cycles, and stops the task safely when an arm's liveliness token goes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from models.cell import Cell, CellConfig
+from models.errors import ConfigError
+from service.coordinator import CoordinationService
+from service.messages import ArmState
+from service.protocol import Decoder, Kind, encode, key, query_key
+from service.task import TaskConfig
+from service.transport import (
+    Endpoints, Inbox, Presence, TransportError, alive_key, open_session, reply_json, send_time, stop_on_signals,
+)
+
+STATUS_EVERY = 50
+"""Cycles between two status messages (and at every phase change)."""
+
+
+@dataclass
+class ServeConfig:
+    """One service process: the task, the cell's name on the network, where to find the others.
+
+    autostart: start the task at the first complete tick (else wait for `tandem task start`);
+    record: a folder to write this process's part of the run log to, at exit.
+    """
+
+    task: TaskConfig
+    cell: str = "cell"
+    endpoints: Endpoints = field(default_factory=Endpoints)
+    autostart: bool = False
+    record: Path | None = None
+    period: float = 0.001
+    owner_timeout: float = 1.0  # [s] asking the network whether the cell already has a service
+
+
+class ServiceProcess:
+    """The state of the running service between messages (one thread: the process's main thread)."""
+
+    def __init__(self, config: ServeConfig):
+        self.config = config
+        cell = Cell(CellConfig(grasp=config.task.grasp, wall=config.task.wall))
+        self.arms = [s.name for s in cell.specs]
+        self.service = CoordinationService.for_cell(config.task, cell, config.period)
+        self.decoder = Decoder(Kind.ARM_STATE)
+        self.latest: dict[int, tuple[int, float, ArmState]] = {}
+        self.lost: set[int] = set()
+        self.last_tick = -1
+        self.cycles = 0
+        self.started_wall = time.monotonic()
+        self.rows: list[dict] = []
+        self.events: list[str] = []
+        self.latency_us: list[float] = []
+        self.status_sequence = 0
+        self._last_phase = None
+
+    # ---- messages
+    def on_state(self, payload: bytes, sent_ns: int | None) -> bool:
+        """Take one arm state; True when a tick is complete for every live arm."""
+        msg = self.decoder.decode(payload)
+        if msg is None or msg.arm >= len(self.arms):
+            return False
+        if sent_ns is not None:
+            self.latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
+        self.latest[msg.arm] = (msg.sequence, msg.sim_time, ArmState.from_wire(msg.values))
+        live = [k for k in range(len(self.arms)) if k not in self.lost]
+        if any(k not in self.latest for k in range(len(self.arms))):
+            return False
+        ticks = {self.latest[k][0] for k in live}
+        return len(ticks) == 1 and ticks.pop() > self.last_tick
+
+    def cycle(self, publishers: list) -> None:
+        """One control cycle on the newest complete tick; setpoints published, the row kept."""
+        live = [k for k in range(len(self.arms)) if k not in self.lost]
+        tick, t, _ = self.latest[live[0]]
+        states = [self.latest[k][2] for k in range(len(self.arms))]
+        self.last_tick = tick
+        service = self.service
+        if service.supervisor is None:
+            service.start(t, states, running=self.config.autostart)
+        if service.done:
+            return
+        setpoints, record = service.cycle(t, states)
+        for k in live:
+            publishers[k].put(encode(Kind.ARM_SETPOINT, tick, t, k, **setpoints[k].wire()), attachment=send_time())
+        self.cycles += 1
+        if self.config.record is not None:
+            self.rows.append({"tick": tick, "t": t, **record.columns()})
+
+    def status(self) -> dict:
+        """What `tandem status` shows: task state, phase, errors, counters, rates."""
+        s = self.service
+        sup = s.supervisor
+        wall = time.monotonic() - self.started_wall
+        c = s.distributor.counters
+        lat = np.array(self.latency_us[-2000:]) if self.latency_us else np.zeros(1)
+        return {
+            "role": "service", "pid": os.getpid(), "host": socket.gethostname(), "cell": self.config.cell,
+            "task": s.task.name, "state": s.state, "phase": sup.phase(s._elapsed) if sup else "idle",
+            "task_time_s": s.clock.time, "mode": s.mode, "priority": s.task.priority,
+            "stop_reason": sup.stop_reason if sup else None, "lost_arms": [self.arms[k] for k in sorted(self.lost)],
+            "cycles": self.cycles, "last_tick": self.last_tick, "cycles_per_s": self.cycles / max(wall, 1e-9),
+            "qp": {"solves": c.solves, "failures": c.failures, "fallbacks": c.fallbacks, "fast_path": c.fast},
+            "refused": dict(self.decoder.refused), "state_latency_us": {"median": float(np.median(lat)),
+                                                                        "p99": float(np.percentile(lat, 99))},
+            "events": self.events[-10:],
+        }
+
+    def status_message(self) -> bytes:
+        s = self.service
+        sup = s.supervisor
+        phase = sup.phase(s._elapsed) if sup else "hold"
+        c = s.distributor.counters
+        self.status_sequence += 1
+        return encode(Kind.STATUS, self.status_sequence, s.clock.real_time, phase=phase, mode=s.task.priority,
+                      solves=c.solves, failures=c.failures, fallbacks=c.fallbacks,
+                      position_error=s.last_errors[0], orientation_error=s.last_errors[1],
+                      internal_force_error=s.last_errors[2])
+
+    def answer(self, name: str, query) -> None:
+        """Reply to a status, config or command query (between cycles)."""
+        cell = self.config.cell
+        k = query_key(cell, "service", name)
+        if name == "status":
+            reply_json(query, k, self.status())
+            return
+        body = query.payload.to_string() if query.payload is not None else ""
+        try:
+            request = json.loads(body) if body else {}
+        except json.JSONDecodeError:
+            reply_json(query, k, error=f"{name}: the request must be JSON, got {body[:80]!r}")
+            return
+        try:
+            if name == "config":
+                settings = self.service.settings() if not request else self.service.change_settings(request)
+                if request:
+                    self.events.append(f"settings changed: {json.dumps(request)}")
+                reply_json(query, k, {"settings": settings, "applied_at_cycle": self.cycles})
+            else:
+                if self.service.supervisor is None:
+                    raise ConfigError(f"{request.get('command')}: the service has not seen the arms yet")
+                state = self.service.command(self.service.clock.real_time, request.get("command", ""))
+                self.events.append(f"command {request.get('command')} at cycle {self.cycles}")
+                reply_json(query, k, {"state": state})
+        except ConfigError as err:
+            reply_json(query, k, error=str(err))
+
+    def lose(self, arm: int) -> None:
+        """An arm's process is gone: stop the task safely (its last state stands in for it)."""
+        if arm in self.lost:
+            return
+        self.lost.add(arm)
+        self.events.append(f"lost the {self.arms[arm]} robot controller at cycle {self.cycles}")
+        sup = self.service.supervisor
+        if sup is not None:
+            sup.stop(self.service._elapsed, f"lost the {self.arms[arm]} robot controller")
+
+    def write_record(self) -> None:
+        folder = self.config.record
+        if folder is None:
+            return
+        folder.mkdir(parents=True, exist_ok=True)
+        columns = {k: np.array([r[k] for r in self.rows]) for k in (self.rows[0] if self.rows else {})}
+        np.savez(folder / "service.npz", **columns)
+        c = self.service.distributor.counters
+        sup = self.service.supervisor
+        (folder / "service.json").write_text(json.dumps({
+            "cycles": self.cycles, "qp_solves": c.solves, "qp_failures": c.failures, "qp_fallbacks": c.fallbacks,
+            "qp_fast": c.fast, "stop_reason": sup.stop_reason if sup else None, "events": self.events,
+            "refused": dict(self.decoder.refused),
+        }))
+
+
+def check_owner(session, cell: str, timeout: float) -> None:
+    """TransportError when the cell already has a live service (one owner per cell)."""
+    for reply in session.liveliness().get(alive_key(cell, "service"), timeout=timeout):
+        if reply.ok is not None:
+            raise TransportError(f"cell {cell!r} already has a coordination service; one service drives a cell "
+                                 f"(stop it first, or serve another --cell)")
+
+
+def main(config: ServeConfig, ready=None) -> int:
+    """Run the service until SIGTERM/SIGINT; 0 on a clean stop. ready(): called once it is on the network."""
+    proc = ServiceProcess(config)
+    inbox = Inbox()
+    stop = stop_on_signals(inbox)
+    cell = config.cell
+    with open_session(config.endpoints) as session:
+        check_owner(session, cell, config.owner_timeout)
+        subscribers = [session.declare_subscriber(key(cell, Kind.ARM_STATE, arm), inbox.samples(f"state:{k}"))
+                       for k, arm in enumerate(proc.arms)]
+        queryables = [session.declare_queryable(query_key(cell, "service", name), inbox.queries(f"query:{name}"))
+                      for name in ("status", "config", "command")]
+        setpoint_pubs = [session.declare_publisher(key(cell, Kind.ARM_SETPOINT, arm), express=True)
+                         for arm in proc.arms]
+        status_pub = session.declare_publisher(key(cell, Kind.STATUS))
+        roles = {f"robot/{arm}": k for k, arm in enumerate(proc.arms)}
+        presence = Presence(session, cell, on_change=lambda role, alive: (
+            None if alive or role not in roles else inbox.put("lost", roles[role])))
+        token = session.liveliness().declare_token(alive_key(cell, "service"))
+        if ready is not None:
+            ready()
+        try:
+            while not stop.is_set():
+                item = inbox.get(timeout=0.2)
+                if item is None:
+                    continue
+                tag, payload, sent = item
+                if tag.startswith("state:"):
+                    if proc.on_state(payload, sent):
+                        proc.cycle(setpoint_pubs)
+                        phase = proc.service.supervisor.phase(proc.service._elapsed)
+                        if proc.cycles % STATUS_EVERY == 0 or phase != proc._last_phase:
+                            status_pub.put(proc.status_message())
+                            proc._last_phase = phase
+                elif tag.startswith("query:"):
+                    proc.answer(tag[6:], payload)
+                elif tag == "lost":
+                    proc.lose(payload)
+                    status_pub.put(proc.status_message())
+        finally:
+            sup = proc.service.supervisor
+            if sup is not None and not proc.service.done:
+                sup.stop(proc.service._elapsed, "service stopped")
+            proc.write_record()
+            token.undeclare()
+            presence.undeclare()
+            for entity in (*subscribers, *queryables, *setpoint_pubs, status_pub):
+                entity.undeclare()
+    return 0

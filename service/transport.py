@@ -1,0 +1,218 @@
+"""Zenoh for tandem's processes: session configuration, one inbox per process, presence and queries.
+
+Every process runs one main thread. Subscribers and queryables hand what
+they receive to the process's Inbox (from Zenoh's own thread, which only
+enqueues); the main thread takes it out in arrival order, so the control
+code never runs on a Zenoh thread and never closes a session from a callback.
+Presence is a liveliness token per process under tandem/<cell>/alive/.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import struct
+import threading
+import time
+from dataclasses import dataclass
+
+import zenoh
+
+from models.errors import ConfigError, TandemError
+
+SEND_TIME = struct.Struct("<q")
+"""Attachment of every control message: the sender's CLOCK_MONOTONIC [ns], for per-hop latency on one machine."""
+
+
+class TransportError(TandemError):
+    """A Zenoh session that cannot open, or a peer that did not appear in time."""
+
+
+@dataclass(frozen=True)
+class Endpoints:
+    """Where a process listens and whom it connects to (Zenoh locators such as tcp/127.0.0.1:7447).
+
+    multicast: Zenoh's multicast scouting, to find peers on the LAN without naming them;
+    off, only the named endpoints are used (tests and the distributed run on loopback).
+    mode: peer (peer-to-peer, no router needed) or client (through a router).
+    """
+
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    multicast: bool = False
+    mode: str = "peer"
+
+
+def zenoh_config(endpoints: Endpoints) -> zenoh.Config:
+    """The Zenoh configuration for `endpoints`; ConfigError names a bad locator."""
+    if endpoints.mode not in ("peer", "client", "router"):
+        raise ConfigError(f"mode must be peer, client or router, got {endpoints.mode!r}")
+    for field, values in (("listen", endpoints.listen), ("connect", endpoints.connect)):
+        for v in values:
+            proto, sep, address = v.partition("/")
+            if not sep or proto not in ("tcp", "udp", "quic", "tls", "unixsock-stream", "ws") or not address:
+                raise ConfigError(f"{field} endpoint {v!r} is not a Zenoh locator such as tcp/127.0.0.1:7447")
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(endpoints.mode))
+    if endpoints.listen:
+        config.insert_json5("listen/endpoints", json.dumps(list(endpoints.listen)))
+    if endpoints.connect:
+        config.insert_json5("connect/endpoints", json.dumps(list(endpoints.connect)))
+    config.insert_json5("scouting/multicast/enabled", json.dumps(endpoints.multicast))
+    return config
+
+
+def open_session(endpoints: Endpoints) -> zenoh.Session:
+    """An open Zenoh session (use it as a context manager so it closes on every path)."""
+    config = zenoh_config(endpoints)
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as err:
+        raise TransportError(f"cannot open a Zenoh session ({endpoints}): {err}") from err
+
+
+class Inbox:
+    """What a process receives, in arrival order: (tag, payload bytes, send time [ns] or None) or (tag, query)."""
+
+    def __init__(self):
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+
+    def samples(self, tag: str) -> zenoh.handlers.Callback:
+        """A subscriber handler putting (tag, payload, send_ns) into the inbox, from Zenoh's thread."""
+        put = self._queue.put
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            attachment = sample.attachment
+            sent = SEND_TIME.unpack(attachment.to_bytes())[0] if attachment is not None else None
+            put((tag, sample.payload.to_bytes(), sent))
+
+        return zenoh.handlers.Callback(on_sample, indirect=False)
+
+    def queries(self, tag: str) -> zenoh.handlers.Callback:
+        """A queryable handler putting (tag, query, None) into the inbox; the main thread replies."""
+        put = self._queue.put
+        return zenoh.handlers.Callback(lambda query: put((tag, query, None)), indirect=False)
+
+    def put(self, tag: str, item=None) -> None:
+        """Wake the main thread with a message of our own (a signal, say)."""
+        self._queue.put((tag, item, None))
+
+    def get(self, timeout: float | None) -> tuple | None:
+        """The next item, or None after `timeout` [s]."""
+        try:
+            return self._queue.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+
+def send_time() -> bytes:
+    """The attachment stamping a message with now (CLOCK_MONOTONIC [ns])."""
+    return SEND_TIME.pack(time.monotonic_ns())
+
+
+def alive_key(cell: str, role: str) -> str:
+    """Liveliness key of a process: role is plant, service, or robot/<arm>."""
+    return f"tandem/{cell}/alive/{role}"
+
+
+class Presence:
+    """Who is alive in a cell, kept current by a liveliness subscriber (with the tokens already there)."""
+
+    def __init__(self, session: zenoh.Session, cell: str, on_change=None):
+        self.cell = cell
+        self.alive: set[str] = set()
+        self._changed = threading.Condition()
+        self._on_change = on_change
+        prefix = f"tandem/{cell}/alive/"
+        self._prefix = prefix
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            role = str(sample.key_expr)[len(prefix):]
+            with self._changed:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    self.alive.add(role)
+                else:
+                    self.alive.discard(role)
+                self._changed.notify_all()
+            if self._on_change is not None:
+                self._on_change(role, sample.kind == zenoh.SampleKind.PUT)
+
+        self.subscriber = session.liveliness().declare_subscriber(
+            prefix + "**", zenoh.handlers.Callback(on_sample, indirect=False), history=True
+        )
+
+    def wait_for(self, roles: list[str], timeout: float, stop: threading.Event | None = None) -> None:
+        """Return when every role is alive; TransportError naming the missing ones after `timeout` [s]."""
+        deadline = time.monotonic() + timeout
+        with self._changed:
+            while True:
+                missing = [r for r in roles if r not in self.alive]
+                if not missing or (stop is not None and stop.is_set()):
+                    return
+                left = deadline - time.monotonic()
+                if left <= 0.0:
+                    raise TransportError(f"cell {self.cell}: no sign of {', '.join(missing)} after {timeout:g} s")
+                self._changed.wait(min(left, 0.1))
+
+    def undeclare(self) -> None:
+        self.subscriber.undeclare()
+
+
+def query(session: zenoh.Session, key: str, payload: dict | None = None, timeout: float = 2.0) -> list[dict]:
+    """Ask every queryable on `key` (JSON in, JSON out); the answers, errors as {"error": message}."""
+    kwargs = {"timeout": timeout}
+    if payload is not None:
+        kwargs["payload"] = json.dumps(payload)
+    answers = []
+    for reply in session.get(key, **kwargs):
+        if reply.ok is not None:
+            answers.append(json.loads(reply.ok.payload.to_string()))
+        else:
+            answers.append({"error": reply.err.payload.to_string()})
+    return answers
+
+
+def reply_json(query: zenoh.Query, key: str, answer: dict | None = None, error: str | None = None) -> None:
+    """Answer a query with JSON, or with an error message; then release it (the reply is final)."""
+    with query:
+        if error is not None:
+            query.reply_err(error)
+        else:
+            query.reply(key, json.dumps(answer))
+
+
+def stop_on_signals(inbox: Inbox) -> threading.Event:
+    """SIGTERM and SIGINT set the returned event and wake the main thread (call from the main thread)."""
+    import signal
+
+    stop = threading.Event()
+
+    def handler(signum, _frame):
+        stop.set()
+        inbox.put("signal", signum)
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+    return stop
+
+
+def wait_for_subscribers(publishers: list, timeout: float, stop: threading.Event) -> None:
+    """Return when every publisher has a matching subscriber; TransportError naming the others after `timeout`."""
+    deadline = time.monotonic() + timeout
+    while not stop.is_set():
+        missing = [str(p.key_expr) for p in publishers if not p.matching_status]
+        if not missing:
+            return
+        if time.monotonic() > deadline:
+            raise TransportError(f"nobody subscribes to {', '.join(missing)} after {timeout:g} s")
+        time.sleep(0.005)
+
+
+def run_router(endpoints: Endpoints) -> int:
+    """A Zenoh router in this process until SIGTERM/SIGINT (for processes on several machines)."""
+    inbox = Inbox()
+    stop = stop_on_signals(inbox)
+    with open_session(endpoints):
+        while not stop.is_set():
+            inbox.get(timeout=0.5)
+    return 0
