@@ -1,0 +1,186 @@
+"""The cell as four real processes over Zenoh on loopback: equality with the in-process run, operator verbs,
+shutdown, loss of a peer, and no process left behind."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from clients.distributed import DistributedCell, merge_records, run_distributed
+from clients.report import summarize
+from clients.runner import InProcessCell, plant_config_for
+from service.task import Phases, RectanglePath, TaskConfig, builtin_task
+from service.transport import query
+
+pytestmark = pytest.mark.multiprocess
+
+SHORT = TaskConfig(name="short", path=RectanglePath(width=0.04, height=0.03, peak_speed=0.1),
+                   phases=Phases(hold=0.05, squeeze=0.1, settle=0.05, final_hold=0.05))
+"""A 40 x 30 mm rectangle: three seconds of simulated time, every phase visited."""
+
+EXACT = ("t", "phase", "mode", "squeeze_desired", "env_command", "qp_status", "qp_iterations", "fallback")
+
+
+def assert_same_run(a: dict, b: dict) -> None:
+    """Sample for sample: poses within 1e-9 m or rad, every other float within 1e-9 of its column's scale."""
+    assert set(a) == set(b)
+    for name in a:
+        if name == "qp_time_us":
+            continue
+        x, y = np.asarray(a[name]), np.asarray(b[name])
+        assert x.shape == y.shape, name
+        if name in EXACT or x.dtype.kind not in "f":
+            np.testing.assert_array_equal(x, y, err_msg=name)
+        else:
+            scale = max(1.0, float(np.max(np.abs(x))))
+            np.testing.assert_allclose(x, y, rtol=0, atol=1e-9 * scale, err_msg=name)
+
+
+def assert_same_summary(a: dict, b: dict, path: str = "") -> None:
+    assert a.keys() == b.keys(), path
+    for k in a:
+        if k in ("run_dir", "median_solve_us"):
+            continue
+        if isinstance(a[k], dict):
+            assert_same_summary(a[k], b[k], f"{path}.{k}")
+        elif isinstance(a[k], float):
+            assert a[k] == pytest.approx(b[k], rel=1e-6, abs=1e-9), f"{path}.{k}"
+        else:
+            assert a[k] == b[k], f"{path}.{k}"
+
+
+def _compare_with_in_process(task: TaskConfig, folder: Path) -> None:
+    distributed, report = run_distributed(task, folder)
+    assert report["exit_codes"] == {"service": 0, "robot/sv3x": 0, "robot/up6": 0, "plant": 0}
+    assert sum(report["plant"]["misses"].values()) == 0
+    local = InProcessCell(task, plant_config_for(task)).run()
+    assert distributed.cycles == local.cycles
+    assert_same_run(local.log, distributed.log)
+    assert_same_summary(summarize(local, None), summarize(distributed, None))
+
+
+def test_lockstep_short_run_equals_the_in_process_run(tmp_path):
+    _compare_with_in_process(SHORT, tmp_path)
+
+
+@pytest.mark.slow
+def test_lockstep_rectangle_equals_the_in_process_run(tmp_path):
+    _compare_with_in_process(builtin_task("rectangle"), tmp_path)
+
+
+def _wait(predicate, timeout: float, what: str):
+    """Poll the cell (queries, not sleeps of a guessed length) until predicate() gives a value."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _status(session, cell: DistributedCell, role: str) -> dict | None:
+    answers = query(session, f"tandem/{cell.cell}/{role}/query/status", timeout=1.0)
+    return answers[0] if answers else None
+
+
+def _assert_all_exited(cell: DistributedCell) -> None:
+    for role, child in cell.children.items():
+        assert child.process.poll() is not None, f"{role} still running"
+
+
+def test_operator_verbs_on_real_processes(tmp_path):
+    cell = DistributedCell(SHORT, tmp_path, cell="ops", autostart=False)
+    try:
+        cell.start()
+        with cell.session() as session:
+            waiting = _wait(lambda: (s := _status(session, cell, "service")) and s["state"] == "waiting" and s,
+                            60.0, "the service to see the arms")
+            assert waiting["phase"] == "hold" and waiting["task_time_s"] == 0.0
+
+            # the CLI: status of every process, configuration read and changed, a bad change refused
+            connect = [a for e in cell.endpoints.values() for a in ("--connect", e)]
+            cli = [sys.executable, "-m", "clients.cli.main"]
+            out = subprocess.run([*cli, "status", "--cell", "ops", "--json", *connect], capture_output=True,
+                                 text=True, timeout=60)
+            assert out.returncode == 0, out.stderr
+            roles = {p["role"] for p in json.loads(out.stdout)["processes"]}
+            assert roles == {"plant", "service", "robot/sv3x", "robot/up6"}
+            bad = subprocess.run([*cli, "config", "gains.internal_ki=5000", "--cell", "ops", *connect],
+                                 capture_output=True, text=True, timeout=60)
+            assert bad.returncode == 2 and "gains.internal_ki" in bad.stderr and "1500" in bad.stderr
+            good = subprocess.run([*cli, "config", "priority=weighted", "--cell", "ops", "--json", *connect],
+                                  capture_output=True, text=True, timeout=60)
+            assert good.returncode == 0, good.stderr
+            assert json.loads(good.stdout)["settings"]["priority"] == "weighted"
+            assert _status(session, cell, "service")["priority"] == "weighted"
+
+            # a second service for the same cell is refused
+            second = subprocess.run([*cli, "serve", "--task", str(tmp_path / "task.json"), "--cell", "ops",
+                                     "--no-multicast", *connect], capture_output=True, text=True, timeout=60)
+            assert second.returncode == 2 and "already has a coordination service" in second.stderr
+
+            # start, pause (the task clock comes to a stop), resume, stop
+            assert query(session, "tandem/ops/service/query/command", {"command": "start"})[0]["state"] == "running"
+            _wait(lambda: _status(session, cell, "service")["phase"] == "move", 120.0, "the move phase")
+            assert query(session, "tandem/ops/service/query/command", {"command": "pause"})[0]["state"] == "paused"
+            paused = _status(session, cell, "service")
+            first = _wait(lambda: (s := _status(session, cell, "service"))["cycles"] > paused["cycles"] + 600 and s,
+                          120.0, "the pause ramp (0.5 s) to pass")
+            assert first["task_time_s"] > paused["task_time_s"], "the task slows down, it does not jump to a stop"
+            later = _wait(lambda: (s := _status(session, cell, "service"))["cycles"] > first["cycles"] + 100 and s,
+                          60.0, "more cycles")
+            assert later["task_time_s"] == first["task_time_s"], "paused, the task clock stands still"
+            refused = query(session, "tandem/ops/service/query/command", {"command": "start"})[0]
+            assert "cannot start: the task is paused" in refused["error"]
+            assert query(session, "tandem/ops/service/query/command", {"command": "resume"})[0]["state"] == "running"
+            _wait(lambda: _status(session, cell, "service")["task_time_s"] > later["task_time_s"], 60.0, "resume")
+            assert query(session, "tandem/ops/service/query/command", {"command": "stop"})[0]["state"] == "stopped"
+            stopped = _status(session, cell, "service")
+            assert stopped["stop_reason"].startswith("operator stop")
+            for role in ("robot/sv3x", "robot/up6"):
+                assert not _status(session, cell, role)["safe_hold"]
+
+        # SIGTERM: every process exits within 2 s, cleanly
+        started = time.monotonic()
+        codes = cell.stop()
+        assert time.monotonic() - started < 4 * 2.0
+        assert codes == {"service": 0, "robot/sv3x": 0, "robot/up6": 0, "plant": 0}
+        result = merge_records(tmp_path, SHORT)
+        assert result.stop_reason.startswith("operator stop")
+    finally:
+        cell.stop()
+        _assert_all_exited(cell)
+
+
+def test_a_silent_service_puts_the_arms_in_safe_hold_and_a_lost_arm_stops_the_task(tmp_path):
+    cell = DistributedCell(SHORT, tmp_path, cell="loss", autostart=False,
+                           extra={"robot/sv3x": ["--hold-after", "0.3"], "robot/up6": ["--hold-after", "0.3"]})
+    try:
+        cell.start()
+        with cell.session() as session:
+            _wait(lambda: (s := _status(session, cell, "service")) and s["state"] == "waiting", 60.0, "the service")
+            query(session, "tandem/loss/service/query/command", {"command": "start"})
+            # the UP6's controller dies without a word: the service sees its token go and stops the task
+            cell.children["robot/up6"].process.kill()
+            status = _wait(lambda: (s := _status(session, cell, "service")) and s["lost_arms"] and s, 30.0,
+                           "the service to notice the lost arm")
+            assert status["lost_arms"] == ["up6"] and status["state"] == "stopped"
+            assert "lost the up6 robot controller" in status["stop_reason"]
+            # the service dies too: the SV3X hears no setpoint and holds its arm
+            cell.children["service"].process.send_signal(signal.SIGKILL)
+            hold = _wait(lambda: (s := _status(session, cell, "robot/sv3x")) and s["safe_hold"] and s, 30.0,
+                         "the SV3X's safe hold")
+            assert hold["hold_reason"].startswith("no setpoint for 0.3 s")
+        codes = cell.stop()
+        assert codes["robot/sv3x"] == 0 and codes["plant"] == 0
+    finally:
+        cell.stop()
+        _assert_all_exited(cell)
