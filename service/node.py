@@ -25,7 +25,7 @@ from service.messages import ArmState
 from service.protocol import Decoder, Kind, encode, key, query_key
 from service.task import TaskConfig
 from service.transport import (
-    Endpoints, Inbox, Presence, TransportError, alive_key, open_session, reply_json, send_time, stop_on_signals,
+    Endpoints, Inbox, LoopMeter, Presence, TransportError, latency_stats, alive_key, open_session, reply_json, send_time, stop_on_signals,
 )
 
 STATUS_EVERY = 50
@@ -62,7 +62,7 @@ class ServiceProcess:
         self.lost: set[int] = set()
         self.last_tick = -1
         self.cycles = 0
-        self.started_wall = time.monotonic()
+        self.meter = LoopMeter()
         self.rows: list[dict] = []
         self.events: list[str] = []
         self.latency_us: list[float] = []
@@ -70,24 +70,26 @@ class ServiceProcess:
         self._last_phase = None
 
     # ---- messages
-    def on_state(self, payload: bytes, sent_ns: int | None) -> bool:
-        """Take one arm state; True when a tick is complete for every live arm."""
+    def on_state(self, payload: bytes, sent_ns: int | None) -> None:
+        """Keep the newest state of one arm."""
         msg = self.decoder.decode(payload)
         if msg is None or msg.arm >= len(self.arms):
-            return False
+            return
         if sent_ns is not None:
             self.latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
-        self.latest[msg.arm] = (msg.sequence, msg.sim_time, ArmState.from_wire(msg.values))
-        live = [k for k in range(len(self.arms)) if k not in self.lost]
-        if any(k not in self.latest for k in range(len(self.arms))):
+        if msg.arm not in self.latest or msg.sequence > self.latest[msg.arm][0]:
+            self.latest[msg.arm] = (msg.sequence, msg.sim_time, ArmState.from_wire(msg.values))
+
+    def ready(self) -> bool:
+        """Every arm has reported, and every live arm since the last cycle (in lockstep: all of one tick)."""
+        if len(self.latest) < len(self.arms):
             return False
-        ticks = {self.latest[k][0] for k in live}
-        return len(ticks) == 1 and ticks.pop() > self.last_tick
+        return all(self.latest[k][0] > self.last_tick for k in range(len(self.arms)) if k not in self.lost)
 
     def cycle(self, publishers: list) -> None:
-        """One control cycle on the newest complete tick; setpoints published, the row kept."""
+        """One control cycle on the newest states; setpoints published with the newest tick, the row kept."""
         live = [k for k in range(len(self.arms)) if k not in self.lost]
-        tick, t, _ = self.latest[live[0]]
+        tick, t = max((self.latest[k][0], self.latest[k][1]) for k in live)
         states = [self.latest[k][2] for k in range(len(self.arms))]
         self.last_tick = tick
         service = self.service
@@ -95,6 +97,7 @@ class ServiceProcess:
             service.start(t, states, running=self.config.autostart)
         if service.done:
             return
+        self.meter.tick()
         setpoints, record = service.cycle(t, states)
         for k in live:
             publishers[k].put(encode(Kind.ARM_SETPOINT, tick, t, k, **setpoints[k].wire()), attachment=send_time())
@@ -106,18 +109,15 @@ class ServiceProcess:
         """What `tandem status` shows: task state, phase, errors, counters, rates."""
         s = self.service
         sup = s.supervisor
-        wall = time.monotonic() - self.started_wall
         c = s.distributor.counters
-        lat = np.array(self.latency_us[-2000:]) if self.latency_us else np.zeros(1)
         return {
-            "role": "service", "pid": os.getpid(), "host": socket.gethostname(), "cell": self.config.cell,
+            "role": "service", "pid": os.getpid(), "cpu_s": time.process_time(), "host": socket.gethostname(), "cell": self.config.cell,
             "task": s.task.name, "state": s.state, "phase": sup.phase(s._elapsed) if sup else "idle",
             "task_time_s": s.clock.time, "mode": s.mode, "priority": s.task.priority,
             "stop_reason": sup.stop_reason if sup else None, "lost_arms": [self.arms[k] for k in sorted(self.lost)],
-            "cycles": self.cycles, "last_tick": self.last_tick, "cycles_per_s": self.cycles / max(wall, 1e-9),
+            "cycles": self.cycles, "last_tick": self.last_tick, "loop": self.meter.report(),
             "qp": {"solves": c.solves, "failures": c.failures, "fallbacks": c.fallbacks, "fast_path": c.fast},
-            "refused": dict(self.decoder.refused), "state_latency_us": {"median": float(np.median(lat)),
-                                                                        "p99": float(np.percentile(lat, 99))},
+            "refused": dict(self.decoder.refused), "state_latency_us": latency_stats(self.latency_us),
             "events": self.events[-10:],
         }
 
@@ -180,7 +180,7 @@ class ServiceProcess:
         c = self.service.distributor.counters
         sup = self.service.supervisor
         (folder / "service.json").write_text(json.dumps({
-            "cycles": self.cycles, "qp_solves": c.solves, "qp_failures": c.failures, "qp_fallbacks": c.fallbacks,
+            **self.status(), "cycles": self.cycles, "qp_solves": c.solves, "qp_failures": c.failures, "qp_fallbacks": c.fallbacks,
             "qp_fast": c.fast, "stop_reason": sup.stop_reason if sup else None, "events": self.events,
             "refused": dict(self.decoder.refused),
         }))
@@ -218,21 +218,22 @@ def main(config: ServeConfig, ready=None) -> int:
         try:
             while not stop.is_set():
                 item = inbox.get(timeout=0.2)
-                if item is None:
-                    continue
-                tag, payload, sent = item
-                if tag.startswith("state:"):
-                    if proc.on_state(payload, sent):
-                        proc.cycle(setpoint_pubs)
-                        phase = proc.service.supervisor.phase(proc.service._elapsed)
-                        if proc.cycles % STATUS_EVERY == 0 or phase != proc._last_phase:
-                            status_pub.put(proc.status_message())
-                            proc._last_phase = phase
-                elif tag.startswith("query:"):
-                    proc.answer(tag[6:], payload)
-                elif tag == "lost":
-                    proc.lose(payload)
-                    status_pub.put(proc.status_message())
+                while item is not None:  # everything waiting, then one cycle on the newest states
+                    tag, payload, sent = item
+                    if tag.startswith("state:"):
+                        proc.on_state(payload, sent)
+                    elif tag.startswith("query:"):
+                        proc.answer(tag[6:], payload)
+                    elif tag == "lost":
+                        proc.lose(payload)
+                        status_pub.put(proc.status_message())
+                    item = inbox.get(timeout=0.0)
+                if proc.ready():
+                    proc.cycle(setpoint_pubs)
+                    phase = proc.service.supervisor.phase(proc.service._elapsed)
+                    if proc.cycles % STATUS_EVERY == 0 or phase != proc._last_phase:
+                        status_pub.put(proc.status_message())
+                        proc._last_phase = phase
         finally:
             sup = proc.service.supervisor
             if sup is not None and not proc.service.done:

@@ -295,6 +295,57 @@ def bench_solvers_cmd(
     console.print(f"report: {folder / 'solvers.json'}, {folder / 'solvers.png'}")
 
 
+@bench_app.command("loop")
+def bench_loop_cmd(
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    out: Annotated[str, typer.Option(help="folder for the report (JSON and plot)")] = "runs/bench_loop",
+    distributed: Annotated[bool, typer.Option(help="also the four processes in lockstep, beside the bare ring")]
+    = False,
+    realtime: Annotated[float, typer.Option(help="also real time at 1 kHz for this long [s] (0: not)", min=0.0,
+                                            max=600.0)] = 0.0,
+) -> None:
+    """The closed loop's rate: in process, the service for N arms, and over Zenoh (lockstep, real time)."""
+    from pathlib import Path
+
+    from clients.bench_loop import bench_loop, plot_loop
+
+    folder = Path(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    with console.status("in-process loop...") as status:
+        report = bench_loop(distributed, realtime, progress=status.update)
+    (folder / "loop.json").write_text(json.dumps(report, indent=2))
+    plot_loop(report, str(folder / "loop.png"))
+    if as_json:
+        print(json.dumps(report))
+        return
+    goals = report["goals"]
+    table = Table(title="closed loop")
+    for col in ("what", "figure", "goal", "met"):
+        table.add_column(escape(col))
+    met = report["goals_met"]
+    table.add_row("in process, 2 arms [cycles/s]", f"{report['in_process']['cycles_per_s']:.0f}",
+                  f">= {goals['in_process_cycles_per_s']:.0f}", str(met["in_process_cycles_per_s"]))
+    for s, ratio in zip(report["service_scaling"], report["service_scaling_per_arm_ratio"]):
+        table.add_row(f"service cycle, {s['arms']} arms [us]", f"{s['median_us']:.0f} (p99 {s['p99_us']:.0f}); "
+                      f"per arm x{ratio:.2f} of N = 2", "no worse than linear", "")
+    if distributed:
+        d = report["distributed"]
+        table.add_row("lockstep, 4 processes [cycles/s]", f"{d['cycles_per_s']:.0f}",
+                      f">= {goals['distributed_cycles_per_s']:.0f}", str(met["distributed_cycles_per_s"]))
+        table.add_row("bare ring [cycles/s]", f"{report['ring']['cycles_per_s']:.0f}",
+                      f"ring / loop <= {goals['ring_ratio_max']:g} (is {report['ring_over_distributed']:.2f})",
+                      str(met["ring_ratio_max"]))
+        for role, cpu in d["cpu_us_per_cycle"].items():
+            table.add_row(f"CPU per cycle, {role} [us]", f"{cpu:.0f}", "", "")
+    if realtime:
+        r = report["realtime"]
+        table.add_row(f"real time {realtime:g} s: late share", f"{100 * r['late_share']:.2f} %",
+                      f"<= {100 * goals['late_share_max']:.1f} %", str(met["late_share_max"]))
+        table.add_row("real time: safe-hold trips", ", ".join(r["safe_hold_trips"]) or "none", "none", "")
+    console.print(table)
+    console.print(f"report: {folder / 'loop.json'}, {folder / 'loop.png'}")
+
+
 @bench_app.command("protocol")
 def bench_protocol_cmd(
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
@@ -392,7 +443,7 @@ def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: 
         return
     print_summary(summary)
     p = processes["plant"]
-    console.print(f"distributed ({mode}): {processes['wall_s']:.1f} s of wall time, {p['cycles_per_s']:.0f} "
+    console.print(f"distributed ({mode}): {processes['wall_s']:.1f} s of wall time, {p['loop']['cycles_per_s']:.0f} "
                   f"cycles/s at the plant; misses {p['misses']}, late {p['late']}")
 
 

@@ -261,15 +261,15 @@ def _status_table(cell: str, answers: list[dict]) -> Table:
         elif role == "service":
             qp = a["qp"]
             table.add_row(role, str(a["pid"]), f"{a['state']} / {a['phase']} ({a['task_time_s']:.2f} s)",
-                          f"{a['cycles_per_s']:.0f}", escape(a["stop_reason"] or "-"),
+                          f"{a['loop']['cycles_per_s']:.0f}", escape(a["stop_reason"] or "-"),
                           f"QP {qp['solves']} solves, {qp['failures']} failures, {qp['fallbacks']} fallbacks; "
                           f"mode {a['mode']}")
         elif role == "plant":
             table.add_row(role, str(a["pid"]), f"{a['mode']} t = {a['sim_time_s']:.2f} s",
-                          f"{a['cycles_per_s']:.0f}", f"misses {a['misses']} late {a['late']}",
+                          f"{a['loop']['cycles_per_s']:.0f}", f"misses {a['misses']} late {a['late']}",
                           f"torque latency p99 {a['torque_latency_us']['p99']:.0f} us")
         else:
             table.add_row(role, str(a["pid"]), "safe hold" if a["safe_hold"] else "following",
-                          f"{a['rates']['commands_per_s']:.0f}", escape(a["hold_reason"] or "-"),
+                          f"{a['loop']['cycles_per_s']:.0f}", escape(a["hold_reason"] or "-"),
                           f"late setpoints {a['late_setpoints']}, saturated {a['torque_saturated_cycles']}")
     return table

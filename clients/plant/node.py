@@ -25,7 +25,7 @@ from clients.runner import plant_columns, plant_config_for
 from service.protocol import Decoder, Kind, encode, key, query_key
 from service.task import TaskConfig
 from service.transport import (
-    Endpoints, Inbox, Presence, alive_key, open_session, reply_json, send_time, stop_on_signals, wait_for_subscribers,
+    Endpoints, Inbox, LoopMeter, Presence, alive_key, latency_stats, open_session, reply_json, send_time, stop_on_signals, wait_for_subscribers,
 )
 
 
@@ -65,7 +65,7 @@ class PlantProcess:
         self.cycle_us: list[float] = []  # realtime: wall time from publishing tick k to its last torques [us]
         self.rows: list[dict] = []
         self.frame = self.plant.reset()
-        self.started = time.monotonic()
+        self.meter = LoopMeter()
 
     def publish_frame(self, publishers: list) -> None:
         f = self.frame
@@ -92,17 +92,17 @@ class PlantProcess:
         """Record the row of this tick (true state, torques applied) and step one period."""
         if self.config.record is not None:
             self.rows.append({"tick": self.frame.tick, **plant_columns(self.plant.true_state(), self.torques.copy())})
+        self.meter.tick()
         self.frame = self.plant.step(self.torques)
 
     def status(self) -> dict:
-        wall = time.monotonic() - self.started
-        lat = np.array(self.latency_us[-5000:]) if self.latency_us else np.zeros(1)
         return {
-            "role": "plant", "pid": os.getpid(), "mode": self.config.mode, "tick": int(self.frame.tick),
-            "sim_time_s": self.frame.time, "cycles_per_s": self.frame.tick / max(wall, 1e-9),
+            "role": "plant", "pid": os.getpid(), "cpu_s": time.process_time(), "mode": self.config.mode, "tick": int(self.frame.tick),
+            "sim_time_s": self.frame.time, "loop": self.meter.report(),
             "misses": dict(zip(self.arms, self.misses.tolist())), "late": dict(zip(self.arms, self.late.tolist())),
             "overruns": self.overruns, "refused": dict(self.decoder.refused),
-            "torque_latency_us": {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99))},
+            "torque_latency_us": latency_stats(self.latency_us),
+            "loop_latency_us": latency_stats(self.cycle_us),
         }
 
     def write_record(self) -> None:

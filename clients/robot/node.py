@@ -23,7 +23,7 @@ from models.cell import Cell, CellConfig
 from service.messages import ArmSetpoint
 from service.protocol import Decoder, Kind, encode, key, query_key
 from service.task import TaskConfig
-from service.transport import Endpoints, Inbox, alive_key, open_session, reply_json, send_time, stop_on_signals
+from service.transport import Endpoints, Inbox, LoopMeter, alive_key, latency_stats, open_session, reply_json, send_time, stop_on_signals
 
 HOLD_ON_EXIT = 0.2
 """[s] a stopping controller keeps answering sensor frames with safe-hold torques before it exits."""
@@ -63,8 +63,9 @@ class RobotProcess:
         self.last_wrench = np.zeros(6)
         self.late = 0
         self.commands = 0
-        self.latency_us: list[float] = []
-        self.started = time.monotonic()
+        self.sensor_latency_us: list[float] = []  # plant -> this controller [us]
+        self.setpoint_latency_us: list[float] = []  # service -> this controller [us]
+        self.meter = LoopMeter()
 
     def on_sensors(self, payload: bytes, sent_ns: int | None):
         """The arm state to publish (and, holding, the torques at once), or None for a refused frame."""
@@ -72,7 +73,7 @@ class RobotProcess:
         if msg is None or msg.arm != self.index:
             return None, None
         if sent_ns is not None:
-            self.latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
+            self.sensor_latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
         v = msg.values
         self.tick, self.time = msg.sequence, msg.sim_time
         state = self.controller.state_from(v["q"], v["dq"], v["wrench_sensor"])
@@ -87,13 +88,14 @@ class RobotProcess:
         if msg is None or msg.arm != self.index or self.hold is not None or self.tick < 0:
             return None
         if sent_ns is not None:
-            self.latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
+            self.setpoint_latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
         if msg.sequence != self.tick:
             self.late += 1  # real time: the setpoint of an older tick, applied to the newest state
         setpoint = ArmSetpoint.from_wire(msg.values)
         self.last_wrench = setpoint.wrench
         self.awaiting_since = None
         self.commands += 1
+        self.meter.tick()
         return self.controller.command(setpoint)
 
     def start_hold(self, reason: str) -> np.ndarray | None:
@@ -108,14 +110,14 @@ class RobotProcess:
         return None
 
     def status(self) -> dict:
-        lat = np.array(self.latency_us[-2000:]) if self.latency_us else np.zeros(1)
         return {
-            "role": f"robot/{self.config.arm}", "pid": os.getpid(), "arm": self.config.arm, "tick": self.tick,
+            "role": f"robot/{self.config.arm}", "pid": os.getpid(), "cpu_s": time.process_time(), "arm": self.config.arm, "tick": self.tick,
             "commands": self.commands, "late_setpoints": self.late, "safe_hold": self.hold is not None,
             "hold_reason": self.hold_reason, "torque_saturated_cycles": self.controller.saturated,
             "refused": dict(self.sensors.refused + self.setpoints.refused),
-            "rates": {"commands_per_s": self.commands / max(time.monotonic() - self.started, 1e-9)},
-            "latency_us": {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99))},
+            "loop": self.meter.report(),
+            "sensor_latency_us": latency_stats(self.sensor_latency_us),
+            "setpoint_latency_us": latency_stats(self.setpoint_latency_us),
         }
 
     def write_record(self) -> None:

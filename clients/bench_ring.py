@@ -1,0 +1,86 @@
+"""The bare Zenoh ring: the cell's four processes and message pattern with no computation, as a yardstick.
+
+Per cycle, as in the real loop: the plant publishes one sensor frame per
+arm; each robot answers with its arm state; the service, once it has every
+state, publishes one setpoint per arm; each robot answers with torques; the
+plant, once it has every arm's torques, starts the next cycle. Same keys
+(under another cell), same sizes, the same Inbox and publishers; payloads
+are zeros, nothing is encoded, decoded or computed.
+
+    python -m clients.bench_ring ROLE CELL CYCLES OUT LISTEN CONNECT...
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+from service.protocol import Kind, key, message_size
+from service.transport import Endpoints, Inbox, Presence, open_session, wait_for_subscribers
+
+ARMS = ("sv3x", "up6")
+
+
+def ring_process(role: str, cell: str, cycles: int, out: Path, endpoints: Endpoints) -> None:
+    inbox = Inbox()
+    payload = {kind: bytes(message_size(kind)) for kind in Kind}
+    with open_session(endpoints) as session:
+        if role == "plant":
+            subs = [session.declare_subscriber(key(cell, Kind.TORQUE_COMMAND, a), inbox.samples("t")) for a in ARMS]
+            pubs = [session.declare_publisher(key(cell, Kind.SENSOR_FRAME, a), express=True) for a in ARMS]
+        elif role == "service":
+            subs = [session.declare_subscriber(key(cell, Kind.ARM_STATE, a), inbox.samples("s")) for a in ARMS]
+            pubs = [session.declare_publisher(key(cell, Kind.ARM_SETPOINT, a), express=True) for a in ARMS]
+        else:
+            arm = role.split("/")[1]
+            subs = [session.declare_subscriber(key(cell, Kind.SENSOR_FRAME, arm), inbox.samples("sensor")),
+                    session.declare_subscriber(key(cell, Kind.ARM_SETPOINT, arm), inbox.samples("setpoint"))]
+            state = session.declare_publisher(key(cell, Kind.ARM_STATE, arm), express=True)
+            torque = session.declare_publisher(key(cell, Kind.TORQUE_COMMAND, arm), express=True)
+            pubs = [state, torque]
+        token = session.liveliness().declare_token(f"tandem/{cell}/alive/{role}")
+        presence = Presence(session, cell)
+        try:
+            if role == "plant":
+                import threading
+
+                never = threading.Event()
+                presence.wait_for(["service", *(f"robot/{a}" for a in ARMS)], 60.0, never)
+                wait_for_subscribers(pubs, 60.0, never)
+                start = time.perf_counter()
+                for _ in range(cycles):
+                    for p in pubs:
+                        p.put(payload[Kind.SENSOR_FRAME])
+                    for _ in ARMS:
+                        inbox.get(timeout=10.0)
+                wall = time.perf_counter() - start
+                out.write_text(json.dumps({"cycles": cycles, "wall_s": wall, "cycles_per_s": cycles / wall}))
+                return
+            first = True
+            while True:
+                item = inbox.get(timeout=120.0 if first else 5.0)  # the plant may start last, on a loaded machine
+                first = False
+                if item is None:
+                    return  # the plant is done
+                if role == "service":
+                    second = inbox.get(timeout=5.0)
+                    if second is None:
+                        return
+                    for p in pubs:
+                        p.put(payload[Kind.ARM_SETPOINT])
+                elif item[0] == "sensor":
+                    state.put(payload[Kind.ARM_STATE])
+                else:
+                    torque.put(payload[Kind.TORQUE_COMMAND])
+        finally:
+            token.undeclare()
+            presence.undeclare()
+            for entity in (*subs, *pubs):
+                entity.undeclare()
+
+
+if __name__ == "__main__":
+    role, cell, cycles, out, listen, *connect = sys.argv[1:]
+    ring_process(role, cell, int(cycles), Path(out), Endpoints(listen=(listen,), connect=tuple(connect)))

@@ -1,0 +1,32 @@
+"""The loop benchmark's parts measure what they say (timings are reported, never asserted)."""
+
+import pytest
+
+from clients.bench_loop import _ring_grasps, bare_ring, service_scaling
+from models.box import BoxSpec
+from models.grasp import grasp_matrix
+
+
+def test_generated_grasps_ring_the_box_and_push_inward():
+    box = BoxSpec()
+    for n in (2, 3, 8):
+        frames = _ring_grasps(n, box)
+        points = [f[:3, 3] for f in frames]
+        for f, p in zip(frames, points):
+            assert f[:3, :3].T @ f[:3, :3] == pytest.approx(__import__("numpy").eye(3))
+            assert f[:3, 2] @ p == pytest.approx(-box.half), "z points at the centre"
+        assert grasp_matrix(__import__("numpy").array(points), __import__("numpy").zeros(3)).shape == (6, 6 * n)
+
+
+def test_service_scaling_runs_every_arm_count_on_the_real_cycle():
+    report = service_scaling(arms=(2, 4), cycles=300)
+    assert [r["arms"] for r in report] == [2, 4]
+    for r in report:
+        assert 0.0 < r["median_us"] <= r["p99_us"]
+        assert r["qp_fast_path_share"] > 0.0
+
+
+@pytest.mark.multiprocess
+def test_bare_ring_completes_its_cycles():
+    report = bare_ring(cycles=300)
+    assert report["cycles"] == 300 and report["cycles_per_s"] > 0.0
