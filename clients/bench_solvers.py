@@ -35,17 +35,16 @@ def record_problems(task: TaskConfig, stride: int = 5) -> list[DistributionData]
     cell = InProcessCell(task, plant_config_for(task))
     recorded: list[DistributionData] = []
     distributor = cell.service.distributor
-    original = distributor._data
+    original = distributor.distribute
     count = [0]
 
-    def spy(*args, **kwargs):
-        data = original(*args, **kwargs)
+    def spy(states, center, wrench, internal, mode, weights=(1.0, 1.0), secondary=False):
         if count[0] % stride == 0:
-            recorded.append(data)
+            recorded.append(distributor.problem(states, center, wrench, internal, mode, weights))
         count[0] += 1
-        return data
+        return original(states, center, wrench, internal, mode, weights, secondary)
 
-    distributor._data = spy
+    distributor.distribute = spy
     cell.run()
     return recorded
 
@@ -68,7 +67,7 @@ def generated_problems(n_arms: int, count: int, seed: int = 0) -> list[Distribut
         wrench = np.r_[rng.normal(0, 5, 3) + [0, 0, rng.uniform(5, 40)], rng.normal(0, 0.3, 3)]
         internal = np.zeros(4 * (n_arms - 1))
         internal[0::4] = rng.uniform(0, 20, n_arms - 1)
-        problems.append(dist._data(states, points.mean(axis=0), wrench, internal, "hic_first", (1.0, 1.0)))
+        problems.append(dist.problem(states, points.mean(axis=0), wrench, internal, "hic_first"))
     return problems
 
 

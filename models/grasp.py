@@ -15,6 +15,8 @@ object together).
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 
@@ -29,10 +31,19 @@ def skew(v: np.ndarray) -> np.ndarray:
 def grasp_matrix(grasp_points: np.ndarray, center: np.ndarray) -> np.ndarray:
     """W (6 x 6N): object wrench at `center` [m] from the grasp wrenches at `grasp_points` (N x 3) [m]."""
     n = len(grasp_points)
-    w = np.tile(_IDENTITY6, n)  # force rows sum the forces, torque rows the torques ...
-    for i, p in enumerate(grasp_points):
-        w[3:, 6 * i : 6 * i + 3] = skew(p - center)  # ... and the forces' moments about the centre
+    w = _identity_row(n).copy()  # force rows sum the forces, torque rows the torques ...
+    cx, cy, cz = (float(v) for v in center)
+    for i, (px, py, pz) in enumerate(np.asarray(grasp_points).tolist()):
+        x, y, z, c = px - cx, py - cy, pz - cz, 6 * i  # ... and the forces' moments about the centre, [r]x
+        w[3, c + 1], w[3, c + 2] = -z, y
+        w[4, c], w[4, c + 2] = z, -x
+        w[5, c], w[5, c + 1] = -y, x
     return w
+
+
+@lru_cache(maxsize=16)
+def _identity_row(n: int) -> np.ndarray:
+    return np.tile(_IDENTITY6, n)
 
 
 def internal_map(n_arms: int) -> np.ndarray:

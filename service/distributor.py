@@ -25,7 +25,9 @@ from models.arms import GRAVITY
 from models.grasp import grasp_matrix, squeeze_directions
 from models.so3 import cross
 from service.messages import ArmState
-from solvers.distribution import DistributionData, DistributionResult, equality_solution, solve_distribution
+from solvers.distribution import (
+    FAST_PATH_MARGIN, DistributionData, DistributionResult, equality_rows_solution, solve_distribution, with_residuals,
+)
 from solvers.errors import SolverError
 
 _IDENTITY6 = np.eye(6)
@@ -74,6 +76,12 @@ class LoadDistributor:
             q += [1.0 / c] * 3 + [1.0 / (c * TORQUE_LEVER**2)] * 3
         self.Q = np.array(q)
         self._capacity = [np.r_[[f] * 3, [f * TORQUE_LEVER] * 3] for f in self.capacity_force]
+        self._capacity_array = np.array(self._capacity)
+        self._moment_rows = np.zeros((4 * (self.n - 1), 6 * self.n))  # A_int's rows that do not move
+        for k in range(self.n - 1):
+            a, b = 6 * k, 6 * k + 6
+            self._moment_rows[4 * k + 1 : 4 * k + 4, a + 3 : a + 6] = 0.5 * np.eye(3)
+            self._moment_rows[4 * k + 1 : 4 * k + 4, b + 3 : b + 6] = -0.5 * np.eye(3)
         self.counters = DistributorCounters()
         self.last_good: np.ndarray | None = None
         self._since_good = 0
@@ -81,29 +89,38 @@ class LoadDistributor:
 
     def internal_rows(self, grasp_points: np.ndarray) -> np.ndarray:
         """A_int: per neighbouring pair, its squeeze row then its three internal-moment rows."""
-        return self._pair_rows(grasp_points)[0]
+        e = squeeze_directions(grasp_points)
+        controlled = self._moment_rows.copy()
+        for k in range(self.n - 1):
+            a, b = 6 * k, 6 * k + 6
+            controlled[4 * k, a : a + 3], controlled[4 * k, b : b + 3] = 0.5 * e[k], -0.5 * e[k]
+        return controlled
 
     def free_rows(self, grasp_points: np.ndarray) -> np.ndarray:
         """A_free: per neighbouring pair, its two shear rows (internal force across the grasp line)."""
-        return self._pair_rows(grasp_points)[1]
-
-    def _pair_rows(self, grasp_points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         e = squeeze_directions(grasp_points)
-        n6 = 6 * self.n
-        controlled = np.zeros((4 * (self.n - 1), n6))
-        free = np.zeros((2 * (self.n - 1), n6))
+        free = np.zeros((2 * (self.n - 1), 6 * self.n))
         for k in range(self.n - 1):
             helper = _Z if abs(e[k][2]) < 0.9 else _Y
             across1 = cross(e[k], helper)
             across1 /= np.linalg.norm(across1)
             across2 = cross(e[k], across1)
             a, b = 6 * k, 6 * k + 6
-            controlled[4 * k, a : a + 3], controlled[4 * k, b : b + 3] = 0.5 * e[k], -0.5 * e[k]
-            controlled[4 * k + 1 : 4 * k + 4, a + 3 : a + 6] = 0.5 * _IDENTITY6[:3, :3]
-            controlled[4 * k + 1 : 4 * k + 4, b + 3 : b + 6] = -0.5 * _IDENTITY6[:3, :3]
             for j, direction in enumerate((across1, across2)):
                 free[2 * k + j, a : a + 3], free[2 * k + j, b : b + 3] = 0.5 * direction, -0.5 * direction
-        return controlled, free
+        return free
+
+    def _fits(self, states: list[ArmState], x: np.ndarray) -> bool:
+        """x keeps every capacity and torque limit with the fast path's margin (no friction rows)."""
+        wrenches = x.reshape(self.n, 6)
+        if np.any(np.abs(wrenches) * (1.0 + FAST_PATH_MARGIN) + FAST_PATH_MARGIN > self._capacity_array):
+            return False
+        for state, w in zip(states, wrenches):
+            t = state.torque_map @ w
+            slack = FAST_PATH_MARGIN * (1.0 + np.abs(t))
+            if np.any(t + slack > state.torque_high) or np.any(t - slack < state.torque_low):
+                return False
+        return True
 
     def limits(self, states: list[ArmState]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """C, l, u of every arm: capacity box, torque headroom, and the friction pyramid if frictional.
@@ -154,11 +171,22 @@ class LoadDistributor:
         secondary: a second answer in the same cycle (the old mode while priorities blend): it neither
         counts nor becomes the last good answer.
         """
-        data = self._data(states, center, wrench_target, internal_target, mode, weights)
-        try:
-            result = solve_distribution(data, self.backend, allow_fast_path=self.allow_fast_path)
-        except SolverError:
-            result = None
+        points = np.array([s.pose[:3, 3] for s in states])
+        W, a_int = grasp_matrix(points, center), self.internal_rows(points)
+        data = None
+        result = None
+        if self.allow_fast_path and self.friction is None:
+            # the fast path checked without building the limits' matrix: most cycles end here
+            x = equality_rows_solution(W, wrench_target, a_int, internal_target, self.Q)
+            if np.all(np.isfinite(x)) and self._fits(states, x):
+                result = with_residuals(DistributionResult(x, "fast", True), W, wrench_target, a_int,
+                                        internal_target)
+        if result is None:
+            data = self._data(points, states, W, a_int, wrench_target, internal_target, mode, weights)
+            try:
+                result = solve_distribution(data, self.backend, allow_fast_path=self.allow_fast_path)
+            except SolverError:
+                result = None
         if secondary:
             ok = result is not None and np.all(np.isfinite(result.x))
             fallback = self.last_good if self.last_good is not None else np.zeros(6 * self.n)
@@ -175,19 +203,25 @@ class LoadDistributor:
         self._since_good += 1
         if self.last_good is not None and self._since_good <= FALLBACK_HOLD:
             return self.last_good.reshape(self.n, 6).copy(), result, True
-        x = equality_solution(data)
+        x = equality_rows_solution(W, wrench_target, a_int, internal_target, self.Q)
         cap = np.concatenate(self._capacity)
         x = np.clip(np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0), -cap, cap)
         return x.reshape(self.n, 6), result, True
 
-    def _data(self, states: list[ArmState], center: np.ndarray, wrench_target: np.ndarray,
-              internal_target: np.ndarray, mode: str, weights: tuple[float, float]) -> DistributionData:
+    def problem(self, states: list[ArmState], center: np.ndarray, wrench_target: np.ndarray,
+                internal_target: np.ndarray, mode: str, weights: tuple[float, float] = (1.0, 1.0)) -> DistributionData:
+        """The whole QP data of one cycle (what `distribute` solves when the fast path does not hold)."""
         points = np.array([s.pose[:3, 3] for s in states])
+        return self._data(points, states, grasp_matrix(points, center), self.internal_rows(points), wrench_target,
+                          internal_target, mode, weights)
+
+    def _data(self, points: np.ndarray, states: list[ArmState], W: np.ndarray, a_int: np.ndarray,
+              wrench_target: np.ndarray, internal_target: np.ndarray, mode: str,
+              weights: tuple[float, float]) -> DistributionData:
         c, lo, hi = self.limits(states)
-        a_int, a_free = self._pair_rows(points)
         return DistributionData(
-            W=grasp_matrix(points, center), wrench_target=wrench_target,
-            A_int=a_int, internal_target=internal_target, A_free=a_free,
+            W=W, wrench_target=wrench_target,
+            A_int=a_int, internal_target=internal_target, A_free=self.free_rows(points),
             Q=self.Q, C=c, l=lo, u=hi, mode=mode, weight_hic=weights[0], weight_internal=weights[1],
         )
 

@@ -21,6 +21,8 @@ lower objectives' favour. Inequalities l <= C x <= u hold in every stage.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -92,9 +94,15 @@ def equality_solution(data: DistributionData) -> np.ndarray:
 
     It also fixes the load share: A_free of this x is the free components' target.
     """
-    rows = np.vstack([data.W, data.A_int])
-    rhs = np.concatenate([data.wrench_target, data.internal_target])
-    q_inv_rt = rows.T / data.Q[:, None]
+    return equality_rows_solution(data.W, data.wrench_target, data.A_int, data.internal_target, data.Q)
+
+
+def equality_rows_solution(W: np.ndarray, wrench_target: np.ndarray, A_int: np.ndarray,
+                           internal_target: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """equality_solution from its parts, for a caller that has not built the limits yet."""
+    rows = np.vstack([W, A_int])
+    rhs = np.concatenate([wrench_target, internal_target])
+    q_inv_rt = rows.T / Q[:, None]
     # rows Q^-1 rows^T is symmetric positive definite: LAPACK's Cholesky solve, called directly (numpy's
     # general solve costs five times as much on a 10 x 10 system)
     _, y, info = dposv(rows @ q_inv_rt, rhs)
@@ -162,7 +170,14 @@ def solve_distribution(data: DistributionData, backend, allow_fast_path: bool = 
 
 
 def _finish(result: DistributionResult, data: DistributionData) -> DistributionResult:
+    return with_residuals(result, data.W, data.wrench_target, data.A_int, data.internal_target)
+
+
+def with_residuals(result: DistributionResult, W: np.ndarray, wrench_target: np.ndarray, A_int: np.ndarray,
+                   internal_target: np.ndarray) -> DistributionResult:
+    """The result with its residuals |W x - F_o^d| and |A_int x - t| [N, N m] filled in."""
     x = result.x
-    result.hic_residual = float(np.linalg.norm(data.W @ x - data.wrench_target))
-    result.internal_residual = float(np.linalg.norm(data.A_int @ x - data.internal_target))
+    r1, r2 = W @ x - wrench_target, A_int @ x - internal_target
+    result.hic_residual = math.sqrt(float(r1 @ r1))
+    result.internal_residual = math.sqrt(float(r2 @ r2))
     return result
