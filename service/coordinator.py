@@ -9,13 +9,15 @@ joints: it sees arm states and sends setpoints, all in task space.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 
 import numpy as np
 
 from models.box import BoxSpec
 from models.cell import Cell
-from models.so3 import rotation_error
+from models.so3 import inverse_transform, rotation_error
 from service.decomposer import decompose
 from service.distributor import FrictionSpec, LoadDistributor
 from service.force_estimation import make_estimator
@@ -95,8 +97,10 @@ class CoordinationService:
     def __init__(self, task: TaskConfig, box: BoxSpec, box_T_grasps: list[np.ndarray], capacities_kg: list[float],
                  period: float, friction: FrictionSpec | None = None):
         self.task = task
+        self._selected = np.array(task.selection, dtype=float)
         self.box = box
         self.box_T_grasps = box_T_grasps
+        self._grasp_T_boxes = [inverse_transform(b) for b in box_T_grasps]
         self.period = period
         self.n = len(box_T_grasps)
         imp = task.impedance
@@ -214,6 +218,7 @@ class CoordinationService:
         task = task_from_dict(data, "settings")
         old_priority = self.task.priority
         self.task = task
+        self._selected = np.array(task.selection, dtype=float)
         self.internal.kp, self.internal.ki = task.gains.internal_kp, task.gains.internal_ki
         if self.supervisor is not None:
             self.supervisor.task = task
@@ -274,7 +279,8 @@ class CoordinationService:
         self._elapsed = elapsed
         sup = self.supervisor
         grasp_poses = [s.pose for s in states]
-        pose, twist = synthesize_motion(grasp_poses, self.box_T_grasps, [s.twist for s in states])
+        grasp_twists = [s.twist for s in states]
+        pose, twist = synthesize_motion(grasp_poses, self.box_T_grasps, grasp_twists, self._grasp_T_boxes)
         points = np.array([p[:3, 3] for p in grasp_poses])
         measured = np.array([s.wrench for s in states])
         object_wrench, internal, squeezes = synthesize_forces(points, pose[:3, 3], measured)
@@ -314,14 +320,14 @@ class CoordinationService:
         setpoints = [
             ArmSetpoint(p, v, a, w)
             for (p, v, a), w in zip(
-                decompose(hic.pose, hic.twist, hic.acceleration, pose, twist, grasp_poses, [s.twist for s in states],
+                decompose(hic.pose, hic.twist, hic.acceleration, pose, twist, grasp_poses, grasp_twists,
                           self.task.gains.relative_damping),
                 wrenches,
             )
         ]
-        selected = np.diag(self.task.S)
-        pos_err = float(np.linalg.norm(selected[:3] * (ref.position - pose[:3, 3])))
-        rot_err = float(np.linalg.norm(selected[3:] * rotation_error(ref.rotation, pose[:3, :3])))
+        selected = self._selected * self.hic.last_error  # the HIC's r_o^d - r_o, position directions only
+        pos_err = math.sqrt(float(selected[:3] @ selected[:3]))
+        rot_err = math.sqrt(float(selected[3:] @ selected[3:]))
         internal_err = float(np.max(np.abs(squeezes - squeeze_desired)))
         self.last_errors = (pos_err, rot_err, internal_err)
         sup.watch(elapsed, pos_err, rot_err, internal_err)

@@ -35,15 +35,22 @@ def decompose(object_pose_s: np.ndarray, object_twist_s: np.ndarray, object_acc_
     the grasp damps that motion itself; up to 1 for a grasp through contacts, which would bounce).
     """
     correction = object_pose_s @ inverse_transform(object_pose)
-    center = object_pose_s[:3, 3]
-    w = object_twist_s[3:]
+    center, measured_center = object_pose_s[:3, 3], object_pose[:3, 3]
+    v_s, w_s = object_twist_s[:3], object_twist_s[3:]
+    v_m, w_m = object_twist[:3], object_twist[3:]
     a, alpha = object_acc_s[:3], object_acc_s[3:]
+    keep = 1.0 - relative_damping
     out = []
     for grasp, grasp_twist in zip(grasp_poses, grasp_twists):
         pose = correction @ grasp
         r = pose[:3, 3] - center
-        relative = grasp_twist - rigid_twist(object_twist, object_pose[:3, 3], grasp[:3, 3])
-        twist = rigid_twist(object_twist_s, center, pose[:3, 3]) + (1.0 - relative_damping) * relative
-        acc = np.concatenate([a + cross(alpha, r) + cross(w, cross(w, r)), alpha])
+        twist = np.empty(6)
+        # the expected field at the new grasp point, plus the kept share of the arm's motion relative to the
+        # measured object: grasp_twist - [v_m + w_m x (p - c_m); w_m]
+        twist[:3] = v_s + cross(w_s, r) + keep * (grasp_twist[:3] - v_m - cross(w_m, grasp[:3, 3] - measured_center))
+        twist[3:] = w_s + keep * (grasp_twist[3:] - w_m)
+        acc = np.empty(6)
+        acc[:3] = a + cross(alpha, r) + cross(w_s, cross(w_s, r))
+        acc[3:] = alpha
         out.append((pose, twist, acc))
     return out

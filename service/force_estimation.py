@@ -25,12 +25,12 @@ def object_bias(mass: float, inertia_world: np.ndarray, angular_velocity: np.nda
     return np.concatenate([[0.0, 0.0, mass * GRAVITY], cross(w, inertia_world @ w)])
 
 
-def object_mass_matrix(mass: float, inertia_world: np.ndarray) -> np.ndarray:
-    """M_o = diag(m I, I_o) at the centre of mass, world axes."""
-    m = np.zeros((6, 6))
-    m[:3, :3] = mass * np.eye(3)
-    m[3:, 3:] = inertia_world
-    return m
+def object_inertia_times(mass: float, inertia_world: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """M_o v = [m v_linear; I_o v_angular], without forming M_o (this runs every cycle)."""
+    out = np.empty(6)
+    out[:3] = mass * v[:3]
+    out[3:] = inertia_world @ v[3:]
+    return out
 
 
 class FiniteDifference:
@@ -63,7 +63,7 @@ class FiniteDifference:
         """F_e estimate from eq. (7): M_o a_hat + C_o - W F_C."""
         inertia = rotation @ self.inertia_body @ rotation.T
         acc = self.acceleration(pose6, twist)
-        return object_mass_matrix(self.mass, inertia) @ acc + object_bias(self.mass, inertia, twist[3:]) - object_wrench
+        return object_inertia_times(self.mass, inertia, acc) + object_bias(self.mass, inertia, twist[3:]) - object_wrench
 
 
 class FilteredFiniteDifference(FiniteDifference):
@@ -105,7 +105,7 @@ class MomentumObserver:
 
     def update(self, pose6, twist, rotation, object_wrench):
         inertia = rotation @ self.inertia_body @ rotation.T
-        p = object_mass_matrix(self.mass, inertia) @ twist
+        p = object_inertia_times(self.mass, inertia, twist)
         if self._p0 is None:
             self._p0 = p
         # d/dt [m v; I w] = W F_C + F_e + [m g; 0]: the gyroscopic term of C_o is part of d(I w)/dt

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from models.so3 import exp, rotation_error
-from service.force_estimation import object_bias, object_mass_matrix
+from service.force_estimation import object_bias, object_inertia_times
 from service.planner import Reference
 
 
@@ -68,6 +68,7 @@ class HybridImpedanceController:
         self.inertia_body = np.asarray(inertia_body, dtype=float)
         self.pose_s = np.eye(4)
         self.twist_s = np.zeros(6)
+        self.last_error = np.zeros(6)  # r_o^d - r_o of the last update [m, rad]
 
     def reset(self, pose: np.ndarray, twist: np.ndarray | None = None) -> None:
         """Start the expected motion at the object's current state."""
@@ -77,6 +78,7 @@ class HybridImpedanceController:
     def update(self, ref: Reference, pose: np.ndarray, twist: np.ndarray, env_estimate: np.ndarray) -> HICOutput:
         """One cycle: eq. (4), its integration, and eq. (8)."""
         error = np.concatenate([ref.position - pose[:3, 3], rotation_error(ref.rotation, pose[:3, :3])])
+        self.last_error = error
         acc = expected_acceleration(self.S, self.m_d, self.b_d, self.k_d, ref.accel6, ref.twist, error, twist,
                                     ref.env_force, env_estimate)
         dt = self.period
@@ -86,5 +88,5 @@ class HybridImpedanceController:
         pose_s[:3, :3] = exp(dt * self.twist_s[3:]) @ pose_s[:3, :3]
         self.pose_s = pose_s
         inertia = pose[:3, :3] @ self.inertia_body @ pose[:3, :3].T
-        wrench = object_mass_matrix(self.mass, inertia) @ acc + object_bias(self.mass, inertia, twist[3:]) - env_estimate
+        wrench = object_inertia_times(self.mass, inertia, acc) + object_bias(self.mass, inertia, twist[3:]) - env_estimate
         return HICOutput(pose_s, self.twist_s.copy(), acc, wrench)

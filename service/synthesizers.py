@@ -11,14 +11,18 @@ from models.so3 import cross, exp, inverse_transform, log
 
 
 def synthesize_motion(grasp_poses: list[np.ndarray], box_T_grasps: list[np.ndarray],
-                      grasp_twists: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+                      grasp_twists: list[np.ndarray], grasp_T_boxes: list[np.ndarray] | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
     """Object pose (4x4) and twist [m/s; rad/s] (at its centre, world axes) from the arms' grasp frames.
 
     Each grasp gives a pose of the object through the grasp geometry; the
     positions are averaged and the rotations averaged on SO(3) about the first.
+    grasp_T_boxes: the inverses of box_T_grasps, if the caller keeps them.
     """
     n = len(grasp_poses)
-    estimates = [pose @ inverse_transform(b) for pose, b in zip(grasp_poses, box_T_grasps)]
+    if grasp_T_boxes is None:
+        grasp_T_boxes = [inverse_transform(b) for b in box_T_grasps]
+    estimates = [pose @ g for pose, g in zip(grasp_poses, grasp_T_boxes)]
     position = estimates[0][:3, 3].copy()
     r0 = estimates[0][:3, :3]
     mean_rv = np.zeros(3)
@@ -47,5 +51,5 @@ def synthesize_forces(grasp_points: np.ndarray, center: np.ndarray, grasp_wrench
     object_wrench = grasp_matrix(grasp_points, center) @ stacked
     internal = _internal_map(len(grasp_points)) @ stacked
     e = squeeze_directions(grasp_points)
-    squeezes = np.array([internal[6 * k : 6 * k + 3] @ e[k] for k in range(len(e))])
+    squeezes = np.einsum("kj,kj->k", internal.reshape(-1, 6)[:, :3], e)
     return object_wrench, internal, squeezes
