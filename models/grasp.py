@@ -69,5 +69,5 @@ def internal_basis(grasp_points: np.ndarray) -> np.ndarray:
 
 def squeeze_directions(grasp_points: np.ndarray) -> np.ndarray:
     """Unit vectors (N-1 x 3) from grasp i to grasp i+1: the squeeze axis of each pair."""
-    d = np.diff(grasp_points, axis=0)
-    return d / np.linalg.norm(d, axis=1, keepdims=True)
+    d = grasp_points[1:] - grasp_points[:-1]
+    return d / np.sqrt(np.einsum("kj,kj->k", d, d))[:, None]

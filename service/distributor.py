@@ -113,14 +113,12 @@ class LoadDistributor:
     def _fits(self, states: list[ArmState], x: np.ndarray) -> bool:
         """x keeps every capacity and torque limit with the fast path's margin (no friction rows)."""
         wrenches = x.reshape(self.n, 6)
-        if np.any(np.abs(wrenches) * (1.0 + FAST_PATH_MARGIN) + FAST_PATH_MARGIN > self._capacity_array):
+        if not (np.abs(wrenches) * (1.0 + FAST_PATH_MARGIN) + FAST_PATH_MARGIN <= self._capacity_array).all():
             return False
-        for state, w in zip(states, wrenches):
-            t = state.torque_map @ w
-            slack = FAST_PATH_MARGIN * (1.0 + np.abs(t))
-            if np.any(t + slack > state.torque_high) or np.any(t - slack < state.torque_low):
-                return False
-        return True
+        torques = np.einsum("kij,kj->ki", np.array([s.torque_map for s in states]), wrenches)
+        slack = FAST_PATH_MARGIN * (1.0 + np.abs(torques))
+        return bool((torques + slack <= np.array([s.torque_high for s in states])).all()
+                    and (torques - slack >= np.array([s.torque_low for s in states])).all())
 
     def limits(self, states: list[ArmState]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """C, l, u of every arm: capacity box, torque headroom, and the friction pyramid if frictional.
