@@ -16,7 +16,9 @@ refused is returned.
 
 from __future__ import annotations
 
+import math
 import struct
+import warnings
 from collections import Counter
 from dataclasses import dataclass
 from enum import IntEnum
@@ -67,7 +69,24 @@ def body_size(kind: Kind) -> int:
 
 
 def message_size(kind: Kind) -> int:
-    return HEADER.size + body_size(kind)
+    return _SIZE[kind]
+
+
+_SIZE = {kind: HEADER.size + body_size(kind) for kind in Kind}
+_KINDS = {kind.value: kind for kind in Kind}
+_LAYOUT: dict[Kind, tuple[tuple[str, int, int], ...]] = {}
+"""Per arm kind: (field, first float, number of floats) in body order."""
+for _kind, _fields in FIELDS.items():
+    _at, _rows = 0, []
+    for _name, _n in _fields:
+        _rows.append((_name, _at, _n))
+        _at += _n
+    _LAYOUT[_kind] = tuple(_rows)
+_BODY_AT = HEADER.size + ARM_PREFIX.size
+# _all_finite multiplies a NaN or an infinity by zero on purpose: no warning for that, from this module only
+warnings.filterwarnings("ignore", "invalid value encountered in matmul", RuntimeWarning, __name__)
+_ZEROS = {sum(n for _, n in fields): np.zeros(sum(n for _, n in fields)) for fields in FIELDS.values()}
+_ZEROS.update({n: np.zeros(n) for _, fields in FIELDS.items() for _, n in fields})
 
 
 def key(cell: str, kind: Kind, arm: str | None = None) -> str:
@@ -112,9 +131,9 @@ class Message:
 
 def encode(kind: Kind, sequence: int, sim_time: float, arm: int = 0, **values) -> bytes:
     """Bytes of one message; every field of the kind must be given, with its length, all finite."""
-    kind = Kind(kind)
-    header = HEADER.pack(MAGIC, VERSION, kind, sequence, sim_time)
+    kind = _KINDS[int(kind)]
     if kind == Kind.STATUS:
+        header = HEADER.pack(MAGIC, VERSION, kind, sequence, sim_time)
         fields = [PHASES.index(values["phase"]), MODES.index(values["mode"]), values["solves"], values["failures"],
                   values["fallbacks"], values["position_error"], values["orientation_error"],
                   values["internal_force_error"]]
@@ -122,17 +141,23 @@ def encode(kind: Kind, sequence: int, sim_time: float, arm: int = 0, **values) -
             raise ProtocolError("status: every number must be finite")
         return header + STATUS_BODY.pack(*fields)
     parts = []
-    for name, n in FIELDS[kind]:
+    for name, _, n in _LAYOUT[kind]:
         if name not in values:
             raise ProtocolError(f"{kind.name}: missing field {name!r}")
         v = np.asarray(values[name], dtype="<f8").ravel()
         if v.size != n:
             raise ProtocolError(f"{kind.name}.{name} must have {n} numbers, got {v.size}")
         parts.append(v)
-    body = np.concatenate(parts)
-    if not np.all(np.isfinite(body)) or not np.isfinite(sim_time):
+    body = np.concatenate(parts) if len(parts) > 1 else parts[0]
+    if not (_all_finite(body) and math.isfinite(sim_time)):
         raise ProtocolError(f"{kind.name}: every number must be finite")
-    return header + ARM_PREFIX.pack(arm) + body.tobytes()
+    return HEADER.pack(MAGIC, VERSION, kind, sequence, sim_time) + ARM_PREFIX.pack(arm) + body.tobytes()
+
+
+def _all_finite(values: np.ndarray) -> bool:
+    """True when no value is NaN or infinite: x * 0 is 0 for every finite x and NaN otherwise, so one dot
+    product with zeros answers for the whole array (a third of the time of isfinite().all() on these sizes)."""
+    return not math.isnan(float(values @ _ZEROS[values.size]))
 
 
 class Decoder:
@@ -140,6 +165,7 @@ class Decoder:
 
     def __init__(self, *kinds: Kind):
         self.kinds = {Kind(k) for k in kinds} if kinds else set(Kind)
+        self._expected = {k.value: k for k in self.kinds}
         self.refused: Counter = Counter()
         self.accepted = 0
 
@@ -151,23 +177,23 @@ class Decoder:
         """The message, or None (counted in `refused` by reason: size, magic, version, kind, nonfinite)."""
         if len(data) < HEADER.size:
             return self._refuse("size")
-        magic, version, kind, sequence, sim_time = HEADER.unpack_from(data)
+        magic, version, code, sequence, sim_time = HEADER.unpack_from(data)
         if magic != MAGIC:
             return self._refuse("magic")
         if version != VERSION:
             return self._refuse("version")
-        if kind not in Kind._value2member_map_ or Kind(kind) not in self.kinds:
+        kind = self._expected.get(code)
+        if kind is None:
             return self._refuse("kind")
-        kind = Kind(kind)
-        if len(data) != message_size(kind):
+        if len(data) != _SIZE[kind]:
             return self._refuse("size")
-        if not np.isfinite(sim_time):
+        if not math.isfinite(sim_time):
             return self._refuse("nonfinite")
         if kind == Kind.STATUS:
             phase, mode, solves, failures, fallbacks, pos, rot, internal = STATUS_BODY.unpack_from(data, HEADER.size)
             if phase >= len(PHASES) or mode >= len(MODES):
                 return self._refuse("kind")
-            if not np.all(np.isfinite([pos, rot, internal])):
+            if not (math.isfinite(pos) and math.isfinite(rot) and math.isfinite(internal)):
                 return self._refuse("nonfinite")
             values = {"phase": PHASES[phase], "mode": MODES[mode], "solves": solves, "failures": failures,
                       "fallbacks": fallbacks, "position_error": pos, "orientation_error": rot,
@@ -175,12 +201,9 @@ class Decoder:
             self.accepted += 1
             return Message(kind, sequence, sim_time, 0, values)
         (arm,) = ARM_PREFIX.unpack_from(data, HEADER.size)
-        body = np.frombuffer(data, dtype="<f8", offset=HEADER.size + ARM_PREFIX.size)
-        if not np.all(np.isfinite(body)):
+        body = np.frombuffer(data, dtype="<f8", offset=_BODY_AT).copy()  # one copy; the fields are views of it
+        if not _all_finite(body):
             return self._refuse("nonfinite")
-        values, i = {}, 0
-        for name, n in FIELDS[kind]:
-            values[name] = body[i : i + n].copy() if n > 1 else float(body[i])
-            i += n
+        values = {name: (body[at : at + n] if n > 1 else float(body[at])) for name, at, n in _LAYOUT[kind]}
         self.accepted += 1
         return Message(kind, sequence, sim_time, arm, values)
