@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import math
 import struct
-import warnings
 from collections import Counter
 from dataclasses import dataclass
 from enum import IntEnum
@@ -83,10 +82,6 @@ for _kind, _fields in FIELDS.items():
         _at += _n
     _LAYOUT[_kind] = tuple(_rows)
 _BODY_AT = HEADER.size + ARM_PREFIX.size
-# _all_finite multiplies a NaN or an infinity by zero on purpose: no warning for that, from this module only
-warnings.filterwarnings("ignore", "invalid value encountered in matmul", RuntimeWarning, __name__)
-_ZEROS = {sum(n for _, n in fields): np.zeros(sum(n for _, n in fields)) for fields in FIELDS.values()}
-_ZEROS.update({n: np.zeros(n) for _, fields in FIELDS.items() for _, n in fields})
 
 
 def key(cell: str, kind: Kind, arm: str | None = None) -> str:
@@ -155,9 +150,8 @@ def encode(kind: Kind, sequence: int, sim_time: float, arm: int = 0, **values) -
 
 
 def _all_finite(values: np.ndarray) -> bool:
-    """True when no value is NaN or infinite: x * 0 is 0 for every finite x and NaN otherwise, so one dot
-    product with zeros answers for the whole array (a third of the time of isfinite().all() on these sizes)."""
-    return not math.isnan(float(values @ _ZEROS[values.size]))
+    """True when no value is NaN or infinite."""
+    return bool(np.isfinite(values).all())
 
 
 class Decoder:
