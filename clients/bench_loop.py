@@ -149,6 +149,8 @@ def distributed_rate(task: TaskConfig = SHORT, progress=None) -> dict:
         "cycles_per_s": plant["loop"]["cycles_per_s"], "cycles": plant["loop"]["cycles"],
         "misses": plant["misses"],
         "cpu_us_per_cycle": {role: r["loop"]["cpu_us_per_cycle"] for role, r in reports.items() if "loop" in r},
+        "main_thread_cpu_us_per_cycle": {role: r["loop"]["main_thread_cpu_us_per_cycle"] for role, r in
+                                         reports.items() if "loop" in r},
         "hop_latency_us": _hops(reports),
     }
 

@@ -222,7 +222,8 @@ def run_router(endpoints: Endpoints) -> int:
 
 
 class LoopMeter:
-    """A process's loop from its first cycle on: cycles per second of wall time and CPU time per cycle."""
+    """A process's loop from its first cycle on: cycles per second of wall time, CPU time per cycle (the whole
+    process, and its main thread alone: the rest is Zenoh's threads)."""
 
     def __init__(self):
         self.cycles = 0
@@ -230,16 +231,18 @@ class LoopMeter:
 
     def tick(self) -> None:
         if self._wall0 is None:
-            self._wall0, self._cpu0 = time.monotonic(), time.process_time()
+            self._wall0, self._cpu0, self._main0 = time.monotonic(), time.process_time(), time.thread_time()
             return
         self.cycles += 1
 
     def report(self) -> dict:
         if self._wall0 is None or self.cycles == 0:
-            return {"cycles": 0, "cycles_per_s": 0.0, "cpu_us_per_cycle": 0.0, "wall_s": 0.0}
+            return {"cycles": 0, "cycles_per_s": 0.0, "cpu_us_per_cycle": 0.0, "wall_s": 0.0,
+                    "main_thread_cpu_us_per_cycle": 0.0}
         wall = time.monotonic() - self._wall0
         return {"cycles": self.cycles, "cycles_per_s": self.cycles / wall, "wall_s": wall,
-                "cpu_us_per_cycle": (time.process_time() - self._cpu0) / self.cycles * 1e6}
+                "cpu_us_per_cycle": (time.process_time() - self._cpu0) / self.cycles * 1e6,
+                "main_thread_cpu_us_per_cycle": (time.thread_time() - self._main0) / self.cycles * 1e6}
 
 
 def latency_stats(samples_us: list[float]) -> dict:
