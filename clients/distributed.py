@@ -87,8 +87,8 @@ class DistributedCell:
             "plant": ["plant", *common, "--mode", mode, "--seed", str(seed),
                       *([] if noise else ["--no-noise"]), *([] if mismatch else ["--no-mismatch"])],
             "service": ["serve", *common, *(["--autostart"] if autostart else [])],
-            **{f"robot/{a}": ["robot", a, *common, "--hold-after", "1.0" if mode == "lockstep" else "0.05"]
-               for a in self.arms},
+            **{f"robot/{a}": ["robot", a, *common, "--mode", mode,
+                              "--hold-after", "1.0" if mode == "lockstep" else "0.1"] for a in self.arms},
         }
         for role, more in (extra or {}).items():
             args[role] = args[role] + more

@@ -67,6 +67,7 @@ class ServiceProcess:
         self.events: list[str] = []
         self.latency_us: list[float] = []
         self.status_sequence = 0
+        self.last_record = None
         self._last_phase = None
 
     # ---- messages
@@ -102,6 +103,7 @@ class ServiceProcess:
         for k in live:
             publishers[k].put(encode(Kind.ARM_SETPOINT, tick, t, k, **setpoints[k].wire()), attachment=send_time())
         self.cycles += 1
+        self.last_record = record
         if self.config.record is not None:
             self.rows.append({"tick": tick, "t": t, **record.columns()})
 
@@ -118,8 +120,17 @@ class ServiceProcess:
             "cycles": self.cycles, "last_tick": self.last_tick, "loop": self.meter.report(),
             "qp": {"solves": c.solves, "failures": c.failures, "fallbacks": c.fallbacks, "fast_path": c.fast},
             "refused": dict(self.decoder.refused), "state_latency_us": latency_stats(self.latency_us),
-            "events": self.events[-10:],
+            "events": self.events[-10:], "forces": self._forces(),
         }
+
+    def _forces(self) -> dict | None:
+        """The last cycle's forces [N]: squeeze desired and measured, the object's z wrench, F_e estimate."""
+        r = self.last_record
+        if r is None:
+            return None
+        return {"squeeze_desired": float(r.squeeze_desired), "squeeze_measured": float(r.squeeze_measured),
+                "object_force_z": float(r.object_wrench[2]), "env_estimate": [float(v) for v in r.env_estimate[:3]],
+                "grasp_command_z": [float(w[2]) for w in r.grasp_command]}
 
     def status_message(self) -> bytes:
         s = self.service

@@ -434,6 +434,8 @@ def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: 
                     progress=lambda t, phase: status.update(f"task {config.name}, {mode}: t = {t:.2f} s, {phase}"))
     except LaunchError as err:
         fail(str(err))
+    except KeyboardInterrupt:
+        fail(f"interrupted: the cell was stopped in order (service, robot controllers, plant); logs in {folder}")
     run_dir, summary = write_run(result, out, name)
     summary["distributed"] = {"mode": mode, "wall_s": processes["wall_s"], "plant": processes["plant"],
                               "exit_codes": processes["exit_codes"]}

@@ -105,18 +105,22 @@ def register(app: typer.Typer) -> None:
         multicast: Multicast = None,
         hold_after: Annotated[float, typer.Option(help="[s] without a setpoint before the safe hold",
                                                   min=0.002, max=60.0)] = 1.0,
+        mode: Annotated[str, typer.Option(help="lockstep (answer each setpoint) or realtime (answer each sensor "
+                                               "frame with the newest setpoint)")] = "lockstep",
         record: Record = None,
     ) -> None:
         """One arm's controller (eqs. 14-15): sensor frames and setpoints in, arm state and torques out."""
         from clients.robot.node import RobotNodeConfig, main
 
+        if mode not in ("lockstep", "realtime"):
+            _fail(f"mode must be lockstep or realtime, got {mode!r}")
         config = _task(task)
         names = ("sv3x", "up6")
         if arm not in names:
             _fail(f"arm must be one of {', '.join(names)}, got {arm!r}")
         _run_process(main, RobotNodeConfig(task=config, arm=arm, cell=cell,
                                            endpoints=endpoints(listen, connect, multicast), hold_after=hold_after,
-                                           record=record))
+                                           record=record, mode=mode))
 
     @app.command("serve")
     def serve_cmd(
@@ -252,18 +256,20 @@ def _ask_service(cell, connect, multicast, name, payload, timeout) -> dict:
 
 def _status_table(cell: str, answers: list[dict]) -> Table:
     table = Table(title=f"cell {cell}")
-    for col in ("process", "pid", "state / phase", "rate [1/s]", "errors", "counters"):
+    for col in ("process", "pid", "state / phase", "rate [1/s]", "errors", "forces [N] / counters"):
         table.add_column(escape(col))
     for a in sorted(answers, key=lambda a: a.get("role", "")):
         role = a.get("role", "?")
         if "error" in a:
             table.add_row(role, "", "error", "", escape(a["error"]), "")
         elif role == "service":
-            qp = a["qp"]
+            qp, f = a["qp"], a.get("forces")
+            forces = (f"squeeze {f['squeeze_measured']:.2f} (wants {f['squeeze_desired']:.2f}), "
+                      f"F_e est z {f['env_estimate'][2]:.2f}; " if f else "")
             table.add_row(role, str(a["pid"]), f"{a['state']} / {a['phase']} ({a['task_time_s']:.2f} s)",
                           f"{a['loop']['cycles_per_s']:.0f}", escape(a["stop_reason"] or "-"),
-                          f"QP {qp['solves']} solves, {qp['failures']} failures, {qp['fallbacks']} fallbacks; "
-                          f"mode {a['mode']}")
+                          f"{forces}QP {qp['solves']} solves, {qp['failures']} failures, {qp['fallbacks']} "
+                          f"fallbacks; mode {a['mode']}")
         elif role == "plant":
             table.add_row(role, str(a["pid"]), f"{a['mode']} t = {a['sim_time_s']:.2f} s",
                           f"{a['loop']['cycles_per_s']:.0f}", f"misses {a['misses']} late {a['late']}",

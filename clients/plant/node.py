@@ -177,6 +177,16 @@ def _lockstep(proc: PlantProcess, inbox: Inbox, stop, publishers: list, cell: st
 
 
 def _realtime(proc: PlantProcess, inbox: Inbox, stop, publishers: list, cell: str, period: float) -> None:
+    # the first tick in lockstep: the wall clock starts once every arm has answered once
+    proc.publish_frame(publishers)
+    deadline = time.monotonic() + proc.config.startup_timeout
+    while not proc.complete() and not stop.is_set() and time.monotonic() < deadline:
+        item = inbox.get(timeout=0.1)
+        if item is not None:
+            _handle(proc, item, cell)
+    if stop.is_set():
+        return
+    proc.step()
     next_tick = time.monotonic()
     while not stop.is_set() and proc.frame.time < proc.config.max_seconds:
         published = time.monotonic()

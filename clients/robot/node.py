@@ -1,6 +1,11 @@
 """One robot controller as a process (`tandem robot ARM`): sensor frames in, arm state out, setpoints in,
 torques out, over Zenoh.
 
+lockstep: the torques of tick k answer the service's setpoint of tick k.
+realtime: every sensor frame is answered at once with torques from the newest
+setpoint (the arm's own loop keeps the plant's 1 kHz whatever the service's
+rate); how many ticks old that setpoint was is counted.
+
 Safe hold: when no setpoint answers a state within `hold_after` [s], or on
 SIGTERM, the controller holds its grasp frame where it is with the last
 commanded grasp wrench (so the box keeps its share of support and its
@@ -15,6 +20,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -40,6 +46,7 @@ class RobotNodeConfig:
     hold_after: float = 1.0
     record: Path | None = None
     period: float = 0.001
+    mode: Literal["lockstep", "realtime"] = "lockstep"
 
 
 class RobotProcess:
@@ -57,18 +64,22 @@ class RobotProcess:
         self.setpoints = Decoder(Kind.ARM_SETPOINT)
         self.tick = -1  # of the last sensor frame
         self.time = 0.0
-        self.awaiting_since: float | None = None  # wall time the state of self.tick went out, unanswered
+        self.answered = -1  # the tick of the last torques sent
+        self.silent_since: float | None = None  # wall time since which a setpoint is awaited
         self.hold: ArmSetpoint | None = None
         self.hold_reason: str | None = None
         self.last_wrench = np.zeros(6)
         self.late = 0
         self.commands = 0
+        self.setpoint: ArmSetpoint | None = None  # realtime: the newest one
+        self.setpoint_tick = -1
+        self.setpoint_age: list[int] = []  # realtime: ticks between a setpoint and the frame it is applied to
         self.sensor_latency_us: list[float] = []  # plant -> this controller [us]
         self.setpoint_latency_us: list[float] = []  # service -> this controller [us]
         self.meter = LoopMeter()
 
     def on_sensors(self, payload: bytes, sent_ns: int | None):
-        """The arm state to publish (and, holding, the torques at once), or None for a refused frame."""
+        """The arm state to publish and the torques to send at once (or None), or (None, None) if refused."""
         msg = self.sensors.decode(payload)
         if msg is None or msg.arm != self.index:
             return None, None
@@ -78,12 +89,16 @@ class RobotProcess:
         self.tick, self.time = msg.sequence, msg.sim_time
         state = self.controller.state_from(v["q"], v["dq"], v["wrench_sensor"])
         if self.hold is not None:
-            return state, self.controller.command(self.hold)
-        self.awaiting_since = time.monotonic()
+            return state, self._answer(self.hold)
+        if self.config.mode == "realtime" and self.setpoint is not None:
+            self.setpoint_age.append(self.tick - self.setpoint_tick)
+            return state, self._answer(self.setpoint)
+        if self.silent_since is None:
+            self.silent_since = time.monotonic()
         return state, None
 
     def on_setpoint(self, payload: bytes, sent_ns: int | None):
-        """Torques for a setpoint, or None (refused, holding, or no sensor frame yet)."""
+        """Torques to send for a setpoint, or None (refused, holding, no frame yet, or the frame answered)."""
         msg = self.setpoints.decode(payload)
         if msg is None or msg.arm != self.index or self.hold is not None or self.tick < 0:
             return None
@@ -93,21 +108,35 @@ class RobotProcess:
             self.late += 1  # real time: the setpoint of an older tick, applied to the newest state
         setpoint = ArmSetpoint.from_wire(msg.values)
         self.last_wrench = setpoint.wrench
-        self.awaiting_since = None
+        if self.config.mode == "realtime":
+            self.setpoint, self.setpoint_tick = setpoint, msg.sequence
+            self.silent_since = time.monotonic()  # the safe hold counts from the newest setpoint
+            return self._answer(setpoint) if self.answered < self.tick else None
+        self.silent_since = None
+        return self._answer(setpoint)
+
+    def _answer(self, setpoint: ArmSetpoint) -> np.ndarray:
+        """Torques for the current frame from `setpoint` (eqs. 14-15)."""
+        self.answered = self.tick
         self.commands += 1
         self.meter.tick()
         return self.controller.command(setpoint)
 
     def start_hold(self, reason: str) -> np.ndarray | None:
-        """Enter the safe hold at the current pose; torques for the unanswered tick, if one is waiting."""
+        """Enter the safe hold at the current pose; torques for the current frame if it is unanswered."""
         if self.hold is None:
             arm = self.controller.model
             self.hold = ArmSetpoint(arm.pose.copy(), np.zeros(6), np.zeros(6), self.last_wrench.copy())
             self.hold_reason = reason
-        if self.awaiting_since is not None and self.tick >= 0:
-            self.awaiting_since = None
-            return self.controller.command(self.hold)
+        self.silent_since = None
+        if 0 <= self.tick and self.answered < self.tick:
+            return self._answer(self.hold)
         return None
+
+    def hold_due(self) -> bool:
+        """The setpoints have been silent for hold_after (lockstep: since the unanswered state went out)."""
+        return (self.hold is None and self.silent_since is not None
+                and time.monotonic() - self.silent_since >= self.config.hold_after)
 
     def status(self) -> dict:
         return {
@@ -116,6 +145,8 @@ class RobotProcess:
             "hold_reason": self.hold_reason, "torque_saturated_cycles": self.controller.saturated,
             "refused": dict(self.sensors.refused + self.setpoints.refused),
             "loop": self.meter.report(),
+            "mode": self.config.mode,
+            "setpoint_age_ticks": latency_stats(self.setpoint_age) if self.setpoint_age else None,
             "sensor_latency_us": latency_stats(self.sensor_latency_us),
             "setpoint_latency_us": latency_stats(self.setpoint_latency_us),
         }
@@ -157,16 +188,16 @@ def main(config: RobotNodeConfig, ready=None) -> int:
                     torques = proc.start_hold("stopping")
                     if torques is not None:
                         send_torques(torques)
-                timeout = config.hold_after if proc.awaiting_since is None else max(
-                    0.0, proc.awaiting_since + config.hold_after - time.monotonic())
+                timeout = config.hold_after if proc.silent_since is None else max(
+                    0.0, proc.silent_since + config.hold_after - time.monotonic())
                 if exit_at is not None:
                     timeout = min(timeout, max(0.0, exit_at - time.monotonic()))
                 item = inbox.get(timeout=timeout)
+                if proc.hold_due():
+                    torques = proc.start_hold(f"no setpoint for {config.hold_after:g} s after tick {proc.tick}")
+                    if torques is not None:
+                        send_torques(torques)
                 if item is None:
-                    if proc.awaiting_since is not None and time.monotonic() - proc.awaiting_since >= config.hold_after:
-                        torques = proc.start_hold(f"no setpoint for {config.hold_after:g} s after tick {proc.tick}")
-                        if torques is not None:
-                            send_torques(torques)
                     continue
                 tag, payload, sent = item
                 if tag == "sensors":

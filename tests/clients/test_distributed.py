@@ -138,6 +138,10 @@ def test_operator_verbs_on_real_processes(tmp_path):
             later = _wait(lambda: (s := _status(session, cell, "service"))["cycles"] > first["cycles"] + 100 and s,
                           60.0, "more cycles")
             assert later["task_time_s"] == first["task_time_s"], "paused, the task clock stands still"
+            assert later["forces"]["squeeze_desired"] > 0.0, "the status carries the forces"
+            monitor = subprocess.run([*cli, "monitor", "--cell", "ops", "--seconds", "1", *connect],
+                                     capture_output=True, text=True, timeout=60)
+            assert monitor.returncode == 0 and "robot/up6" in monitor.stdout and "squeeze" in monitor.stdout
             refused = query(session, "tandem/ops/service/query/command", {"command": "start"})[0]
             assert "cannot start: the task is paused" in refused["error"]
             assert query(session, "tandem/ops/service/query/command", {"command": "resume"})[0]["state"] == "running"
