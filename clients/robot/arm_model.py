@@ -19,7 +19,6 @@ from scipy.linalg.lapack import dgesv
 from models.arms import GRAVITY, ArmSpec
 from models.errors import ModelError
 from models.mjcf import arm_mjcf
-from models.so3 import cross
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
@@ -48,9 +47,11 @@ class ArmModel:
         self.model = load_pinocchio(spec)
         self.data = self.model.createData()
         self.world_T_base = np.array(world_T_base, dtype=float)
-        self._rot = self.world_T_base[:3, :3]
-        self._rot6 = np.kron(np.eye(2), self._rot)
-        self.model.gravity.linear = self._rot.T @ np.array([0.0, 0.0, -GRAVITY])
+        # the mounting goes into the model (joint 1's placement): Pinocchio's world is then the cell's, and
+        # every pose, Jacobian and acceleration comes out in world axes with no rotation of ours per cycle
+        mount = pin.SE3(self.world_T_base[:3, :3].copy(), self.world_T_base[:3, 3].copy())
+        self.model.jointPlacements[1] = mount * self.model.jointPlacements[1]
+        self.model.gravity.linear = np.array([0.0, 0.0, -GRAVITY])
         prefix = f"{spec.name}/"
         self.grasp_frame = self.model.getFrameId(f"{prefix}grasp")
         self.flange_frame = self.model.getFrameId(f"{prefix}flange")
@@ -61,6 +62,9 @@ class ArmModel:
         self.grasp_in_flange = np.array([0.0, 0.0, spec.claw.length if claw_length is None else claw_length])
         self.q = np.zeros(self.model.nq)
         self.dq = np.zeros(self.model.nv)
+        self._claw_com = tuple(float(v) for v in self.claw_com_flange)
+        self._grasp_point = tuple(float(v) for v in self.grasp_in_flange)
+        self._zero_v = np.zeros(self.model.nv)
 
     def update(self, q: np.ndarray, dq: np.ndarray) -> None:
         """Compute everything for joint angles q [rad] and rates dq [rad/s]."""
@@ -70,29 +74,26 @@ class ArmModel:
             raise ModelError(f"q and dq must have {self.model.nq} entries each")
         self.q, self.dq = q, dq
         m, d = self.model, self.data
-        pin.forwardKinematics(m, d, q, dq, np.zeros(m.nv))
+        pin.forwardKinematics(m, d, q, dq, self._zero_v)
         pin.computeJointJacobians(m, d, q)
         pin.updateFramePlacements(m, d)
         pin.crba(m, d, q)
         pin.nonLinearEffects(m, d, q, dq)
         self.mass_matrix = d.M.copy()  # Pinocchio 4 fills the whole matrix (the model check compares it)
         self.bias = d.nle.copy()
-        jac_base = pin.getFrameJacobian(m, d, self.grasp_frame, _LWA)
-        self.jacobian = self._rot6 @ jac_base
-        acc = pin.getFrameClassicalAcceleration(m, d, self.grasp_frame, _LWA)
-        self.jdot_dq = self._rot6 @ np.concatenate([acc.linear, acc.angular])
+        self.jacobian = pin.getFrameJacobian(m, d, self.grasp_frame, _LWA)
+        self.jdot_dq = pin.getFrameClassicalAcceleration(m, d, self.grasp_frame, _LWA).vector
         self.twist = self.jacobian @ dq
-        oMf = d.oMf[self.grasp_frame]
-        self.pose = self.world_T_base @ oMf.homogeneous
-        self.flange_pose = self.world_T_base @ d.oMf[self.flange_frame].homogeneous
+        self.pose = d.oMf[self.grasp_frame].homogeneous
+        self.flange_pose = d.oMf[self.flange_frame].homogeneous
         self._op = None
 
     def update_kinematics(self, q: np.ndarray) -> None:
         """Only the poses (pose, flange_pose) for joint angles q [rad]: for evaluating logs, not for control."""
         m, d = self.model, self.data
         pin.framesForwardKinematics(m, d, np.asarray(q, dtype=float))
-        self.pose = self.world_T_base @ d.oMf[self.grasp_frame].homogeneous
-        self.flange_pose = self.world_T_base @ d.oMf[self.flange_frame].homogeneous
+        self.pose = d.oMf[self.grasp_frame].homogeneous
+        self.flange_pose = d.oMf[self.flange_frame].homogeneous
 
     def _operational(self) -> tuple[np.ndarray, np.ndarray]:
         if self._op is None:
@@ -139,14 +140,19 @@ class ArmModel:
         frame. The claw is taken as static: its weight is removed, its inertial
         forces are neglected (0.4-0.6 kg at the accelerations of this task).
         """
-        rot = self.flange_pose[:3, :3]
-        gravity_flange = -GRAVITY * self.claw_mass * rot[2]  # rot.T @ (0, 0, -m g)
-        force = gravity_flange - wrench_sensor[:3]
-        torque_grasp = cross(self.claw_com_flange, gravity_flange) - wrench_sensor[3:] - cross(self.grasp_in_flange, force)
-        out = np.empty(6)
-        out[:3] = rot @ force
-        out[3:] = rot @ torque_grasp
-        return out
+        # on Python floats: a dozen numpy calls on 3-vectors cost four times the arithmetic
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = self.flange_pose[:3, :3].ravel().tolist()
+        w0, w1, w2, w3, w4, w5 = wrench_sensor.tolist()
+        mg = GRAVITY * self.claw_mass
+        gx, gy, gz = -mg * r20, -mg * r21, -mg * r22  # the claw's weight in the flange frame, R^T (0, 0, -m g)
+        fx, fy, fz = gx - w0, gy - w1, gz - w2
+        cx, cy, cz = self._claw_com
+        lx, ly, lz = self._grasp_point
+        tx = (cy * gz - cz * gy) - w3 - (ly * fz - lz * fy)  # c x g - sensor torque - l x f
+        ty = (cz * gx - cx * gz) - w4 - (lz * fx - lx * fz)
+        tz = (cx * gy - cy * gx) - w5 - (lx * fy - ly * fx)
+        return np.array([r00 * fx + r01 * fy + r02 * fz, r10 * fx + r11 * fy + r12 * fz, r20 * fx + r21 * fy + r22 * fz,
+                         r00 * tx + r01 * ty + r02 * tz, r10 * tx + r11 * ty + r12 * tz, r20 * tx + r21 * ty + r22 * tz])
 
     def torques_for_wrench(self, wrench_world: np.ndarray) -> np.ndarray:
         """Joint torques [N m] that apply `wrench_world` at the grasp frame: J^T F."""
