@@ -35,22 +35,36 @@ def decompose(object_pose_s: np.ndarray, object_twist_s: np.ndarray, object_acc_
     the grasp damps that motion itself; up to 1 for a grasp through contacts, which would bounce).
     """
     correction = object_pose_s @ inverse_transform(object_pose)
-    center, measured_center = object_pose_s[:3, 3], object_pose[:3, 3]
-    v_s, w_s = object_twist_s[:3], object_twist_s[3:]
-    v_m, w_m = object_twist[:3], object_twist[3:]
-    a, alpha = object_acc_s[:3], object_acc_s[3:]
+    # the 3-vector algebra on Python floats: this runs for every arm every cycle
+    cx, cy, cz = object_pose_s[:3, 3].tolist()
+    mx, my, mz = object_pose[:3, 3].tolist()
+    vsx, vsy, vsz, wsx, wsy, wsz = object_twist_s.tolist()
+    vmx, vmy, vmz, wmx, wmy, wmz = object_twist.tolist()
+    ax, ay, az, bx, by, bz = object_acc_s.tolist()
     keep = 1.0 - relative_damping
     out = []
     for grasp, grasp_twist in zip(grasp_poses, grasp_twists):
         pose = correction @ grasp
-        r = pose[:3, 3] - center
-        twist = np.empty(6)
-        # the expected field at the new grasp point, plus the kept share of the arm's motion relative to the
-        # measured object: grasp_twist - [v_m + w_m x (p - c_m); w_m]
-        twist[:3] = v_s + cross(w_s, r) + keep * (grasp_twist[:3] - v_m - cross(w_m, grasp[:3, 3] - measured_center))
-        twist[3:] = w_s + keep * (grasp_twist[3:] - w_m)
-        acc = np.empty(6)
-        acc[:3] = a + cross(alpha, r) + cross(w_s, cross(w_s, r))
-        acc[3:] = alpha
+        px, py, pz = pose[:3, 3].tolist()
+        rx, ry, rz = px - cx, py - cy, pz - cz
+        gx, gy, gz = grasp[:3, 3].tolist()
+        qx, qy, qz = gx - mx, gy - my, gz - mz
+        tvx, tvy, tvz, twx, twy, twz = grasp_twist.tolist()
+        # expected field at the new grasp point, w_s x r, plus the kept share of the arm's motion relative to
+        # the measured object, grasp_twist - [v_m + w_m x q; w_m]
+        twist = np.array([
+            vsx + (wsy * rz - wsz * ry) + keep * (tvx - vmx - (wmy * qz - wmz * qy)),
+            vsy + (wsz * rx - wsx * rz) + keep * (tvy - vmy - (wmz * qx - wmx * qz)),
+            vsz + (wsx * ry - wsy * rx) + keep * (tvz - vmz - (wmx * qy - wmy * qx)),
+            wsx + keep * (twx - wmx), wsy + keep * (twy - wmy), wsz + keep * (twz - wmz),
+        ])
+        # a + alpha x r + w x (w x r)
+        ux, uy, uz = wsy * rz - wsz * ry, wsz * rx - wsx * rz, wsx * ry - wsy * rx
+        acc = np.array([
+            ax + (by * rz - bz * ry) + (wsy * uz - wsz * uy),
+            ay + (bz * rx - bx * rz) + (wsz * ux - wsx * uz),
+            az + (bx * ry - by * rx) + (wsx * uy - wsy * ux),
+            bx, by, bz,
+        ])
         out.append((pose, twist, acc))
     return out
