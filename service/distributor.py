@@ -76,7 +76,7 @@ class LoadDistributor:
             q += [1.0 / c] * 3 + [1.0 / (c * TORQUE_LEVER**2)] * 3
         self.Q = np.array(q)
         self._capacity = [np.r_[[f] * 3, [f * TORQUE_LEVER] * 3] for f in self.capacity_force]
-        self._capacity_array = np.array(self._capacity)
+        self._capacity_flat = np.concatenate(self._capacity).tolist()
         self._moment_rows = np.zeros((4 * (self.n - 1), 6 * self.n))  # A_int's rows that do not move
         for k in range(self.n - 1):
             a, b = 6 * k, 6 * k + 6
@@ -111,14 +111,21 @@ class LoadDistributor:
         return free
 
     def _fits(self, states: list[ArmState], x: np.ndarray) -> bool:
-        """x keeps every capacity and torque limit with the fast path's margin (no friction rows)."""
-        wrenches = x.reshape(self.n, 6)
-        if not (np.abs(wrenches) * (1.0 + FAST_PATH_MARGIN) + FAST_PATH_MARGIN <= self._capacity_array).all():
+        """x keeps every capacity and torque limit with the fast path's margin (no friction rows).
+
+        The comparisons on Python floats: two dozen numpy calls on 6-vectors cost more than the arithmetic.
+        """
+        m = FAST_PATH_MARGIN
+        xs = x.tolist()
+        if any(abs(v) * (1.0 + m) + m > c for v, c in zip(xs, self._capacity_flat)):
             return False
-        torques = np.einsum("kij,kj->ki", np.array([s.torque_map for s in states]), wrenches)
-        slack = FAST_PATH_MARGIN * (1.0 + np.abs(torques))
-        return bool((torques + slack <= np.array([s.torque_high for s in states])).all()
-                    and (torques - slack >= np.array([s.torque_low for s in states])).all())
+        for i, state in enumerate(states):
+            torques = (state.torque_map @ x[6 * i : 6 * i + 6]).tolist()
+            for t, lo, hi in zip(torques, state.torque_low.tolist(), state.torque_high.tolist()):
+                slack = m * (1.0 + abs(t))
+                if t + slack > hi or t - slack < lo:
+                    return False
+        return True
 
     def limits(self, states: list[ArmState]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """C, l, u of every arm: capacity box, torque headroom, and the friction pyramid if frictional.

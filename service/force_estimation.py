@@ -16,13 +16,24 @@ from __future__ import annotations
 import numpy as np
 
 from models.arms import GRAVITY
-from models.so3 import cross
 
 
 def object_bias(mass: float, inertia_world: np.ndarray, angular_velocity: np.ndarray) -> np.ndarray:
     """C_o = [-m g; w x (I w)] with g = (0, 0, -9.81) m/s^2 (the paper's eq. 7)."""
-    w = angular_velocity
-    return np.concatenate([[0.0, 0.0, mass * GRAVITY], cross(w, inertia_world @ w)])
+    wx, wy, wz = angular_velocity.tolist()
+    i = inertia_world.ravel().tolist()
+    ix, iy, iz = i[0] * wx + i[1] * wy + i[2] * wz, i[3] * wx + i[4] * wy + i[5] * wz, i[6] * wx + i[7] * wy + i[8] * wz
+    return np.array([0.0, 0.0, mass * GRAVITY, wy * iz - wz * iy, wz * ix - wx * iz, wx * iy - wy * ix])
+
+
+def world_inertia(rotation: np.ndarray, inertia_body: np.ndarray, isotropic: bool) -> np.ndarray:
+    """R I_body R^T [kg m^2]; an isotropic inertia (the cubic box's) is the same in every frame."""
+    return inertia_body if isotropic else rotation @ inertia_body @ rotation.T
+
+
+def is_isotropic(inertia_body: np.ndarray) -> bool:
+    """A multiple of the identity: R I R^T = I for every rotation."""
+    return bool(np.allclose(inertia_body, inertia_body[0, 0] * np.eye(3), rtol=0.0, atol=0.0))
 
 
 def object_inertia_times(mass: float, inertia_world: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -40,6 +51,7 @@ class FiniteDifference:
         if variant not in ("eq5", "eq6"):
             raise ValueError(f"variant must be 'eq5' or 'eq6', got {variant!r}")
         self.period, self.mass, self.inertia_body, self.variant = period, mass, inertia_body, variant
+        self._isotropic = is_isotropic(np.asarray(inertia_body, dtype=float))
         self.reset()
 
     def reset(self) -> None:
@@ -61,7 +73,7 @@ class FiniteDifference:
 
     def update(self, pose6: np.ndarray, twist: np.ndarray, rotation: np.ndarray, object_wrench: np.ndarray) -> np.ndarray:
         """F_e estimate from eq. (7): M_o a_hat + C_o - W F_C."""
-        inertia = rotation @ self.inertia_body @ rotation.T
+        inertia = world_inertia(rotation, self.inertia_body, self._isotropic)
         acc = self.acceleration(pose6, twist)
         return object_inertia_times(self.mass, inertia, acc) + object_bias(self.mass, inertia, twist[3:]) - object_wrench
 
@@ -95,6 +107,7 @@ class MomentumObserver:
 
     def __init__(self, period: float, mass: float, inertia_body: np.ndarray, gain: float = 50.0):
         self.period, self.mass, self.inertia_body, self.gain = period, mass, inertia_body, gain
+        self._isotropic = is_isotropic(np.asarray(inertia_body, dtype=float))
         self._weight = np.array([0.0, 0.0, mass * GRAVITY, 0.0, 0.0, 0.0])
         self.reset()
 
@@ -104,7 +117,7 @@ class MomentumObserver:
         self._r = np.zeros(6)
 
     def update(self, pose6, twist, rotation, object_wrench):
-        inertia = rotation @ self.inertia_body @ rotation.T
+        inertia = world_inertia(rotation, self.inertia_body, self._isotropic)
         p = object_inertia_times(self.mass, inertia, twist)
         if self._p0 is None:
             self._p0 = p

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from models.so3 import exp, rotation_error
-from service.force_estimation import object_bias, object_inertia_times
+from service.force_estimation import is_isotropic, object_bias, object_inertia_times, world_inertia
 from service.planner import Reference
 
 
@@ -66,6 +66,7 @@ class HybridImpedanceController:
         self.k_d = np.asarray(target_stiffness, dtype=float)
         self.mass = mass
         self.inertia_body = np.asarray(inertia_body, dtype=float)
+        self._isotropic = is_isotropic(self.inertia_body)
         self.pose_s = np.eye(4)
         self.twist_s = np.zeros(6)
         self.last_error = np.zeros(6)  # r_o^d - r_o of the last update [m, rad]
@@ -87,6 +88,6 @@ class HybridImpedanceController:
         pose_s[:3, 3] += dt * self.twist_s[:3]
         pose_s[:3, :3] = exp(dt * self.twist_s[3:]) @ pose_s[:3, :3]
         self.pose_s = pose_s
-        inertia = pose[:3, :3] @ self.inertia_body @ pose[:3, :3].T
+        inertia = world_inertia(pose[:3, :3], self.inertia_body, self._isotropic)
         wrench = object_inertia_times(self.mass, inertia, acc) + object_bias(self.mass, inertia, twist[3:]) - env_estimate
         return HICOutput(pose_s, self.twist_s.copy(), acc, wrench)

@@ -161,3 +161,37 @@ def test_kkt_residuals_detect_a_wrong_answer():
     sol = result.stages[0]
     sol.x = sol.x + 0.1
     assert kkt_residuals(result.problems[0], sol)["dual"] > 1e-3
+
+
+@pytest.mark.parametrize("limit", ["torque_high", "torque_low", "capacity"])
+def test_the_fast_path_gives_way_to_the_solver_when_a_limit_would_bind(limit):
+    """The distributor's own limit check: an answer past one torque or capacity limit is never fast."""
+    wrench = np.array([0.0, 0.0, 13.0, 0.0, 0.0, 0.0])
+    target = np.array([10.0, 0.0, 0.0, 0.0])
+    dist = _distributor()
+    free, result, _ = dist.distribute(_states(), CENTER, wrench, target, "hic_first")
+    assert result.fast_path
+    states = _states()
+    capacities = (3.0, 6.0)
+    if limit == "capacity":
+        # the SV3X may carry less than the z force the free answer gives it
+        capacities = (0.9 * abs(free[0, 2]) / 9.81, 6.0)
+    else:
+        k = 0 if limit == "torque_high" else 1
+        j = int(np.argmax(np.abs(free[k])))
+        value = free[k, j]
+        high, low = 500.0 * np.ones(6), -500.0 * np.ones(6)
+        if limit == "torque_high":
+            high[j] = 0.9 * value if value > 0 else 500.0
+            low[j] = -500.0 if value > 0 else 1.1 * value
+        else:
+            low[j] = 0.9 * value if value < 0 else -500.0
+            high[j] = 500.0 if value < 0 else 1.1 * value
+        # unit torque map: each limit applies to the grasp wrench component itself
+        s = states[k]
+        states[k] = ArmState(s.pose, s.twist, s.wrench, s.torque_map, low, high)
+    dist = _distributor(capacities=capacities)
+    x, result, _ = dist.distribute(states, CENTER, wrench, target, "hic_first")
+    assert not result.fast_path and result.ok
+    c, lo, hi = dist.limits(states)
+    assert np.all(c @ x.ravel() <= hi + 1e-6) and np.all(c @ x.ravel() >= lo - 1e-6)
