@@ -67,6 +67,8 @@ class HybridImpedanceController:
         self.mass = mass
         self.inertia_body = np.asarray(inertia_body, dtype=float)
         self._isotropic = is_isotropic(self.inertia_body)
+        self._s = np.diagonal(self.S).tolist()
+        self._m, self._b, self._k = self.m_d.tolist(), self.b_d.tolist(), self.k_d.tolist()
         self.pose_s = np.eye(4)
         self.twist_s = np.zeros(6)
         self.last_error = np.zeros(6)  # r_o^d - r_o of the last update [m, rad]
@@ -78,10 +80,19 @@ class HybridImpedanceController:
 
     def update(self, ref: Reference, pose: np.ndarray, twist: np.ndarray, env_estimate: np.ndarray) -> HICOutput:
         """One cycle: eq. (4), its integration, and eq. (8)."""
-        error = np.concatenate([ref.position - pose[:3, 3], rotation_error(ref.rotation, pose[:3, :3])])
+        error = np.empty(6)
+        error[:3] = ref.position - pose[:3, 3]
+        error[3:] = rotation_error(ref.rotation, pose[:3, :3])
         self.last_error = error
-        acc = expected_acceleration(self.S, self.m_d, self.b_d, self.k_d, ref.accel6, ref.twist, error, twist,
-                                    ref.env_force, env_estimate)
+        # eq. (4) per direction, on Python floats (expected_acceleration is the same on arrays)
+        ref_acc = [*ref.acceleration.tolist(), *ref.angular_acceleration.tolist()]
+        ref_twist = [*ref.velocity.tolist(), *ref.angular_velocity.tolist()]
+        acc = np.array([
+            s * a + (fe - (1.0 - s) * fd + b * (s * rv - v) + k * (s * e)) / m
+            for s, m, b, k, a, rv, e, v, fd, fe in zip(self._s, self._m, self._b, self._k, ref_acc, ref_twist,
+                                                       error.tolist(), twist.tolist(), ref.env_force.tolist(),
+                                                       env_estimate.tolist())
+        ])
         dt = self.period
         self.twist_s = self.twist_s + dt * acc
         pose_s = self.pose_s.copy()

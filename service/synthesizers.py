@@ -7,7 +7,7 @@ from functools import lru_cache
 import numpy as np
 
 from models.grasp import grasp_matrix, internal_map, squeeze_directions
-from models.so3 import cross, exp, inverse_transform, log
+from models.so3 import exp, inverse_transform, log
 
 
 def synthesize_motion(grasp_poses: list[np.ndarray], box_T_grasps: list[np.ndarray],
@@ -33,11 +33,18 @@ def synthesize_motion(grasp_poses: list[np.ndarray], box_T_grasps: list[np.ndarr
     pose = np.eye(4)
     pose[:3, :3] = r0 @ exp(mean_rv / n)
     pose[:3, 3] = position
-    twist = np.zeros(6)
+    # the twist at the centre: the mean of each grasp's twist moved there (v + w x (c - p)), on floats
+    cx, cy, cz = position.tolist()
+    vx = vy = vz = wx = wy = wz = 0.0
     for t, g in zip(grasp_twists, grasp_poses):
-        twist[:3] += t[:3] + cross(t[3:], position - g[:3, 3])
-        twist[3:] += t[3:]
-    return pose, twist / n
+        tvx, tvy, tvz, twx, twy, twz = t.tolist()
+        px, py, pz = g[:3, 3].tolist()
+        dx, dy, dz = cx - px, cy - py, cz - pz
+        vx += tvx + (twy * dz - twz * dy)
+        vy += tvy + (twz * dx - twx * dz)
+        vz += tvz + (twx * dy - twy * dx)
+        wx, wy, wz = wx + twx, wy + twy, wz + twz
+    return pose, np.array([vx / n, vy / n, vz / n, wx / n, wy / n, wz / n])
 
 
 @lru_cache(maxsize=8)
