@@ -93,22 +93,25 @@ class PathPlanner:
         self.env_force = np.zeros(6) if env_force is None else np.asarray(env_force, dtype=float)
         self.duration = max((m.start + m.duration for m in moves), default=0.0)
         self._zero3 = np.zeros(3)
+        self._displacements = [tuple(float(x) for x in m.displacement) for m in moves]
 
     def reference(self, t: float) -> Reference:
         """The reference at time t [s] after the path's start (before: at rest at the origin)."""
-        p = self.origin.copy()
-        v = np.zeros(3)
-        a = np.zeros(3)
-        for m in self.moves:
+        p = self.origin.tolist()
+        v = [0.0, 0.0, 0.0]
+        a = [0.0, 0.0, 0.0]
+        for m, d in zip(self.moves, self._displacements):  # on Python floats: a handful of moves a cycle
             if t <= m.start:
                 continue
             s, ds, dds = _min_jerk((t - m.start) / m.duration)
-            p += s * m.displacement
-            v += ds / m.duration * m.displacement
-            a += dds / m.duration**2 * m.displacement
-        weight = np.array([0.0, 0.0, self.mass * GRAVITY])
-        wrench = np.concatenate([self.mass * a + weight, self._zero3])  # C_o for a non-rotating object
-        return Reference(p, v, a, self.rotation, self._zero3, self._zero3, wrench, self.env_force)
+            ds, dds = ds / m.duration, dds / m.duration**2
+            for i in range(3):
+                p[i] += s * d[i]
+                v[i] += ds * d[i]
+                a[i] += dds * d[i]
+        wrench = np.array([self.mass * a[0], self.mass * a[1], self.mass * (a[2] + GRAVITY), 0.0, 0.0, 0.0])
+        return Reference(np.array(p), np.array(v), np.array(a), self.rotation, self._zero3, self._zero3, wrench,
+                         self.env_force)
 
     def max_speed(self, samples: int = 4000) -> float:
         """Largest reference speed [m/s] over the path, sampled."""
