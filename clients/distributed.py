@@ -70,7 +70,8 @@ class DistributedCell:
 
     def __init__(self, task: TaskConfig, folder: Path, cell: str = "cell", mode: str = "lockstep",
                  noise: bool = True, mismatch: bool = True, seed: int = 0, autostart: bool = True,
-                 extra: dict[str, list[str]] | None = None):
+                 extra: dict[str, list[str]] | None = None, router: str | None = None):
+        """router: a Zenoh router's endpoint that every process connects to instead of the loopback mesh."""
         self.task = task
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -92,9 +93,13 @@ class DistributedCell:
         }
         for role, more in (extra or {}).items():
             args[role] = args[role] + more
-        self.args = {r: [sys.executable, "-m", "clients.cli.main", *a,
-                         *endpoint_args(self.endpoints[r], [self.endpoints[o] for o in roles if o != r])]
-                     for r, a in args.items()}
+        def wiring(role: str) -> list[str]:
+            if router is not None:
+                return ["--connect", router, "--no-multicast"]
+            return endpoint_args(self.endpoints[role], [self.endpoints[o] for o in roles if o != role])
+
+        self.router = router
+        self.args = {r: [sys.executable, "-m", "clients.cli.main", *a, *wiring(r)] for r, a in args.items()}
         self.children: dict[str, Child] = {}
 
     def start(self) -> None:
@@ -108,7 +113,9 @@ class DistributedCell:
             self.children[role] = Child(role, process, log)
 
     def session(self):
-        """A Zenoh session of the launcher's own, on the cell's mesh."""
+        """A Zenoh session of the launcher's own, on the cell's mesh (or through its router)."""
+        if self.router is not None:
+            return open_session(Endpoints(connect=(self.router,)))
         return open_session(Endpoints(listen=(self.own_endpoint,), connect=tuple(self.endpoints.values())))
 
     def dead(self) -> list[str]:

@@ -177,6 +177,9 @@ def test_a_silent_service_puts_the_arms_in_safe_hold_and_a_lost_arm_stops_the_ta
             status = _wait(lambda: (s := _status(session, cell, "service")) and s["lost_arms"] and s, 30.0,
                            "the service to notice the lost arm")
             assert status["lost_arms"] == ["up6"] and status["state"] == "stopped"
+            plant = _wait(lambda: (s := _status(session, cell, "plant")) and s["misses"]["up6"] > 0 and s, 30.0,
+                          "the plant to count the missing torques")
+            assert plant["misses"]["sv3x"] == 0
             assert "lost the up6 robot controller" in status["stop_reason"]
             # the service dies too: the SV3X hears no setpoint and holds its arm
             cell.children["service"].process.send_signal(signal.SIGKILL)
@@ -188,3 +191,51 @@ def test_a_silent_service_puts_the_arms_in_safe_hold_and_a_lost_arm_stops_the_ta
     finally:
         cell.stop()
         _assert_all_exited(cell)
+
+
+def test_real_time_mode_keeps_the_wall_clock(tmp_path):
+    """1 kHz of wall time whatever the others do: ticks follow the clock; lateness is counted, not waited for."""
+    cell = DistributedCell(SHORT, tmp_path, cell="rt", mode="realtime", extra={"plant": ["--max-seconds", "2.0"]})
+    try:
+        cell.start()
+        plant = cell.children["plant"].process
+        plant.wait(timeout=120)
+        assert plant.returncode == 0, cell.tail("plant")
+        report = json.loads((tmp_path / "plant.json").read_text())
+        assert report["tick"] == 2000
+        loop = report["loop"]
+        assert loop["wall_s"] == pytest.approx(2.0, rel=0.1), "one tick a millisecond of wall time"
+        assert set(report["late"]) == {"sv3x", "up6"}
+        cell.stop()
+        for arm in ("sv3x", "up6"):
+            robot = json.loads((tmp_path / f"robot-{arm}.json").read_text())
+            assert robot["mode"] == "realtime" and robot["commands"] > 0
+    finally:
+        cell.stop()
+        _assert_all_exited(cell)
+
+
+def test_processes_find_each_other_through_a_router(tmp_path):
+    """tandem router: every process connects to it alone (no mesh, no multicast) and the task runs."""
+    from clients.distributed import follow, free_ports
+
+    endpoint = f"tcp/127.0.0.1:{free_ports(1)[0]}"
+    router = subprocess.Popen([sys.executable, "-m", "clients.cli.main", "router", "--listen", endpoint],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    cell = DistributedCell(SHORT, tmp_path, cell="routed", router=endpoint)
+    try:
+        cell.start()
+        with cell.session() as session:
+            assert follow(cell, session, 300.0) == "done"
+        assert cell.stop() == {"service": 0, "robot/sv3x": 0, "robot/up6": 0, "plant": 0}
+        assert merge_records(tmp_path, SHORT).cycles > 2000
+    finally:
+        cell.stop()
+        router.send_signal(signal.SIGTERM)
+        try:
+            router.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            router.kill()
+            router.wait()
+        _assert_all_exited(cell)
+    assert router.returncode == 0
