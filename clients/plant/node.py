@@ -66,6 +66,8 @@ class PlantProcess:
         self.rows: list[dict] = []
         self.frame = self.plant.reset()
         self.meter = LoopMeter()
+        # whole ticks: simulated time summed in floats would give one tick too many or too few
+        self.max_ticks = int(round(config.max_seconds / self.plant.config.control_period))
 
     def publish_frame(self, publishers: list) -> None:
         f = self.frame
@@ -159,7 +161,7 @@ def _handle(proc: PlantProcess, item, cell: str) -> None:
 
 def _lockstep(proc: PlantProcess, inbox: Inbox, stop, publishers: list, cell: str) -> None:
     deadline_s = proc.config.deadline
-    while not stop.is_set() and proc.frame.time < proc.config.max_seconds:
+    while not stop.is_set() and proc.frame.tick < proc.max_ticks:
         proc.publish_frame(publishers)
         deadline = time.monotonic() + deadline_s
         while not proc.complete() and not stop.is_set():
@@ -188,7 +190,7 @@ def _realtime(proc: PlantProcess, inbox: Inbox, stop, publishers: list, cell: st
         return
     proc.step()
     next_tick = time.monotonic()
-    while not stop.is_set() and proc.frame.time < proc.config.max_seconds:
+    while not stop.is_set() and proc.frame.tick < proc.max_ticks:
         published = time.monotonic()
         proc.publish_frame(publishers)
         next_tick += period

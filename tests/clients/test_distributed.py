@@ -203,8 +203,10 @@ def test_real_time_mode_keeps_the_wall_clock(tmp_path):
         assert plant.returncode == 0, cell.tail("plant")
         report = json.loads((tmp_path / "plant.json").read_text())
         assert report["tick"] == 2000
-        loop = report["loop"]
-        assert loop["wall_s"] == pytest.approx(2.0, rel=0.1), "one tick a millisecond of wall time"
+        wall = report["loop"]["wall_s"]
+        # never ahead of the clock; behind it only by the periods the plant itself overran (counted), and
+        # far from lockstep's pace on this machine (about 350 ticks/s, 5.7 s)
+        assert 0.98 * 2.0 <= wall <= 2.0 + 0.002 * report["overruns"] + 0.5
         assert set(report["late"]) == {"sv3x", "up6"}
         cell.stop()
         for arm in ("sv3x", "up6"):
