@@ -9,7 +9,7 @@ simulation beside what the controllers measured) for the report.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -21,6 +21,7 @@ from models.cell import Cell, CellConfig, MismatchConfig
 from models.grasp import internal_map, squeeze_directions
 from models.so3 import rotation_error
 from service.coordinator import CoordinationService
+from service.run_log import RunLog
 from service.task import TaskConfig
 
 def plant_config_for(task: TaskConfig, noise: bool = True, mismatch: bool = True, seed: int = 0) -> PlantConfig:
@@ -30,20 +31,6 @@ def plant_config_for(task: TaskConfig, noise: bool = True, mismatch: bool = True
     )
     sensors = SensorConfig(seed=seed) if noise else SensorConfig.exact()
     return PlantConfig(cell=cell, sensors=sensors)
-
-
-@dataclass
-class RunLog:
-    """Per-cycle arrays of a run (first axis: cycle). Units SI, world frame."""
-
-    columns: dict[str, list] = field(default_factory=dict)
-
-    def add(self, **values) -> None:
-        for key, value in values.items():
-            self.columns.setdefault(key, []).append(value)
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        return {k: np.asarray(v) for k, v in self.columns.items()}
 
 
 def plant_columns(truth: TrueState, torques: np.ndarray) -> dict:

@@ -23,6 +23,7 @@ from models.errors import ConfigError
 from service.coordinator import CoordinationService
 from service.messages import ArmState
 from service.protocol import Decoder, Kind, encode, key, query_key
+from service.run_log import RunLog
 from service.task import TaskConfig
 from service.transport import (
     Endpoints, Inbox, LoopMeter, Presence, TransportError, latency_stats, alive_key, open_session, reply_json, send_time, stop_on_signals,
@@ -63,7 +64,7 @@ class ServiceProcess:
         self.last_tick = -1
         self.cycles = 0
         self.meter = LoopMeter()
-        self.rows: list[dict] = []
+        self.log = RunLog()
         self.events: list[str] = []
         self.latency_us: list[float] = []
         self.status_sequence = 0
@@ -105,7 +106,7 @@ class ServiceProcess:
         self.cycles += 1
         self.last_record = record
         if self.config.record is not None:
-            self.rows.append({"tick": tick, "t": t, **record.columns()})
+            self.log.add(**{"tick": tick, "t": t, **record.columns()})
 
     def status(self) -> dict:
         """What `tandem status` shows: task state, phase, errors, counters, rates."""
@@ -186,7 +187,7 @@ class ServiceProcess:
         if folder is None:
             return
         folder.mkdir(parents=True, exist_ok=True)
-        columns = {k: np.array([r[k] for r in self.rows]) for k in (self.rows[0] if self.rows else {})}
+        columns = self.log.arrays()
         np.savez(folder / "service.npz", **columns)
         c = self.service.distributor.counters
         sup = self.service.supervisor

@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
+from contextlib import contextmanager
 from typing import Annotated
 
 import numpy as np
@@ -42,6 +44,23 @@ def emit_report(report: dict, out: str | None, as_json: bool) -> bool:
     if as_json:
         print(json.dumps(report))
     return as_json
+
+
+@contextmanager
+def c_stdout_to_stderr(active: bool = True):
+    """Send what C libraries print to stdout (qpOASES prints a banner) to stderr, so --json stays one object."""
+    if not active:
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 def parse_angles(values: list[str], count: int) -> np.ndarray:
@@ -268,9 +287,15 @@ def bench_solvers_cmd(
 
     if tolerance not in TOLERANCES:
         fail(f"tolerance must be one of {', '.join(TOLERANCES)}, got {tolerance!r}")
+    from solvers.backends import available_backends
+
+    installed = available_backends()
+    for name in backend or []:
+        if name not in installed:
+            fail(f"backend {name!r} is not installed here; installed: {', '.join(installed)}")
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
-    with console.status("recording and solving...") as status:
+    with console.status("recording and solving...") as status, c_stdout_to_stderr(as_json):
         report = bench_solvers(backend, tolerance, stride, generated, progress=status.update)
     plot_times(report, str(folder / "solvers.png"))
     slim = {**report, "results": [{k: v for k, v in r.items() if k != "times_us"} for r in report["results"]]}

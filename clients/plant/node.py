@@ -23,6 +23,7 @@ import numpy as np
 from clients.plant.plant import Plant
 from clients.runner import plant_columns, plant_config_for
 from service.protocol import Decoder, Kind, encode, key, query_key
+from service.run_log import RunLog
 from service.task import TaskConfig
 from service.transport import (
     Endpoints, Inbox, LoopMeter, Presence, alive_key, latency_stats, open_session, reply_json, send_time, stop_on_signals, wait_for_subscribers,
@@ -63,7 +64,7 @@ class PlantProcess:
         self.overruns = 0  # realtime: ticks the plant itself started late
         self.latency_us: list[float] = []  # torque message latency (send to receive)
         self.cycle_us: list[float] = []  # realtime: wall time from publishing tick k to its last torques [us]
-        self.rows: list[dict] = []
+        self.log = RunLog()
         self.frame = self.plant.reset()
         self.meter = LoopMeter()
         # whole ticks: simulated time summed in floats would give one tick too many or too few
@@ -93,7 +94,7 @@ class PlantProcess:
     def step(self) -> None:
         """Record the row of this tick (true state, torques applied) and step one period."""
         if self.config.record is not None:
-            self.rows.append({"tick": self.frame.tick, **plant_columns(self.plant.true_state(), self.torques.copy())})
+            self.log.add(**{"tick": self.frame.tick, **plant_columns(self.plant.true_state(), self.torques.copy())})
         self.meter.tick()
         self.frame = self.plant.step(self.torques)
 
@@ -112,7 +113,7 @@ class PlantProcess:
         if folder is None:
             return
         folder.mkdir(parents=True, exist_ok=True)
-        columns = {k: np.array([r[k] for r in self.rows]) for k in (self.rows[0] if self.rows else {})}
+        columns = self.log.arrays()
         np.savez(folder / "plant.npz", **columns, latency_us=np.array(self.latency_us),
                  cycle_us=np.array(self.cycle_us))
         (folder / "plant.json").write_text(json.dumps(self.status()))

@@ -100,3 +100,18 @@ def test_bench_cycle_json_reports_every_part():
     for part in [out["service"], out["plant"], *out["robots"].values()]:
         assert 0 < part["median_us"] <= part["p99_us"] <= part["max_us"]
     assert out["loop_cycles_per_s"] > 0
+
+
+def test_bench_solvers_json_is_one_object_even_with_qpoases(tmp_path):
+    """qpOASES prints a banner to stdout from C; --json must still print exactly one JSON object."""
+    result = tandem("bench", "solvers", "--json", "--backend", "casadi:qpoases", "--generated", "2", "--stride",
+                    "400", "--out", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)
+    assert {r["backend"] for r in out["results"]} == {"casadi:qpoases"}
+
+
+def test_bench_solvers_refuses_an_unknown_backend():
+    result = tandem("bench", "solvers", "--backend", "qpsolvers:nope")
+    assert result.returncode == 2
+    assert "backend 'qpsolvers:nope' is not installed here; installed:" in result.stderr
