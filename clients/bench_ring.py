@@ -83,4 +83,5 @@ def ring_process(role: str, cell: str, cycles: int, out: Path, endpoints: Endpoi
 
 if __name__ == "__main__":
     role, cell, cycles, out, listen, *connect = sys.argv[1:]
-    ring_process(role, cell, int(cycles), Path(out), Endpoints(listen=(listen,), connect=tuple(connect)))
+    ring_process(role, cell, int(cycles), Path(out),
+                 Endpoints(listen=(listen,), connect=tuple(connect), lowlatency=True))  # as the cell's processes

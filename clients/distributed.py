@@ -96,7 +96,9 @@ class DistributedCell:
         def wiring(role: str) -> list[str]:
             if router is not None:
                 return ["--connect", router, "--no-multicast"]
-            return endpoint_args(self.endpoints[role], [self.endpoints[o] for o in roles if o != role])
+            # the mesh is ours alone: Zenoh's low-latency transport on every link
+            return [*endpoint_args(self.endpoints[role], [self.endpoints[o] for o in roles if o != role]),
+                    "--lowlatency"]
 
         self.router = router
         self.args = {r: [sys.executable, "-m", "clients.cli.main", *a, *wiring(r)] for r, a in args.items()}
@@ -116,7 +118,8 @@ class DistributedCell:
         """A Zenoh session of the launcher's own, on the cell's mesh (or through its router)."""
         if self.router is not None:
             return open_session(Endpoints(connect=(self.router,)))
-        return open_session(Endpoints(listen=(self.own_endpoint,), connect=tuple(self.endpoints.values())))
+        return open_session(Endpoints(listen=(self.own_endpoint,), connect=tuple(self.endpoints.values()),
+                                      lowlatency=True))
 
     def dead(self) -> list[str]:
         """Roles whose process has exited."""

@@ -28,6 +28,8 @@ Listen = Annotated[list[str] | None, typer.Option(help="Zenoh endpoint to listen
 Connect = Annotated[list[str] | None, typer.Option(help="Zenoh endpoint to connect to (repeat)")]
 Multicast = Annotated[bool | None, typer.Option(help="Zenoh multicast scouting (default: on when no endpoint "
                                                      "is given)")]
+LowLatency = Annotated[bool, typer.Option(help="Zenoh's low-latency transport; every process of the cell must "
+                                               "agree (run --distributed sets it)")]
 TaskOpt = Annotated[str, typer.Option("--task", help="rectangle, wall, frictional, or a task file")]
 Record = Annotated[Path | None, typer.Option(help="folder to write this process's record to at exit")]
 
@@ -37,12 +39,12 @@ def _fail(message: str) -> None:
     raise typer.Exit(code=2)
 
 
-def endpoints(listen, connect, multicast, mode: str = "peer"):
-    from service.transport import Endpoints, zenoh_config
+def endpoints(listen, connect, multicast, mode: str = "peer", lowlatency: bool = False):
     from models.errors import ConfigError
+    from service.transport import Endpoints, zenoh_config
 
     listen, connect = tuple(listen or ()), tuple(connect or ())
-    e = Endpoints(listen, connect, multicast if multicast is not None else not (listen or connect), mode)
+    e = Endpoints(listen, connect, multicast if multicast is not None else not (listen or connect), mode, lowlatency)
     try:
         zenoh_config(e)
     except ConfigError as err:
@@ -76,7 +78,7 @@ def register(app: typer.Typer) -> None:
     @app.command("plant")
     def plant_cmd(
         task: TaskOpt = "rectangle", cell: Cell = "cell", listen: Listen = None, connect: Connect = None,
-        multicast: Multicast = None,
+        multicast: Multicast = None, lowlatency: LowLatency = False,
         mode: Annotated[str, typer.Option(help="lockstep (the plant is the clock) or realtime (1 kHz wall clock)")]
         = "lockstep",
         noise: Annotated[bool, typer.Option(help="sensor noise, bias and quantization")] = True,
@@ -94,7 +96,8 @@ def register(app: typer.Typer) -> None:
         if mode not in ("lockstep", "realtime"):
             _fail(f"mode must be lockstep or realtime, got {mode!r}")
         _run_process(main, PlantNodeConfig(
-            task=_task(task), cell=cell, endpoints=endpoints(listen, connect, multicast), mode=mode, noise=noise,
+            task=_task(task), cell=cell, endpoints=endpoints(listen, connect, multicast, lowlatency=lowlatency),
+            mode=mode, noise=noise,
             mismatch=mismatch, seed=seed, deadline=deadline, startup_timeout=startup_timeout, record=record,
             max_seconds=max_seconds))
 
@@ -102,7 +105,7 @@ def register(app: typer.Typer) -> None:
     def robot_cmd(
         arm: Annotated[str, typer.Argument(help="the arm: sv3x or up6")],
         task: TaskOpt = "rectangle", cell: Cell = "cell", listen: Listen = None, connect: Connect = None,
-        multicast: Multicast = None,
+        multicast: Multicast = None, lowlatency: LowLatency = False,
         hold_after: Annotated[float, typer.Option(help="[s] without a setpoint before the safe hold",
                                                   min=0.002, max=60.0)] = 1.0,
         mode: Annotated[str, typer.Option(help="lockstep (answer each setpoint) or realtime (answer each sensor "
@@ -119,42 +122,45 @@ def register(app: typer.Typer) -> None:
         if arm not in names:
             _fail(f"arm must be one of {', '.join(names)}, got {arm!r}")
         _run_process(main, RobotNodeConfig(task=config, arm=arm, cell=cell,
-                                           endpoints=endpoints(listen, connect, multicast), hold_after=hold_after,
+                                           endpoints=endpoints(listen, connect, multicast, lowlatency=lowlatency),
+                                           hold_after=hold_after,
                                            record=record, mode=mode))
 
     @app.command("serve")
     def serve_cmd(
         task: TaskOpt = "rectangle", cell: Cell = "cell", listen: Listen = None, connect: Connect = None,
-        multicast: Multicast = None,
+        multicast: Multicast = None, lowlatency: LowLatency = False,
         autostart: Annotated[bool, typer.Option(help="start the task at once (else: tandem task start)")] = False,
         record: Record = None,
     ) -> None:
         """The coordination service: arm states in, setpoints out; status, config and command queries."""
         from service.node import ServeConfig, main
 
-        _run_process(main, ServeConfig(task=_task(task), cell=cell, endpoints=endpoints(listen, connect, multicast),
+        _run_process(main, ServeConfig(task=_task(task), cell=cell,
+                                       endpoints=endpoints(listen, connect, multicast, lowlatency=lowlatency),
                                        autostart=autostart, record=record))
 
     @app.command("router")
     def router_cmd(
-        listen: Listen = None, connect: Connect = None, multicast: Multicast = None,
+        listen: Listen = None, connect: Connect = None, multicast: Multicast = None, lowlatency: LowLatency = False,
     ) -> None:
         """A Zenoh router, for processes on several machines (clients and peers connect to it)."""
         from service.transport import run_router
 
         e = endpoints(listen or ["tcp/0.0.0.0:7447"], connect, multicast if multicast is not None else False,
-                      mode="router")
+                      mode="router", lowlatency=lowlatency)
         console.print(f"zenoh router listening on {', '.join(e.listen)}; Ctrl-C stops it")
         raise typer.Exit(code=run_router(e))
 
     @app.command("status")
     def status_cmd(
-        cell: Cell = "cell", connect: Connect = None, multicast: Multicast = None,
+        cell: Cell = "cell", connect: Connect = None, multicast: Multicast = None, lowlatency: LowLatency = False,
         as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
         timeout: Annotated[float, typer.Option(help="[s] to wait for answers", min=0.05, max=60.0)] = 2.0,
     ) -> None:
         """What every process of the cell says of itself: task state, phase, errors, counters, rates."""
-        answers = _ask(cell, connect, multicast, "**", "status", None, timeout)
+        answers = _ask(cell, endpoints(None, connect, multicast, lowlatency=lowlatency), "**", "status", None,
+                       timeout)
         if not answers:
             _fail(f"no process of cell {cell!r} answered within {timeout:g} s")
         if as_json:
@@ -165,26 +171,28 @@ def register(app: typer.Typer) -> None:
     @app.command("task")
     def task_cmd(
         command: Annotated[str, typer.Argument(help="start, pause, resume or stop")],
-        cell: Cell = "cell", connect: Connect = None, multicast: Multicast = None,
+        cell: Cell = "cell", connect: Connect = None, multicast: Multicast = None, lowlatency: LowLatency = False,
         timeout: Annotated[float, typer.Option(help="[s] to wait for the service", min=0.05, max=60.0)] = 2.0,
     ) -> None:
         """Start, pause (slow to a stop on the path), resume or stop (safe hold) the cell's task."""
         if command not in ("start", "pause", "resume", "stop"):
             _fail(f"task command must be start, pause, resume or stop, got {command!r}")
-        answer = _ask_service(cell, connect, multicast, "command", {"command": command}, timeout)
+        answer = _ask_service(cell, endpoints(None, connect, multicast, lowlatency=lowlatency), "command",
+                              {"command": command}, timeout)
         console.print(f"task {command}: the task is now {answer['state']}")
 
     @app.command("config")
     def config_cmd(
         changes: Annotated[list[str] | None, typer.Argument(help="FIELD=VALUE to change, e.g. priority=weighted "
                                                                  "gains.internal_ki=400")] = None,
-        cell: Cell = "cell", connect: Connect = None, multicast: Multicast = None,
+        cell: Cell = "cell", connect: Connect = None, multicast: Multicast = None, lowlatency: LowLatency = False,
         as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
         timeout: Annotated[float, typer.Option(help="[s] to wait for the service", min=0.05, max=60.0)] = 2.0,
     ) -> None:
         """Read the service's changeable settings, or change some (validated; applied at a cycle boundary)."""
         request = _parse_changes(changes or [])
-        answer = _ask_service(cell, connect, multicast, "config", request or None, timeout)
+        answer = _ask_service(cell, endpoints(None, connect, multicast, lowlatency=lowlatency), "config",
+                              request or None, timeout)
         if as_json:
             print(json.dumps(answer))
             return
@@ -195,17 +203,18 @@ def register(app: typer.Typer) -> None:
 
     @app.command("monitor")
     def monitor_cmd(
-        cell: Cell = "cell", connect: Connect = None, multicast: Multicast = None,
+        cell: Cell = "cell", connect: Connect = None, multicast: Multicast = None, lowlatency: LowLatency = False,
         rate: Annotated[float, typer.Option(help="[Hz] refresh rate", min=0.2, max=20.0)] = 2.0,
         seconds: Annotated[float | None, typer.Option(help="stop after this long [s] (default: Ctrl-C)",
                                                       min=0.1)] = None,
     ) -> None:
         """A live table of the cell's processes: rates, errors, forces, counters."""
-        from service.transport import open_session, query
+        from service.transport import open_session, query, wait_for_links
 
-        e = endpoints(None, connect, multicast)
+        e = endpoints(None, connect, multicast, lowlatency=lowlatency)
         end = time.monotonic() + seconds if seconds else float("inf")
         with open_session(e) as session, Live(console=console, refresh_per_second=rate) as live:
+            wait_for_links(session, len(e.connect), 2.0)
             try:
                 while time.monotonic() < end:
                     answers = query(session, f"tandem/{cell}/**/query/status", timeout=min(1.0, 1.0 / rate))
@@ -234,18 +243,19 @@ def _parse_changes(words: list[str]) -> dict:
     return out
 
 
-def _ask(cell, connect, multicast, role, name, payload, timeout) -> list[dict]:
-    from service.transport import TransportError, open_session, query
+def _ask(cell, wiring, role, name, payload, timeout) -> list[dict]:
+    from service.transport import TransportError, open_session, query, wait_for_links
 
     try:
-        with open_session(endpoints(None, connect, multicast)) as session:
+        with open_session(wiring) as session:
+            wait_for_links(session, len(wiring.connect), timeout)
             return query(session, f"tandem/{cell}/{role}/query/{name}", payload, timeout)
     except TransportError as err:
         _fail(str(err))
 
 
-def _ask_service(cell, connect, multicast, name, payload, timeout) -> dict:
-    answers = _ask(cell, connect, multicast, "service", name, payload, timeout)
+def _ask_service(cell, wiring, name, payload, timeout) -> dict:
+    answers = _ask(cell, wiring, "service", name, payload, timeout)
     if not answers:
         _fail(f"no service of cell {cell!r} answered within {timeout:g} s")
     answer = answers[0]

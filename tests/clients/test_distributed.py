@@ -106,7 +106,7 @@ def test_operator_verbs_on_real_processes(tmp_path):
             assert waiting["phase"] == "hold" and waiting["task_time_s"] == 0.0
 
             # the CLI: status of every process, configuration read and changed, a bad change refused
-            connect = [a for e in cell.endpoints.values() for a in ("--connect", e)]
+            connect = [*(a for e in cell.endpoints.values() for a in ("--connect", e)), "--lowlatency"]
             cli = [sys.executable, "-m", "clients.cli.main"]
             out = subprocess.run([*cli, "status", "--cell", "ops", "--json", *connect], capture_output=True,
                                  text=True, timeout=60)
