@@ -51,6 +51,17 @@ def free_ports(n: int) -> list[int]:
     return ports
 
 
+def _die_with_the_launcher() -> None:
+    """In the child, before exec: SIGTERM when the launcher dies (Linux's PR_SET_PDEATHSIG), so that a
+    launcher killed outright (a test runner stopped, a SIGKILL) leaves no process of the cell behind."""
+    import ctypes
+
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+    except OSError:
+        pass  # not Linux: the launcher's own stop() is then the only guard
+
+
 def endpoint_args(listen: str, connect: list[str]) -> list[str]:
     args = ["--listen", listen, "--no-multicast"]
     for c in connect:
@@ -111,7 +122,7 @@ class DistributedCell:
             with open(log, "w") as f:
                 # own process group: a Ctrl-C reaches the launcher only, which stops the cell in order
                 process = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env=env, start_new_session=True,
-                                           cwd=Path(__file__).resolve().parents[1])
+                                           cwd=Path(__file__).resolve().parents[1], preexec_fn=_die_with_the_launcher)
             self.children[role] = Child(role, process, log)
 
     def session(self):

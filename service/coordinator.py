@@ -163,8 +163,8 @@ class CoordinationService:
             return "paused" if self._started else "waiting"
         return "running"
 
-    def command(self, t: float, name: str) -> str:
-        """An operator's command between cycles at time t [s]: start, pause, resume or stop; the new state.
+    def command(self, name: str) -> str:
+        """An operator's command between cycles: start, pause, resume or stop; the new state.
 
         ConfigError when the command does not apply to the current state (nothing changes then).
         """

@@ -166,7 +166,7 @@ class ServiceProcess:
             else:
                 if self.service.supervisor is None:
                     raise ConfigError(f"{request.get('command')}: the service has not seen the arms yet")
-                state = self.service.command(self.service.clock.real_time, request.get("command", ""))
+                state = self.service.command(request.get("command", ""))
                 self.events.append(f"command {request.get('command')} at cycle {self.cycles}")
                 reply_json(query, k, {"state": state})
         except ConfigError as err:

@@ -79,18 +79,18 @@ def test_commands_follow_the_task_state():
         service.cycle(0.0, states)
     assert service.clock.time == 0.0, "waiting, the task clock stands still"
     with pytest.raises(ConfigError, match="cannot pause: the task is waiting"):
-        service.command(0.05, "pause")
+        service.command("pause")
     with pytest.raises(ConfigError, match="command must be one of"):
-        service.command(0.05, "jump")
-    assert service.command(0.05, "start") == "running"
-    assert service.command(0.05, "pause") == "paused"
+        service.command("jump")
+    assert service.command("start") == "running"
+    assert service.command("pause") == "paused"
     with pytest.raises(ConfigError, match="cannot start"):
-        service.command(0.05, "start")
-    assert service.command(0.05, "resume") == "running"
-    assert service.command(0.05, "stop") == "stopped"
+        service.command("start")
+    assert service.command("resume") == "running"
+    assert service.command("stop") == "stopped"
     assert service.supervisor.stop_reason.startswith("operator stop")
     with pytest.raises(ConfigError, match="cannot stop: the task is stopped"):
-        service.command(0.05, "stop")
+        service.command("stop")
 
 
 def test_settings_change_is_validated_and_all_or_nothing():
