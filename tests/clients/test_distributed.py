@@ -241,3 +241,41 @@ def test_processes_find_each_other_through_a_router(tmp_path):
             router.wait()
         _assert_all_exited(cell)
     assert router.returncode == 0
+
+
+def test_a_launcher_killed_outright_leaves_no_process(tmp_path):
+    """The launcher dies without a word (os._exit, as under SIGKILL): its four processes stop by themselves."""
+    import os
+    import textwrap
+
+    script = tmp_path / "launcher.py"
+    script.write_text(textwrap.dedent(f"""
+        import os, time
+        from pathlib import Path
+        from clients.distributed import DistributedCell
+        from tests.clients.test_distributed import SHORT
+        cell = DistributedCell(SHORT, Path({str(tmp_path)!r}), cell="orphan", autostart=False)
+        cell.start()
+        print(" ".join(str(c.process.pid) for c in cell.children.values()), flush=True)
+        time.sleep(3.0)
+        os._exit(1)
+    """))
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120,
+                         cwd=Path(__file__).resolve().parents[2])
+    pids = [int(p) for p in out.stdout.split()]
+    assert len(pids) == 4, out.stderr
+
+    def alive(pid: int) -> bool:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        return True
+
+    deadline = time.monotonic() + 15.0
+    while time.monotonic() < deadline and any(alive(p) for p in pids):
+        time.sleep(0.1)
+    left = [p for p in pids if alive(p)]
+    for p in left:  # never leave them, even when the test fails
+        os.kill(p, signal.SIGKILL)
+    assert not left, f"processes {left} outlived their launcher"
