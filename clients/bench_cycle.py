@@ -33,14 +33,14 @@ def bench_cycle(width: float = 0.06, height: float = 0.04) -> dict:
     for r in robots:
         r.reset()
     states = [r.state(frame) for r in robots]
-    service.start(frame.time, states)
+    service.start(states)
     t_service, t_plant = [], []
     t_robot = [[] for _ in robots]
     start = clock()
     cycles = 0
     while not service.done:
         t0 = clock()
-        setpoints, _ = service.cycle(frame.time, states)
+        setpoints, _ = service.cycle(states)
         t1 = clock()
         torques = []
         for k, (r, sp) in enumerate(zip(robots, setpoints)):

@@ -45,11 +45,11 @@ def in_process_rate(task: TaskConfig = SHORT) -> dict:
     plant, robots, service = cell.plant, cell.robots, cell.service
     frame = plant.reset()
     states = [r.state(frame) for r in robots]
-    service.start(frame.time, states)
+    service.start(states)
     cycles = 0
     start = time.perf_counter()
     while not service.done:
-        setpoints, _ = service.cycle(frame.time, states)
+        setpoints, _ = service.cycle(states)
         frame = plant.step(np.array([r.command(sp) for r, sp in zip(robots, setpoints)]))
         states = [r.state(frame) for r in robots]
         cycles += 1
@@ -89,11 +89,11 @@ def service_scaling(arms=(2, 3, 4, 6, 8), cycles: int = 1500) -> list[dict]:
         share = box.mass * 9.81 / n
         states = [ArmState(world_T_box @ g, np.zeros(6), np.r_[0.0, 0.0, share, 0.0, 0.0, 0.0], np.eye(6),
                            -1e3 * np.ones(6), 1e3 * np.ones(6)) for g in grasps]
-        service.start(0.0, states)
+        service.start(states)
         times = []
         for i in range(cycles):
             t0 = time.perf_counter_ns()
-            setpoints, _ = service.cycle(i * 0.001, states)
+            setpoints, _ = service.cycle(states)
             times.append(time.perf_counter_ns() - t0)
             states = [ArmState(s.pose, s.twist, sp.wrench, s.torque_map, s.torque_low, s.torque_high)
                       for sp, s in zip(setpoints, states)]

@@ -109,12 +109,12 @@ class InProcessCell:
         for r in robots:
             r.reset()
         states = [r.state(frame) for r in robots]
-        service.start(frame.time, states)
+        service.start(states)
         log = RunLog()
         total = service.supervisor.total
         cycles = 0
         while not service.done and frame.time < max_seconds:
-            setpoints, rec = service.cycle(frame.time, states)
+            setpoints, rec = service.cycle(states)
             torques = np.array([r.command(sp) for r, sp in zip(robots, setpoints)])
             log.add(t=frame.time, **rec.columns(), **plant_columns(plant.true_state(), torques))
             frame = plant.step(torques)

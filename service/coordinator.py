@@ -131,7 +131,7 @@ class CoordinationService:
         return cls(task, cell.box, [cell.box_T_grasp(k) for k in range(len(cell.specs))],
                    [s.rated_payload for s in cell.specs], period, friction)
 
-    def start(self, t: float, states: list[ArmState], running: bool = True) -> None:
+    def start(self, states: list[ArmState], running: bool = True) -> None:
         """Take the arms' current states as the task's start; run at once, or wait for `command("start")`.
 
         Waiting, the task clock stands still in the hold phase: the box is held where it is.
@@ -273,8 +273,8 @@ class CoordinationService:
             self._blend_from, self._blend_start, self.mode = self.mode, self.clock.real_time, wanted
         return self.mode
 
-    def cycle(self, t: float, states: list[ArmState]) -> tuple[list[ArmSetpoint], CycleRecord]:
-        """One control cycle at time t [s]."""
+    def cycle(self, states: list[ArmState]) -> tuple[list[ArmSetpoint], CycleRecord]:
+        """One control cycle (period T): the task clock counts them, the service needs no time of its own."""
         elapsed = self.clock.time
         self._elapsed = elapsed
         sup = self.supervisor

@@ -96,11 +96,11 @@ class ServiceProcess:
         self.last_tick = tick
         service = self.service
         if service.supervisor is None:
-            service.start(t, states, running=self.config.autostart)
+            service.start(states, running=self.config.autostart)
         if service.done:
             return
         self.meter.tick()
-        setpoints, record = service.cycle(t, states)
+        setpoints, record = service.cycle(states)
         for k in live:
             publishers[k].put(encode(Kind.ARM_SETPOINT, tick, t, k, **setpoints[k].wire()), attachment=send_time())
         self.cycles += 1

@@ -54,15 +54,13 @@ def test_near_slip_switches_to_internal_first_and_blends():
     cell, service = _service(task)
     slope = SLOPE
     safe, near_slip = _states(cell, 0.3 * slope * 20.0), _states(cell, 0.9 * slope * 20.0)
-    service.start(0.0, safe)
-    t = 0.0
+    service.start(safe)
     commands, modes = [], []
     for k in range(1200):
         states = safe if k < 700 else near_slip  # the squeeze phase is over by then: desired 30 N
-        _, rec = service.cycle(t, states)
+        _, rec = service.cycle(states)
         commands.append(rec.grasp_command[0, 0])
         modes.append(rec.mode)
-        t += PERIOD
     assert modes[699] == "hic_first" and modes[-1] == "internal_first"
     steps = np.abs(np.diff(commands))
     # from 0 to 1 over BLEND_TIME, never more than one cycle's share at once
@@ -77,7 +75,7 @@ def test_no_switch_when_the_desired_squeeze_is_below_what_the_load_needs():
     cell, service = _service(task)
     slope = SLOPE
     near_slip = _states(cell, 0.9 * slope * 20.0)
-    service.start(0.0, near_slip)
+    service.start(near_slip)
     for k in range(800):
-        _, rec = service.cycle(k * PERIOD, near_slip)
+        _, rec = service.cycle(near_slip)
     assert rec.mode == "hic_first"  # putting a 5 N squeeze first would drop the box

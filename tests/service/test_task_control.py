@@ -73,10 +73,10 @@ def _service(task=None):
 
 def test_commands_follow_the_task_state():
     service, states = _service()
-    service.start(0.0, states, running=False)
+    service.start(states, running=False)
     assert service.state == "waiting"
     for _ in range(50):
-        service.cycle(0.0, states)
+        service.cycle(states)
     assert service.clock.time == 0.0, "waiting, the task clock stands still"
     with pytest.raises(ConfigError, match="cannot pause: the task is waiting"):
         service.command("pause")
@@ -95,7 +95,7 @@ def test_commands_follow_the_task_state():
 
 def test_settings_change_is_validated_and_all_or_nothing():
     service, states = _service()
-    service.start(0.0, states)
+    service.start(states)
     before = service.settings()
     with pytest.raises(ConfigError, match=r"settings: gains.internal_ki: .*less than or equal to 1500"):
         service.change_settings({"priority": "weighted", "gains": {"internal_ki": 5000.0}})
