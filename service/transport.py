@@ -181,6 +181,20 @@ def wait_for_links(session: zenoh.Session, count: int, timeout: float) -> int:
         time.sleep(0.01)
 
 
+def wait_for_queryable(session: zenoh.Session, key: str, timeout: float) -> bool:
+    """Wait until a queryable on `key` is known to this session (matching status), at most `timeout` [s]."""
+    querier = session.declare_querier(key, target=zenoh.QueryTarget.ALL)
+    try:
+        deadline = time.monotonic() + timeout
+        while not querier.matching_status:
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.01)
+        return True
+    finally:
+        querier.undeclare()
+
+
 def query(session: zenoh.Session, key: str, payload: dict | None = None, timeout: float = 2.0) -> list[dict]:
     """Ask every queryable on `key` (JSON in, JSON out); the answers, errors as {"error": message}."""
     kwargs = {"timeout": timeout, "target": zenoh.QueryTarget.ALL}

@@ -243,13 +243,20 @@ def _parse_changes(words: list[str]) -> dict:
     return out
 
 
-def _ask(cell, wiring, role, name, payload, timeout) -> list[dict]:
-    from service.transport import TransportError, open_session, query, wait_for_links
+LINK_WAIT = 5.0
+"""[s] an operator verb waits for its session's links (and for the queryable it asks) before asking."""
 
+
+def _ask(cell, wiring, role, name, payload, timeout) -> list[dict]:
+    from service.transport import TransportError, open_session, query, wait_for_links, wait_for_queryable
+
+    key = f"tandem/{cell}/{role}/query/{name}"
     try:
         with open_session(wiring) as session:
-            wait_for_links(session, len(wiring.connect), timeout)
-            return query(session, f"tandem/{cell}/{role}/query/{name}", payload, timeout)
+            wait_for_links(session, len(wiring.connect), LINK_WAIT)
+            if "*" not in role:  # one process asked: send once it is reachable, never twice
+                wait_for_queryable(session, key, LINK_WAIT)
+            return query(session, key, payload, timeout)
     except TransportError as err:
         _fail(str(err))
 
