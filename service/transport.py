@@ -195,13 +195,32 @@ def wait_for_queryable(session: zenoh.Session, key: str, timeout: float) -> bool
         querier.undeclare()
 
 
-def query(session: zenoh.Session, key: str, payload: dict | None = None, timeout: float = 2.0) -> list[dict]:
-    """Ask every queryable on `key` (JSON in, JSON out); the answers, errors as {"error": message}."""
+def query(session: zenoh.Session, key: str, payload: dict | None = None, timeout: float = 2.0,
+          bounded: bool = False) -> list[dict]:
+    """Ask every queryable on `key` (JSON in, JSON out); the answers, errors as {"error": message}.
+
+    bounded: collect for `timeout` [s] and return, whether or not Zenoh has closed the query by then (a live
+    display that must never stall on one refresh); otherwise wait for the query's end.
+    """
     kwargs = {"timeout": timeout, "target": zenoh.QueryTarget.ALL}
     if payload is not None:
         kwargs["payload"] = json.dumps(payload)
+    handler = session.get(key, **kwargs)
+    if bounded:
+        replies, end = [], time.monotonic() + timeout
+        while time.monotonic() < end:
+            try:
+                reply = handler.try_recv()
+            except zenoh.ZError:  # the query is over: every reply is in
+                break
+            if reply is None:
+                time.sleep(0.005)
+            else:
+                replies.append(reply)
+    else:
+        replies = list(handler)
     answers = []
-    for reply in session.get(key, **kwargs):
+    for reply in replies:
         if reply.ok is not None:
             answers.append(json.loads(reply.ok.payload.to_string()))
         else:

@@ -217,7 +217,8 @@ def register(app: typer.Typer) -> None:
             wait_for_links(session, len(e.connect), 2.0)
             try:
                 while time.monotonic() < end:
-                    answers = query(session, f"tandem/{cell}/**/query/status", timeout=min(1.0, 1.0 / rate))
+                    answers = query(session, f"tandem/{cell}/**/query/status", timeout=min(1.0, 1.0 / rate),
+                                    bounded=True)
                     live.update(_status_table(cell, answers))
                     time.sleep(1.0 / rate)
             except KeyboardInterrupt:
