@@ -197,13 +197,14 @@ def realtime_run(seconds: float, progress=None) -> dict:
 
 
 def _duration(task: TaskConfig) -> float:
+    """The task's length [s], phases included: the supervisor's own total for the task's path."""
     from service.planner import PathPlanner, rectangle_moves
+    from service.supervisor import Supervisor
 
     p = task.path
     planner = PathPlanner(np.zeros(3), rectangle_moves(p.width, p.height, p.peak_speed, p.corner_blend, p.laps),
                           np.eye(3), 1.0)
-    ph = task.phases
-    return ph.hold + ph.squeeze + planner.duration + ph.settle + ph.final_hold
+    return Supervisor(task, planner.duration).total
 
 
 def bench_loop(distributed: bool = False, realtime_seconds: float = 0.0, ring_cycles: int = 5000,

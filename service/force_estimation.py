@@ -33,7 +33,7 @@ def world_inertia(rotation: np.ndarray, inertia_body: np.ndarray, isotropic: boo
 
 def is_isotropic(inertia_body: np.ndarray) -> bool:
     """A multiple of the identity: R I R^T = I for every rotation."""
-    return bool(np.allclose(inertia_body, inertia_body[0, 0] * np.eye(3), rtol=0.0, atol=0.0))
+    return bool(np.array_equal(inertia_body, inertia_body[0, 0] * np.eye(3)))
 
 
 def object_inertia_times(mass: float, inertia_world: np.ndarray, v: np.ndarray) -> np.ndarray:
