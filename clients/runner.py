@@ -87,7 +87,8 @@ class RunResult:
 def build_robot(task: TaskConfig, cell: Cell, index: int, period: float) -> RobotController:
     """Arm `index`'s controller with the task's gains, on its Pinocchio model."""
     g = task.gains
-    return RobotController(index, ArmModel(cell.specs[index], cell.world_T_base(index)), period, g.kp, g.kv, g.ki)
+    return RobotController(index, ArmModel(cell.specs[index], cell.world_T_base(index)), period, g.kp, g.kv, g.ki,
+                           velocity_cutoff=g.velocity_cutoff)
 
 
 class InProcessCell:

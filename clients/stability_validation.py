@@ -3,7 +3,9 @@
 For a control period T, the HIC's position-direction impedance is set to
 omega_n = factor * (the sampled model's largest stable omega_n, with the
 loop's delay) at xi = 1, and the in-process loop (exact sensors, nominal
-models) moves the box 2 mm along y and lets it settle. Growth is the error's
+models) moves the box 2 mm along y and lets it settle. The robots take the
+raw joint velocities (velocity_cutoff 0): the sensors are exact here, and the
+analysis is of the loop without the velocity filter's lag. Growth is the error's
 late amplitude over its middle amplitude: well below 1 settles, above 1 does
 not (or the supervisor stops the run).
 """
@@ -17,7 +19,7 @@ from clients.plant.sensors import SensorConfig
 from clients.runner import InProcessCell
 from models.cell import CellConfig
 from service.stability import LOOP_DELAY, omega_max
-from service.task import Impedance, Limits, Phases, TaskConfig, WaypointPath
+from service.task import Gains, Impedance, Limits, Phases, TaskConfig, WaypointPath
 
 
 def validate(T: float, factor: float, xi: float = 1.0, mass: float = 10.0, delay_steps: int = LOOP_DELAY) -> dict:
@@ -32,6 +34,7 @@ def validate(T: float, factor: float, xi: float = 1.0, mass: float = 10.0, delay
         path=WaypointPath(points=[(0.3, 0.002, 0.0)]),
         phases=Phases(hold=0.05, squeeze=0.05, settle=0.3, final_hold=0.05),
         limits=Limits(position_error=0.05, internal_force_error=200.0, orientation_error=1.0),
+        gains=Gains(velocity_cutoff=0.0),
     )
     substeps = max(1, int(round(T / 0.001)))
     plant = PlantConfig(control_period=T, physics_timestep=T / substeps, cell=CellConfig(),

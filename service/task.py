@@ -106,15 +106,17 @@ class Gains(_Strict):
 
     kp [1/s^2], kv [1/s], ki [1/s^3] of each arm's motion loop; internal_kp
     [1], internal_ki [1/s] of the internal-force PI; relative_damping [1], the share of kv
-    that also damps the arms' motion relative to the object (see the movement decomposer).
+    that also damps the arms' motion relative to the object (see the movement decomposer);
+    velocity_cutoff [Hz] of the first-order low pass on each arm's joint-velocity readings (0: raw).
     """
 
     kp: float = Field(default=1600.0, gt=0.0, le=1e5)
     kv: float = Field(default=80.0, gt=0.0, le=1e3)
     ki: float = Field(default=0.0, ge=0.0, le=1e6)
     internal_kp: float = Field(default=0.3, ge=0.0, le=1.0)
-    internal_ki: float = Field(default=800.0, ge=0.0, le=1500.0)
+    internal_ki: float = Field(default=1300.0, ge=0.0, le=1500.0)
     relative_damping: float = Field(default=0.0, ge=0.0, le=1.0)
+    velocity_cutoff: float = Field(default=35.0, ge=0.0, le=500.0)
 
 
 class TaskConfig(_Strict):

@@ -6,6 +6,10 @@
 
 M_i and C_i are the operational-space inertia and bias at the grasp frame;
 F_Ci^d (the paper's F_Ei^d + F_Hi^d) is the load distributor's grasp wrench.
+The joint velocities are the encoders' readings low-passed (first order,
+velocity_cutoff, 35 Hz by default): with the raw readings the velocity noise
+keeps the joints crossing zero velocity, where the plant's joint friction
+reverses, and each reversal is a spike of internal force (docs/experiment.md).
 The integral term removes the steady error that the model mismatch leaves
 (link masses, unmodelled joint friction); it acts on the object's common
 motion only, because the decomposer hands each arm the object's error.
@@ -25,7 +29,7 @@ class RobotController:
     """One arm: sensor frame -> ArmState for the service; ArmSetpoint -> joint torques [N m]."""
 
     def __init__(self, index: int, model: ArmModel, period: float, kp: float, kv: float, ki: float,
-                 integral_limit: float = 0.002):
+                 integral_limit: float = 0.002, velocity_cutoff: float = 0.0):
         self.index = index
         self.model = model
         self.period = period
@@ -34,11 +38,17 @@ class RobotController:
         self.integral = np.zeros(6)
         self._motion_torque = np.zeros(model.model.nv)
         self.saturated = 0  # cycles whose torques were clipped
+        if not velocity_cutoff >= 0.0:
+            raise ValueError(f"velocity_cutoff must be a number >= 0 Hz (0: unfiltered), got {velocity_cutoff}")
+        # the share of a new reading the filtered velocity takes each period (exact first-order discretisation)
+        self._velocity_gain = 1.0 - np.exp(-2.0 * np.pi * velocity_cutoff * period) if velocity_cutoff > 0.0 else 1.0
+        self._dq: np.ndarray | None = None  # the filtered joint velocities [rad/s]
 
     def reset(self) -> None:
         self.integral[:] = 0.0
         self._motion_torque[:] = 0.0
         self.saturated = 0
+        self._dq = None
 
     def state(self, frame: SensorFrame) -> ArmState:
         """Update the model from the cell's sensor frame and report the arm's state (world frame)."""
@@ -48,7 +58,11 @@ class RobotController:
     def state_from(self, q: np.ndarray, dq: np.ndarray, wrench_sensor: np.ndarray) -> ArmState:
         """The same from this arm's own readings: q [rad], dq [rad/s], the wrist sensor's wrench [N; N m]."""
         arm = self.model
-        arm.update(q, dq)
+        if self._dq is None:  # the first reading after reset() starts the filter
+            self._dq = np.array(dq, dtype=float)
+        else:
+            self._dq = self._dq + self._velocity_gain * (dq - self._dq)
+        arm.update(q, self._dq)
         limits = arm.torque_limits
         return ArmState(
             pose=arm.pose.copy(),

@@ -32,10 +32,9 @@ def test_short_rectangle_meets_the_position_targets(rectangle_run):
 
 def test_short_rectangle_internal_force(rectangle_run):
     s = summarize(rectangle_run, None)
-    # the issue's target is max <= 0.5 N; joint-friction reversals still cost up to about 0.9 N for a
-    # millisecond or two (see the closing note), so this asserts what is met today, RMS within target
-    assert s["internal_force_error_N"]["rms"] <= 0.2, s["internal_force_error_N"]
-    assert s["internal_force_error_N"]["max"] <= 1.0, s["internal_force_error_N"]
+    # the issue's target; the joints' friction reversals are the worst moments (docs/experiment.md)
+    assert s["internal_force_error_N"]["max"] <= 0.5, s["internal_force_error_N"]
+    assert s["internal_force_error_N"]["rms"] <= 0.1, s["internal_force_error_N"]
 
 
 def test_noise_free_exact_model_tracks_force_and_motion_tightly():

@@ -1,0 +1,55 @@
+"""The robot controller's joint-velocity filter: a first-order low pass at velocity_cutoff, off at 0."""
+
+import math
+
+import numpy as np
+import pytest
+
+from clients.robot.arm_model import ArmModel
+from clients.robot.controller import RobotController
+from models.arms import ARMS
+
+PERIOD = 0.001
+
+
+def _controller(cutoff: float) -> RobotController:
+    return RobotController(0, ArmModel(ARMS["sv3x"], np.eye(4)), PERIOD, kp=1600.0, kv=80.0, ki=0.0,
+                           velocity_cutoff=cutoff)
+
+
+def _twists_for_velocity_step(controller: RobotController, steps: int) -> tuple[np.ndarray, list[np.ndarray]]:
+    q = np.array([0.1, 0.4, 0.3, 0.2, -0.6, 0.5])
+    step = np.array([0.2, -0.1, 0.3, 0.0, 0.1, -0.2])  # [rad/s]
+    controller.state_from(q, np.zeros(6), np.zeros(6))
+    twists = [controller.state_from(q, step, np.zeros(6)).twist for _ in range(steps)]
+    return step, twists
+
+
+@pytest.mark.parametrize("cutoff", [35.0, 100.0])
+def test_a_velocity_step_is_followed_at_the_cutoff_time_constant(cutoff):
+    controller = _controller(cutoff)
+    step, twists = _twists_for_velocity_step(controller, 40)
+    a = 1.0 - math.exp(-2.0 * math.pi * cutoff * PERIOD)
+    for k, twist in enumerate(twists, start=1):
+        expected = (1.0 - (1.0 - a) ** k) * step  # the filtered velocity after k readings of the step
+        np.testing.assert_allclose(twist, controller.model.jacobian @ expected, rtol=1e-12, atol=1e-15)
+    # after one time constant (1 / (2 pi fc)) it has come 63 % of the way
+    tau_steps = int(round(1.0 / (2 * math.pi * cutoff * PERIOD)))
+    assert 1.0 - (1.0 - a) ** tau_steps == pytest.approx(1.0 - math.exp(-1.0), abs=0.1)
+
+
+def test_cutoff_zero_passes_the_readings_and_reset_restarts_the_filter():
+    raw = _controller(0.0)
+    step, twists = _twists_for_velocity_step(raw, 1)
+    np.testing.assert_allclose(twists[0], raw.model.jacobian @ step, rtol=1e-12)
+    filtered = _controller(35.0)
+    _twists_for_velocity_step(filtered, 5)
+    filtered.reset()
+    q = np.zeros(6)
+    first = filtered.state_from(q, step, np.zeros(6)).twist  # the first reading after reset starts the filter
+    np.testing.assert_allclose(first, filtered.model.jacobian @ step, rtol=1e-12)
+
+
+def test_a_negative_cutoff_is_refused():
+    with pytest.raises(ValueError, match="velocity_cutoff"):
+        _controller(-1.0)
