@@ -64,36 +64,45 @@ class ArmModel:
         self.dq = np.zeros(self.model.nv)
         self._claw_com = tuple(float(v) for v in self.claw_com_flange)
         self._grasp_point = tuple(float(v) for v in self.grasp_in_flange)
-        self._zero_v = np.zeros(self.model.nv)
+        self._q_shape, self._v_shape = (self.model.nq,), (self.model.nv,)
+        # the grasp frame is the flange moved along its z axis: the sensor's axes are the grasp frame's
+        flange_T_grasp = self.model.frames[self.flange_frame].placement.inverse() * self.model.frames[self.grasp_frame].placement
+        if (self.model.frames[self.flange_frame].parentJoint != self.model.frames[self.grasp_frame].parentJoint
+                or not np.allclose(flange_T_grasp.rotation, np.eye(3), atol=1e-12)):
+            raise ModelError(f"{spec.name}: the grasp frame must be the flange frame translated, not rotated")
 
     def update(self, q: np.ndarray, dq: np.ndarray) -> None:
-        """Compute everything for joint angles q [rad] and rates dq [rad/s]."""
-        q = np.asarray(q, dtype=float)
-        dq = np.asarray(dq, dtype=float)
-        if q.shape != (self.model.nq,) or dq.shape != (self.model.nv,):
+        """Compute everything for joint angles q [rad] and rates dq [rad/s] (arrays of nq and nv entries).
+
+        Every quantity is a fresh array each update (none is overwritten later), so callers may keep them.
+        """
+        if not isinstance(q, np.ndarray) or not isinstance(dq, np.ndarray):
+            q, dq = np.asarray(q, dtype=float), np.asarray(dq, dtype=float)
+        if q.shape != self._q_shape or dq.shape != self._v_shape:
             raise ModelError(f"q and dq must have {self.model.nq} entries each")
         self.q, self.dq = q, dq
         m, d = self.model, self.data
-        pin.forwardKinematics(m, d, q, dq, self._zero_v)
-        pin.computeJointJacobians(m, d, q)
+        # kinematics with dq (and zero joint acceleration, for Jdot dq), joint Jacobians, M and b in one pass
+        pin.computeAllTerms(m, d, q, dq)
         pin.updateFramePlacements(m, d)
-        pin.crba(m, d, q)
-        pin.nonLinearEffects(m, d, q, dq)
-        self.mass_matrix = d.M.copy()  # Pinocchio 4 fills the whole matrix (the model check compares it)
+        self.mass_matrix = d.M.copy()  # the whole symmetric matrix (the model check compares it)
         self.bias = d.nle.copy()
         self.jacobian = pin.getFrameJacobian(m, d, self.grasp_frame, _LWA)
         self.jdot_dq = pin.getFrameClassicalAcceleration(m, d, self.grasp_frame, _LWA).vector
         self.twist = self.jacobian @ dq
         self.pose = d.oMf[self.grasp_frame].homogeneous
-        self.flange_pose = d.oMf[self.flange_frame].homogeneous
         self._op = None
+
+    @property
+    def flange_pose(self) -> np.ndarray:
+        """Flange frame (DH frame 6) in the world (4x4), as of the last update (computed on demand)."""
+        return self.data.oMf[self.flange_frame].homogeneous
 
     def update_kinematics(self, q: np.ndarray) -> None:
         """Only the poses (pose, flange_pose) for joint angles q [rad]: for evaluating logs, not for control."""
         m, d = self.model, self.data
         pin.framesForwardKinematics(m, d, np.asarray(q, dtype=float))
         self.pose = d.oMf[self.grasp_frame].homogeneous
-        self.flange_pose = d.oMf[self.flange_frame].homogeneous
 
     def _operational(self) -> tuple[np.ndarray, np.ndarray]:
         if self._op is None:
@@ -140,8 +149,9 @@ class ArmModel:
         frame. The claw is taken as static: its weight is removed, its inertial
         forces are neglected (0.4-0.6 kg at the accelerations of this task).
         """
-        # on Python floats: a dozen numpy calls on 3-vectors cost four times the arithmetic
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = self.flange_pose[:3, :3].ravel().tolist()
+        # on Python floats: a dozen numpy calls on 3-vectors cost four times the arithmetic; the flange's
+        # axes are the grasp frame's (checked at construction)
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = self.pose[:3, :3].ravel().tolist()
         w0, w1, w2, w3, w4, w5 = wrench_sensor.tolist()
         mg = GRAVITY * self.claw_mass
         gx, gy, gz = -mg * r20, -mg * r21, -mg * r22  # the claw's weight in the flange frame, R^T (0, 0, -m g)

@@ -37,6 +37,7 @@ class RobotController:
         self.integral_limit = integral_limit  # [m or rad] of accumulated error, against windup
         self.integral = np.zeros(6)
         self._motion_torque = np.zeros(model.model.nv)
+        self._low, self._high = -model.torque_limits, model.torque_limits.copy()
         self.saturated = 0  # cycles whose torques were clipped
         if not velocity_cutoff >= 0.0:
             raise ValueError(f"velocity_cutoff must be a number >= 0 Hz (0: unfiltered), got {velocity_cutoff}")
@@ -63,25 +64,32 @@ class RobotController:
         else:
             self._dq = self._dq + self._velocity_gain * (dq - self._dq)
         arm.update(q, self._dq)
-        limits = arm.torque_limits
+        motion = self._motion_torque
+        # the model's arrays are fresh each update: the state may hold them without copies
         return ArmState(
-            pose=arm.pose.copy(),
-            twist=arm.twist.copy(),
+            pose=arm.pose,
+            twist=arm.twist,
             wrench=arm.grasp_wrench_from_sensor(wrench_sensor),
-            torque_map=arm.jacobian.T.copy(),
-            torque_low=-limits - self._motion_torque,
-            torque_high=limits - self._motion_torque,
+            torque_map=arm.jacobian.T,
+            torque_low=self._low - motion,
+            torque_high=self._high - motion,
         )
 
     def command(self, setpoint: ArmSetpoint) -> np.ndarray:
         """Joint torques for this cycle from eqs. (14)-(15); the model was updated by state()."""
         arm = self.model
-        error = np.concatenate([setpoint.pose[:3, 3] - arm.position, rotation_error(setpoint.pose[:3, :3], arm.rotation)])
-        self.integral = np.clip(self.integral + self.period * error, -self.integral_limit, self.integral_limit)
-        f_prime = setpoint.acceleration + self.kv * (setpoint.twist - arm.twist) + self.kp * error + self.ki * self.integral
+        pose = arm.pose
+        error = np.empty(6)
+        error[:3] = setpoint.pose[:3, 3] - pose[:3, 3]
+        error[3:] = rotation_error(setpoint.pose[:3, :3], pose[:3, :3])
+        f_prime = setpoint.acceleration + self.kv * (setpoint.twist - arm.twist) + self.kp * error
+        if self.ki:
+            self.integral = np.minimum(np.maximum(self.integral + self.period * error, -self.integral_limit),
+                                       self.integral_limit)
+            f_prime += self.ki * self.integral
         self._motion_torque = arm.motion_torques(f_prime)  # J^T (M_i F'_mi + C_i), eq. (15)
         tau = self._motion_torque + arm.jacobian.T @ setpoint.wrench
-        clipped = np.clip(tau, -arm.torque_limits, arm.torque_limits)
-        if np.any(clipped != tau):
+        clipped = np.minimum(np.maximum(tau, self._low), self._high)
+        if clipped.tolist() != tau.tolist():
             self.saturated += 1
         return clipped
