@@ -24,9 +24,10 @@ import numpy as np
 from models.arms import GRAVITY
 from models.grasp import grasp_matrix, squeeze_directions
 from models.so3 import cross
+from service.fast_distribution import FastDistribution
 from service.messages import ArmState
 from solvers.distribution import (
-    FAST_PATH_MARGIN, DistributionData, DistributionResult, equality_rows_solution, solve_distribution, with_residuals,
+    FAST_PATH_MARGIN, DistributionData, DistributionResult, equality_solution, solve_distribution,
 )
 from solvers.errors import SolverError
 
@@ -82,6 +83,7 @@ class LoadDistributor:
             a, b = 6 * k, 6 * k + 6
             self._moment_rows[4 * k + 1 : 4 * k + 4, a + 3 : a + 6] = 0.5 * np.eye(3)
             self._moment_rows[4 * k + 1 : 4 * k + 4, b + 3 : b + 6] = -0.5 * np.eye(3)
+        self._fast = FastDistribution(self.n, self.Q, np.array(self._capacity_flat), FAST_PATH_MARGIN)
         self.counters = DistributorCounters()
         self.last_good: np.ndarray | None = None
         self._since_good = 0
@@ -109,23 +111,6 @@ class LoadDistributor:
             for j, direction in enumerate((across1, across2)):
                 free[2 * k + j, a : a + 3], free[2 * k + j, b : b + 3] = 0.5 * direction, -0.5 * direction
         return free
-
-    def _fits(self, states: list[ArmState], x: np.ndarray) -> bool:
-        """x keeps every capacity and torque limit with the fast path's margin (no friction rows).
-
-        The comparisons on Python floats: two dozen numpy calls on 6-vectors cost more than the arithmetic.
-        """
-        m = FAST_PATH_MARGIN
-        xs = x.tolist()
-        if any(abs(v) * (1.0 + m) + m > c for v, c in zip(xs, self._capacity_flat)):
-            return False
-        for i, state in enumerate(states):
-            torques = (state.torque_map @ x[6 * i : 6 * i + 6]).tolist()
-            for t, lo, hi in zip(torques, state.torque_low.tolist(), state.torque_high.tolist()):
-                slack = m * (1.0 + abs(t))
-                if t + slack > hi or t - slack < lo:
-                    return False
-        return True
 
     def limits(self, states: list[ArmState]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """C, l, u of every arm: capacity box, torque headroom, and the friction pyramid if frictional.
@@ -176,17 +161,15 @@ class LoadDistributor:
         secondary: a second answer in the same cycle (the old mode while priorities blend): it neither
         counts nor becomes the last good answer.
         """
-        points = np.array([s.pose[:3, 3] for s in states])
-        W, a_int = grasp_matrix(points, center), self.internal_rows(points)
-        data = None
         result = None
         if self.allow_fast_path and self.friction is None:
-            # the fast path checked without building the limits' matrix: most cycles end here
-            x = equality_rows_solution(W, wrench_target, a_int, internal_target, self.Q)
-            if np.all(np.isfinite(x)) and self._fits(states, x):
-                result = with_residuals(DistributionResult(x, "fast", True), W, wrench_target, a_int,
-                                        internal_target)
+            # the fast path, compiled, checked without building the limits' matrix: most cycles end here
+            x, fits, r_hic, r_int = self._fast(states, center, wrench_target, internal_target)
+            if fits:
+                result = DistributionResult(x, "fast", True, hic_residual=r_hic, internal_residual=r_int)
         if result is None:
+            points = np.array([s.pose[:3, 3] for s in states])
+            W, a_int = grasp_matrix(points, center), self.internal_rows(points)
             data = self._data(points, states, W, a_int, wrench_target, internal_target, mode, weights)
             try:
                 result = solve_distribution(data, self.backend, allow_fast_path=self.allow_fast_path)
@@ -208,7 +191,7 @@ class LoadDistributor:
         self._since_good += 1
         if self.last_good is not None and self._since_good <= FALLBACK_HOLD:
             return self.last_good.reshape(self.n, 6).copy(), result, True
-        x = equality_rows_solution(W, wrench_target, a_int, internal_target, self.Q)
+        x = equality_solution(data)
         cap = np.concatenate(self._capacity)
         x = np.clip(np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0), -cap, cap)
         return x.reshape(self.n, 6), result, True

@@ -1,0 +1,121 @@
+"""The load distributor's fast path as one compiled CasADi function, called once per cycle.
+
+When no limit binds, the distribution is the equality solution (solvers.distribution): argmin x^T Q x
+subject to W x = F_o^d and A_int x = t. This module builds, for N arms, one CasADi SX function of the
+cycle's data that forms W and A_int from the grasp points, solves for x, checks every capacity and
+joint-torque limit with the fast path's margin, and gives both objectives' residuals. Evaluated through
+CasADi's buffer interface it is one C call: the same arithmetic as two dozen numpy calls on 6-vectors
+costs several times as much (docs/performance.md).
+
+The packed input, per cycle: the grasp points p_i [m] (3 each), the object's centre [m] (3), F_o^d
+[N; N m] (6), the internal target t (4 per pair), each arm's torque map J_i^T (36, column by column), then
+each arm's torque_low (6) and torque_high (6) [N m].
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from service.messages import ArmState
+
+
+def _skew(v: ca.SX) -> ca.SX:
+    return ca.vertcat(ca.horzcat(0, -v[2], v[1]), ca.horzcat(v[2], 0, -v[0]), ca.horzcat(-v[1], v[0], 0))
+
+
+def spd_solve(a: ca.SX, b: ca.SX) -> ca.SX:
+    """a^-1 b for a symmetric positive definite `a`, by Cholesky written out: a third of the instructions
+    of CasADi's symbolic QR. Not positive definite: a square root of a negative number, NaN, and the
+    caller's finiteness check fails."""
+    n = a.shape[0]
+    low = [[None] * n for _ in range(n)]
+    for j in range(n):
+        s = a[j, j]
+        for k in range(j):
+            s = s - low[j][k] * low[j][k]
+        low[j][j] = ca.sqrt(s)
+        for i in range(j + 1, n):
+            s = a[i, j]
+            for k in range(j):
+                s = s - low[i][k] * low[j][k]
+            low[i][j] = s / low[j][j]
+    y = [None] * n
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s = s - low[i][k] * y[k]
+        y[i] = s / low[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        s = y[i]
+        for k in range(i + 1, n):
+            s = s - low[k][i] * x[k]
+        x[i] = s / low[i][i]
+    return ca.vertcat(*x)
+
+
+def fast_distribution_function(n: int, q_diag: np.ndarray, capacity: np.ndarray, margin: float) -> ca.Function:
+    """packed input -> (x (6N), ok (1: finite and within every limit), |W x - F_o^d|, |A_int x - t|)."""
+    size = 3 * n + 3 + 6 + 4 * (n - 1) + 36 * n + 12 * n
+    packed = ca.SX.sym("packed", size)
+    at = 0
+
+    def take(k: int) -> ca.SX:
+        nonlocal at
+        out = packed[at : at + k]
+        at += k
+        return out
+
+    points = [take(3) for _ in range(n)]
+    center, wrench_target, internal_target = take(3), take(6), take(4 * (n - 1))
+    # each torque map arrives column by column (CasADi's order)
+    torque_maps = [ca.reshape(take(36), 6, 6) for _ in range(n)]
+    low = [take(6) for _ in range(n)]
+    high = [take(6) for _ in range(n)]
+    eye3, zero3 = ca.SX.eye(3), ca.SX.zeros(3, 3)
+    w = ca.horzcat(*[ca.vertcat(ca.horzcat(eye3, zero3), ca.horzcat(_skew(p - center), eye3)) for p in points])
+    a_int = ca.SX.zeros(4 * (n - 1), 6 * n)
+    for k in range(n - 1):
+        d = points[k + 1] - points[k]
+        e = d / ca.norm_2(d)
+        a, b = 6 * k, 6 * k + 6
+        a_int[4 * k, a : a + 3], a_int[4 * k, b : b + 3] = 0.5 * e.T, -0.5 * e.T
+        for j in range(3):
+            a_int[4 * k + 1 + j, a + 3 + j], a_int[4 * k + 1 + j, b + 3 + j] = 0.5, -0.5
+    rows = ca.vertcat(w, a_int)
+    q_inv_rt = ca.diag(ca.DM(1.0 / np.asarray(q_diag, dtype=float))) @ rows.T
+    x = q_inv_rt @ spd_solve(rows @ q_inv_rt, ca.vertcat(wrench_target, internal_target))
+    checks = [ca.fabs(x) < ca.inf]  # finite (NaN fails every comparison)
+    checks.append(ca.fabs(x) * (1.0 + margin) + margin <= ca.DM(np.asarray(capacity, dtype=float)))
+    for i in range(n):
+        torques = torque_maps[i] @ x[6 * i : 6 * i + 6]
+        slack = margin * (1.0 + ca.fabs(torques))
+        checks += [torques + slack <= high[i], torques - slack >= low[i]]
+    ok = ca.mmin(ca.vertcat(*checks))
+    r_hic, r_int = w @ x - wrench_target, a_int @ x - internal_target
+    return ca.Function("fast_distribution", [packed], [x, ok, ca.norm_2(r_hic), ca.norm_2(r_int)])
+
+
+class FastDistribution:
+    """The compiled fast path for N arms; call it with the cycle's states and targets."""
+
+    def __init__(self, n: int, q_diag: np.ndarray, capacity: np.ndarray, margin: float):
+        self.n = n
+        self.function = fast_distribution_function(n, q_diag, capacity, margin)
+        self._buffer, self._evaluate = self.function.buffer()
+        self._x, self._ok, self._r_hic, self._r_int = np.zeros(6 * n), np.zeros(1), np.zeros(1), np.zeros(1)
+        for i, out in enumerate((self._x, self._ok, self._r_hic, self._r_int)):
+            self._buffer.set_res(i, memoryview(out))
+
+    def __call__(self, states: list[ArmState], center: np.ndarray, wrench_target: np.ndarray,
+                 internal_target: np.ndarray) -> tuple[np.ndarray, bool, float, float]:
+        """(x (6N, a fresh array), within every limit, |W x - F_o^d| [N, N m], |A_int x - t| [N, N m])."""
+        packed = np.concatenate([
+            *[s.pose[:3, 3] for s in states], center, wrench_target, internal_target,
+            # torque_map.T.ravel(): column by column, and no copy for J^T held as a view of J
+            *[s.torque_map.T.ravel() for s in states], *[s.torque_low for s in states], *[s.torque_high for s in states],
+        ])
+        self._buffer.set_arg(0, memoryview(packed))
+        self._evaluate()
+        return self._x.copy(), bool(self._ok[0]), float(self._r_hic[0]), float(self._r_int[0])
