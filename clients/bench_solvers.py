@@ -38,11 +38,11 @@ def record_problems(task: TaskConfig, stride: int = 5) -> list[DistributionData]
     original = distributor.distribute
     count = [0]
 
-    def spy(states, center, wrench, internal, mode, weights=(1.0, 1.0), secondary=False):
+    def spy(states, center, wrench, internal, mode, weights=(1.0, 1.0), secondary=False, fast=None):
         if count[0] % stride == 0:
             recorded.append(distributor.problem(states, center, wrench, internal, mode, weights))
         count[0] += 1
-        return original(states, center, wrench, internal, mode, weights, secondary)
+        return original(states, center, wrench, internal, mode, weights, secondary, fast)
 
     distributor.distribute = spy
     cell.run()

@@ -17,17 +17,17 @@ import numpy as np
 
 from models.box import BoxSpec
 from models.cell import Cell
-from models.so3 import inverse_transform, rotation_error
-from service.decomposer import decompose
+from models.so3 import inverse_transform
+from service.cycle_graph import CycleGraph
 from service.distributor import FrictionSpec, LoadDistributor
 from service.force_estimation import make_estimator
-from service.hic import HybridImpedanceController
-from service.internal_force import InternalForceController, measured_internal
+from service.hic import HybridImpedanceController, reference_flat
+from service.internal_force import InternalForceController
 from service.messages import ArmSetpoint, ArmState
 from models.errors import ConfigError
 from service.planner import PathPlanner, rectangle_moves, time_scaled, waypoint_moves
 from service.supervisor import Supervisor, TaskClock
-from service.synthesizers import synthesize_forces, synthesize_motion
+from service.synthesizers import synthesize_motion
 from service.task import TaskConfig, task_from_dict
 from solvers.backends import make_backend
 
@@ -119,6 +119,7 @@ class CoordinationService:
         self.clock = TaskClock()
         self._elapsed = 0.0  # [s] task time as of the last cycle
         self.last_errors = (0.0, 0.0, 0.0)  # position [m], orientation [rad], internal force [N], measured
+        self.graph = CycleGraph(self)
 
     @classmethod
     def for_cell(cls, task: TaskConfig, cell: Cell, period: float) -> "CoordinationService":
@@ -232,11 +233,9 @@ class CoordinationService:
     def done(self) -> bool:
         return self.supervisor is not None and self.supervisor.phase(self._elapsed) == "done"
 
-    def _reference(self, phase: str, elapsed: float, pose: np.ndarray):
+    def _reference(self, phase: str, elapsed: float):
         sup = self.supervisor
         if phase == "stopped":
-            if self._hold_pose is None:
-                self._hold_pose = pose.copy()
             ref = self.planner.reference(0.0)
             return type(ref)(self._hold_pose[:3, 3].copy(), np.zeros(3), np.zeros(3), self._hold_pose[:3, :3].copy(),
                              np.zeros(3), np.zeros(3), ref.wrench_ff, ref.env_force)
@@ -274,70 +273,67 @@ class CoordinationService:
         return self.mode
 
     def cycle(self, states: list[ArmState]) -> tuple[list[ArmSetpoint], CycleRecord]:
-        """One control cycle (period T): the task clock counts them, the service needs no time of its own."""
+        """One control cycle (period T): the task clock counts them, the service needs no time of its own.
+
+        The arithmetic is one evaluation of the fused cycle graph (service.cycle_graph); what stays here is
+        the task's logic: phase, reference, priority mode, the QP when the fast path does not hold, and the
+        blend between modes.
+        """
         elapsed = self.clock.time
         self._elapsed = elapsed
         sup = self.supervisor
-        grasp_poses = [s.pose for s in states]
-        grasp_twists = [s.twist for s in states]
-        pose, twist = synthesize_motion(grasp_poses, self.box_T_grasps, grasp_twists, self._grasp_T_boxes)
-        points = np.array([p[:3, 3] for p in grasp_poses])
-        measured = np.array([s.wrench for s in states])
-        object_wrench, internal, squeezes = synthesize_forces(points, pose[:3, 3], measured)
-        pose6 = np.concatenate([pose[:3, 3], rotation_error(pose[:3, :3], self.planner.rotation)])
-        env_estimate = self.estimator.update(pose6, twist, pose[:3, :3], object_wrench)
-
         phase = sup.phase(elapsed)
         ramp = sup.ramp(elapsed)
-        ref = self._reference(phase, elapsed, pose)
+        if phase == "stopped" and self._hold_pose is None:
+            self._hold_pose = synthesize_motion([s.pose for s in states], self.box_T_grasps, [s.twist for s in states],
+                                                self._grasp_T_boxes)[0]
+        ref = self._reference(phase, elapsed)
         env_command = ramp * ref.env_force
         if phase == "move":
             ref = time_scaled(ref, *self.clock.rate(), self.box.mass)
         ref = type(ref)(ref.position, ref.velocity, ref.acceleration, ref.rotation, ref.angular_velocity,
                         ref.angular_acceleration, ref.wrench_ff, env_command)
-        hic = self.hic.update(ref, pose, twist, env_estimate)
-
         squeeze_desired = ramp * self.task.internal_force
-        desired_internal = np.zeros(4 * (self.n - 1))
-        desired_internal[0::4] = squeeze_desired
         last = self.distributor.last_result
         limited = last is not None and last.internal_residual > INTERNAL_TOLERANCE
-        internal_target = self.internal.command(desired_internal, measured_internal(internal, squeezes), limited)
+        out = self.graph.evaluate(states, reference_flat(ref), self.planner.rotation, squeeze_desired, limited,
+                                  self.internal.gains, self.task.gains.relative_damping, self.hic.pose_s,
+                                  self.hic.twist_s, self.estimator.state, self.internal.integral)
+        pose = out["pose"].reshape(4, 4)
+        twist, env_estimate, hic_wrench = out["twist"], out["env_estimate"], out["wrench_command"]
+        internal_target = out["internal_target"]
+        self.hic.commit(out["pose_s"].reshape(4, 4), out["twist_s"], out["error"])
+        self.estimator.state = out["estimator_state"]
+        self.internal.integral = out["integral"]
+        fast = (out["x"].copy(), bool(out["fits"][0]), float(out["hic_residual"][0]), float(out["internal_residual"][0]))
+        pos_err, rot_err, internal_err = out["errors"].tolist()
+        squeeze_measured = float(out["squeezes"][0])
+        object_wrench = out["object_wrench"]
+        motion = out["setpoints"].reshape(self.n, 28)
 
         mode = self._choose_mode(states, squeeze_desired, elapsed)
         weights = (self.task.weight_hic, self.task.weight_internal)
-        wrenches, result, fallback = self.distributor.distribute(states, pose[:3, 3], hic.wrench, internal_target,
-                                                                 mode, weights)
+        wrenches, result, fallback = self.distributor.distribute(states, pose[:3, 3], hic_wrench, internal_target,
+                                                                 mode, weights, fast=fast)
         if self._blend_from is not None:
             alpha = (self.clock.real_time - self._blend_start) / BLEND_TIME
             if alpha >= 1.0:
                 self._blend_from = None
             else:
-                old, _, _ = self.distributor.distribute(states, pose[:3, 3], hic.wrench, internal_target,
-                                                        self._blend_from, weights, secondary=True)
+                old, _, _ = self.distributor.distribute(states, pose[:3, 3], hic_wrench, internal_target,
+                                                        self._blend_from, weights, secondary=True, fast=fast)
                 wrenches = (1.0 - alpha) * old + alpha * wrenches
 
-        setpoints = [
-            ArmSetpoint(p, v, a, w)
-            for (p, v, a), w in zip(
-                decompose(hic.pose, hic.twist, hic.acceleration, pose, twist, grasp_poses, grasp_twists,
-                          self.task.gains.relative_damping),
-                wrenches,
-            )
-        ]
-        selected = self._selected * self.hic.last_error  # the HIC's r_o^d - r_o, position directions only
-        pos_err = math.sqrt(float(selected[:3] @ selected[:3]))
-        rot_err = math.sqrt(float(selected[3:] @ selected[3:]))
-        internal_err = float(np.max(np.abs(squeezes - squeeze_desired)))
+        setpoints = [ArmSetpoint(m[:16].reshape(4, 4), m[16:22], m[22:28], w) for m, w in zip(motion, wrenches)]
         self.last_errors = (pos_err, rot_err, internal_err)
         sup.watch(elapsed, pos_err, rot_err, internal_err)
         record = CycleRecord(
             phase=phase, mode=mode, ref_position=ref.position, ref_rotation=ref.rotation,
-            object_position=pose[:3, 3].copy(), object_rotation=pose[:3, :3].copy(),
+            object_position=pose[:3, 3], object_rotation=pose[:3, :3],
             object_twist=twist, object_wrench=object_wrench,
-            env_estimate=env_estimate, env_command=env_command, wrench_command=hic.wrench,
-            grasp_command=wrenches, grasp_measured=measured,
-            squeeze_desired=squeeze_desired, squeeze_measured=float(squeezes[0]),
+            env_estimate=env_estimate, env_command=env_command, wrench_command=hic_wrench,
+            grasp_command=wrenches, grasp_measured=np.array([s.wrench for s in states]),
+            squeeze_desired=squeeze_desired, squeeze_measured=squeeze_measured,
             qp_status=result.status if result is not None else "error",
             qp_iterations=result.iterations if result is not None else 0,
             qp_time_us=result.solve_time_us if result is not None else 0.0,

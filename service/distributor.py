@@ -155,16 +155,19 @@ class LoadDistributor:
 
     def distribute(self, states: list[ArmState], center: np.ndarray, wrench_target: np.ndarray,
                    internal_target: np.ndarray, mode: str, weights: tuple[float, float] = (1.0, 1.0),
-                   secondary: bool = False) -> tuple[np.ndarray, DistributionResult | None, bool]:
+                   secondary: bool = False, fast: tuple | None = None
+                   ) -> tuple[np.ndarray, DistributionResult | None, bool]:
         """Grasp wrenches (n x 6) for this cycle, the result behind them, and whether a fallback was used.
 
         secondary: a second answer in the same cycle (the old mode while priorities blend): it neither
-        counts nor becomes the last good answer.
+        counts nor becomes the last good answer. fast: the fast path's (x, fits, hic residual, internal
+        residual) for these very arguments, when the caller's fused cycle has evaluated it already.
         """
         result = None
         if self.allow_fast_path and self.friction is None:
             # the fast path, compiled, checked without building the limits' matrix: most cycles end here
-            x, fits, r_hic, r_int = self._fast(states, center, wrench_target, internal_target)
+            x, fits, r_hic, r_int = fast if fast is not None else self._fast(states, center, wrench_target,
+                                                                             internal_target)
             if fits:
                 result = DistributionResult(x, "fast", True, hic_residual=r_hic, internal_residual=r_int)
         if result is None:

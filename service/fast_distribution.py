@@ -18,10 +18,7 @@ import casadi as ca
 import numpy as np
 
 from service.messages import ArmState
-
-
-def _skew(v: ca.SX) -> ca.SX:
-    return ca.vertcat(ca.horzcat(0, -v[2], v[1]), ca.horzcat(v[2], 0, -v[0]), ca.horzcat(-v[1], v[0], 0))
+from service.symbolic import skew
 
 
 def spd_solve(a: ca.SX, b: ca.SX) -> ca.SX:
@@ -55,26 +52,15 @@ def spd_solve(a: ca.SX, b: ca.SX) -> ca.SX:
     return ca.vertcat(*x)
 
 
-def fast_distribution_function(n: int, q_diag: np.ndarray, capacity: np.ndarray, margin: float) -> ca.Function:
-    """packed input -> (x (6N), ok (1: finite and within every limit), |W x - F_o^d|, |A_int x - t|)."""
-    size = 3 * n + 3 + 6 + 4 * (n - 1) + 36 * n + 12 * n
-    packed = ca.SX.sym("packed", size)
-    at = 0
+def fast_distribution_sx(points: list, center, wrench_target, internal_target, torque_maps: list, low: list,
+                         high: list, q_diag: np.ndarray, capacity: np.ndarray, margin: float) -> tuple:
+    """The fast path as a graph: (x (6N), ok (1: finite and within every limit), |W x - F_o^d|, |A_int x - t|).
 
-    def take(k: int) -> ca.SX:
-        nonlocal at
-        out = packed[at : at + k]
-        at += k
-        return out
-
-    points = [take(3) for _ in range(n)]
-    center, wrench_target, internal_target = take(3), take(6), take(4 * (n - 1))
-    # each torque map arrives column by column (CasADi's order)
-    torque_maps = [ca.reshape(take(36), 6, 6) for _ in range(n)]
-    low = [take(6) for _ in range(n)]
-    high = [take(6) for _ in range(n)]
+    points: N 3-vectors; torque_maps: N 6x6 (J_i^T); low, high: N 6-vectors [N m].
+    """
+    n = len(points)
     eye3, zero3 = ca.SX.eye(3), ca.SX.zeros(3, 3)
-    w = ca.horzcat(*[ca.vertcat(ca.horzcat(eye3, zero3), ca.horzcat(_skew(p - center), eye3)) for p in points])
+    w = ca.horzcat(*[ca.vertcat(ca.horzcat(eye3, zero3), ca.horzcat(skew(p - center), eye3)) for p in points])
     a_int = ca.SX.zeros(4 * (n - 1), 6 * n)
     for k in range(n - 1):
         d = points[k + 1] - points[k]
@@ -94,7 +80,29 @@ def fast_distribution_function(n: int, q_diag: np.ndarray, capacity: np.ndarray,
         checks += [torques + slack <= high[i], torques - slack >= low[i]]
     ok = ca.mmin(ca.vertcat(*checks))
     r_hic, r_int = w @ x - wrench_target, a_int @ x - internal_target
-    return ca.Function("fast_distribution", [packed], [x, ok, ca.norm_2(r_hic), ca.norm_2(r_int)])
+    return x, ok, ca.norm_2(r_hic), ca.norm_2(r_int)
+
+
+def fast_distribution_function(n: int, q_diag: np.ndarray, capacity: np.ndarray, margin: float) -> ca.Function:
+    """fast_distribution_sx of one packed input vector (the module's layout)."""
+    size = 3 * n + 3 + 6 + 4 * (n - 1) + 36 * n + 12 * n
+    packed = ca.SX.sym("packed", size)
+    at = 0
+
+    def take(k: int) -> ca.SX:
+        nonlocal at
+        out = packed[at : at + k]
+        at += k
+        return out
+
+    points = [take(3) for _ in range(n)]
+    center, wrench_target, internal_target = take(3), take(6), take(4 * (n - 1))
+    torque_maps = [ca.reshape(take(36), 6, 6) for _ in range(n)]  # each arrives column by column
+    low = [take(6) for _ in range(n)]
+    high = [take(6) for _ in range(n)]
+    outs = fast_distribution_sx(points, center, wrench_target, internal_target, torque_maps, low, high, q_diag,
+                                capacity, margin)
+    return ca.Function("fast_distribution", [packed], list(outs))
 
 
 class FastDistribution:

@@ -9,122 +9,146 @@ each cycle (period T) and return F_e [N; N m] in world axes:
 - `MomentumObserver`: a generalized-momentum observer that needs no acceleration:
   r = K_O (p - p(0) - integral(W F_C - C_o + r) dt), with p = M_o v; r follows
   F_e through a first-order lag of bandwidth K_O [rad/s].
+
+Each estimator's cycle is a CasADi graph of its state (`step_sx`), fused by the coordination service
+into its own cycle; `update` evaluates it on numpy arrays.
 """
 
 from __future__ import annotations
 
+import casadi as ca
 import numpy as np
 
 from models.arms import GRAVITY
+from service.symbolic import Compiled, cross, rotation_sx
 
 
 def object_bias(mass: float, inertia_world: np.ndarray, angular_velocity: np.ndarray) -> np.ndarray:
-    """C_o = [-m g; w x (I w)] with g = (0, 0, -9.81) m/s^2 (the paper's eq. 7)."""
-    wx, wy, wz = angular_velocity.tolist()
-    i = inertia_world.ravel().tolist()
-    ix, iy, iz = i[0] * wx + i[1] * wy + i[2] * wz, i[3] * wx + i[4] * wy + i[5] * wz, i[6] * wx + i[7] * wy + i[8] * wz
-    return np.array([0.0, 0.0, mass * GRAVITY, wy * iz - wz * iy, wz * ix - wx * iz, wx * iy - wy * ix])
+    """C_o = [-m g; w x (I w)] with g = (0, 0, -9.81) m/s^2 (the paper's eq. 7), on numpy arrays."""
+    return np.concatenate([[0.0, 0.0, mass * GRAVITY], np.cross(angular_velocity, inertia_world @ angular_velocity)])
 
 
-def world_inertia(rotation: np.ndarray, inertia_body: np.ndarray, isotropic: bool) -> np.ndarray:
-    """R I_body R^T [kg m^2]; an isotropic inertia (the cubic box's) is the same in every frame."""
-    return inertia_body if isotropic else rotation @ inertia_body @ rotation.T
+def object_bias_sx(mass: float, inertia_world, angular_velocity):
+    """C_o as a graph."""
+    return ca.vertcat(0.0, 0.0, mass * GRAVITY, cross(angular_velocity, inertia_world @ angular_velocity))
 
 
 def is_isotropic(inertia_body: np.ndarray) -> bool:
     """A multiple of the identity: R I R^T = I for every rotation."""
+    inertia_body = np.asarray(inertia_body, dtype=float)
     return bool(np.array_equal(inertia_body, inertia_body[0, 0] * np.eye(3)))
 
 
-def object_inertia_times(mass: float, inertia_world: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """M_o v = [m v_linear; I_o v_angular], without forming M_o (this runs every cycle)."""
-    out = np.empty(6)
-    out[:3] = mass * v[:3]
-    out[3:] = inertia_world @ v[3:]
-    return out
+class GraphEstimator:
+    """An estimator whose cycle is a graph of its state: F_e, state' = step_sx(state, pose6, twist, R, W F_C)."""
+
+    state_size = 0
+
+    def __init__(self, period: float, mass: float, inertia_body: np.ndarray):
+        self.period, self.mass = period, mass
+        self.inertia_body = np.asarray(inertia_body, dtype=float)
+        sym = ca.SX.sym
+        state, pose6, twist, rotation, wrench = (sym("state", self.state_size), sym("pose6", 6), sym("twist", 6),
+                                                 sym("rotation", 9), sym("object_wrench", 6))
+        f_e, new_state = self.step_sx(state, pose6, twist, rotation_sx(rotation), wrench)
+        self._step = Compiled(ca.Function(type(self).__name__, [state, pose6, twist, rotation, wrench], [f_e, new_state]))
+        self.reset()
+
+    def reset(self) -> None:
+        self.state = np.zeros(self.state_size)
+
+    def inertia_sx(self, rotation):
+        """R I_body R^T (the box's isotropic inertia is the same in every frame)."""
+        if is_isotropic(self.inertia_body):
+            return ca.DM(self.inertia_body)
+        return rotation @ ca.DM(self.inertia_body) @ rotation.T
+
+    def step_sx(self, state, pose6, twist, rotation, object_wrench) -> tuple:
+        raise NotImplementedError
+
+    def update(self, pose6: np.ndarray, twist: np.ndarray, rotation: np.ndarray, object_wrench: np.ndarray) -> np.ndarray:
+        """The F_e estimate [N; N m] of this cycle."""
+        f_e, self.state = self._step(self.state, pose6, twist, rotation, object_wrench)
+        return f_e
 
 
-class FiniteDifference:
-    """Eq. (5) or eq. (6) acceleration estimate, then eq. (7)."""
+class FiniteDifference(GraphEstimator):
+    """Eq. (5) or eq. (6) acceleration estimate, then eq. (7).
+
+    State: eq5 [previous twist (6), samples seen (0 or 1)]; eq6 [previous pose6 (6), the one before (6),
+    samples seen (0 to 2)]. The acceleration is zero until enough samples.
+    """
+
+    filter_state = 0  # numbers of state a subclass keeps after the differences'
 
     def __init__(self, period: float, mass: float, inertia_body: np.ndarray, variant: str = "eq5"):
         if variant not in ("eq5", "eq6"):
             raise ValueError(f"variant must be 'eq5' or 'eq6', got {variant!r}")
-        self.period, self.mass, self.inertia_body, self.variant = period, mass, inertia_body, variant
-        self._isotropic = is_isotropic(np.asarray(inertia_body, dtype=float))
-        self.reset()
+        self.variant = variant
+        self.state_size = (7 if variant == "eq5" else 13) + self.filter_state
+        super().__init__(period, mass, inertia_body)
 
-    def reset(self) -> None:
-        self._velocities: list[np.ndarray] = []
-        self._poses: list[np.ndarray] = []  # 6-vectors [position; rotation vector relative to the first]
-
-    def acceleration(self, pose6: np.ndarray, twist: np.ndarray) -> np.ndarray:
-        """The acceleration estimate [m/s^2; rad/s^2] (zero until enough samples)."""
+    def acceleration_sx(self, state, pose6, twist) -> tuple:
         dt = self.period
         if self.variant == "eq5":
-            self._velocities = (self._velocities + [twist])[-2:]
-            if len(self._velocities) < 2:
-                return np.zeros(6)
-            return (self._velocities[1] - self._velocities[0]) / dt
-        self._poses = (self._poses + [pose6])[-3:]
-        if len(self._poses) < 3:
-            return np.zeros(6)
-        return (self._poses[2] - 2.0 * self._poses[1] + self._poses[0]) / dt**2
+            acc = ca.if_else(state[6] >= 1, (twist - state[:6]) / dt, ca.SX.zeros(6))
+            return acc, ca.vertcat(twist, 1.0)
+        acc = ca.if_else(state[12] >= 2, (pose6 - 2.0 * state[:6] + state[6:12]) / dt**2, ca.SX.zeros(6))
+        return acc, ca.vertcat(pose6, state[:6], ca.fmin(state[12] + 1.0, 2.0))
 
-    def update(self, pose6: np.ndarray, twist: np.ndarray, rotation: np.ndarray, object_wrench: np.ndarray) -> np.ndarray:
-        """F_e estimate from eq. (7): M_o a_hat + C_o - W F_C."""
-        inertia = world_inertia(rotation, self.inertia_body, self._isotropic)
-        acc = self.acceleration(pose6, twist)
-        return object_inertia_times(self.mass, inertia, acc) + object_bias(self.mass, inertia, twist[3:]) - object_wrench
+    def step_sx(self, state, pose6, twist, rotation, object_wrench):
+        inertia = self.inertia_sx(rotation)
+        acc, new_state = self.acceleration_sx(state, pose6, twist)
+        f_e = ca.vertcat(self.mass * acc[:3], inertia @ acc[3:]) + object_bias_sx(self.mass, inertia, twist[3:]) \
+            - object_wrench  # eq. (7)
+        return f_e, new_state
 
 
 class FilteredFiniteDifference(FiniteDifference):
-    """Eq. (5) and (7), then a critically damped second-order low-pass filter of bandwidth `cutoff` [rad/s]."""
+    """Eq. (5) and (7), then a critically damped second-order low-pass filter of bandwidth `cutoff` [rad/s].
+
+    State: eq5's (7), the filter's output y (6) and its rate (6), started (0 or 1): the first raw
+    estimate starts the filter.
+    """
+
+    filter_state = 13
 
     def __init__(self, period: float, mass: float, inertia_body: np.ndarray, cutoff: float = 60.0):
-        super().__init__(period, mass, inertia_body, "eq5")
         self.cutoff = cutoff
+        FiniteDifference.__init__(self, period, mass, inertia_body, "eq5")
 
-    def reset(self) -> None:
-        super().reset()
-        self._y = None
-        self._dy = np.zeros(6)
-
-    def update(self, pose6, twist, rotation, object_wrench):
-        raw = super().update(pose6, twist, rotation, object_wrench)
-        if self._y is None:
-            self._y = raw.copy()
-            return self._y.copy()
+    def step_sx(self, state, pose6, twist, rotation, object_wrench):
+        raw, fd_state = FiniteDifference.step_sx(self, state[:7], pose6, twist, rotation, object_wrench)
+        y, dy, started = state[7:13], state[13:19], state[19]
         w, dt = self.cutoff, self.period
         # semi-implicit Euler of y'' = w^2 (u - y) - 2 w y'
-        self._dy += dt * (w * w * (raw - self._y) - 2.0 * w * self._dy)
-        self._y = self._y + dt * self._dy
-        return self._y.copy()
+        dy_next = dy + dt * (w * w * (raw - y) - 2.0 * w * dy)
+        y_next = y + dt * dy_next
+        out = ca.if_else(started >= 1, y_next, raw)
+        return out, ca.vertcat(fd_state, out, ca.if_else(started >= 1, dy_next, dy), 1.0)
 
 
-class MomentumObserver:
-    """Generalized-momentum observer of F_e: no acceleration, a first-order response of bandwidth `gain` [rad/s]."""
+class MomentumObserver(GraphEstimator):
+    """Generalized-momentum observer of F_e: no acceleration, a first-order response of bandwidth `gain` [rad/s].
+
+    State: the first momentum p(0) (6), started (0 or 1), the integral (6), the last estimate r (6).
+    """
+
+    state_size = 19
 
     def __init__(self, period: float, mass: float, inertia_body: np.ndarray, gain: float = 50.0):
-        self.period, self.mass, self.inertia_body, self.gain = period, mass, inertia_body, gain
-        self._isotropic = is_isotropic(np.asarray(inertia_body, dtype=float))
-        self._weight = np.array([0.0, 0.0, mass * GRAVITY, 0.0, 0.0, 0.0])
-        self.reset()
+        self.gain = gain
+        super().__init__(period, mass, inertia_body)
 
-    def reset(self) -> None:
-        self._p0 = None
-        self._integral = np.zeros(6)
-        self._r = np.zeros(6)
-
-    def update(self, pose6, twist, rotation, object_wrench):
-        inertia = world_inertia(rotation, self.inertia_body, self._isotropic)
-        p = object_inertia_times(self.mass, inertia, twist)
-        if self._p0 is None:
-            self._p0 = p
+    def step_sx(self, state, pose6, twist, rotation, object_wrench):
+        inertia = self.inertia_sx(rotation)
+        p = ca.vertcat(self.mass * twist[:3], inertia @ twist[3:])
+        p0 = ca.if_else(state[6] >= 1, state[:6], p)
+        weight = ca.DM([0.0, 0.0, self.mass * GRAVITY, 0.0, 0.0, 0.0])
         # d/dt [m v; I w] = W F_C + F_e + [m g; 0]: the gyroscopic term of C_o is part of d(I w)/dt
-        self._integral += self.period * (object_wrench - self._weight + self._r)
-        self._r = self.gain * (p - self._p0 - self._integral)
-        return self._r.copy()
+        integral = state[7:13] + self.period * (object_wrench - weight + state[13:19])
+        r = self.gain * (p - p0 - integral)
+        return r, ca.vertcat(p0, 1.0, integral, r)
 
 
 def make_estimator(kind: str, period: float, mass: float, inertia_body: np.ndarray):

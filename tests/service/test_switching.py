@@ -20,7 +20,7 @@ class ModeStub:
         self.counters = DistributorCounters()
         self.last_result = None
 
-    def distribute(self, states, center, wrench, internal, mode, weights=(1.0, 1.0), secondary=False):
+    def distribute(self, states, center, wrench, internal, mode, weights=(1.0, 1.0), secondary=False, fast=None):
         value = 0.0 if mode == "hic_first" else 1.0
         return np.full((len(states), 6), value), None, False
 

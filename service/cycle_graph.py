@@ -1,0 +1,105 @@
+"""The coordination cycle's arithmetic as one compiled function: every block's graph, fused.
+
+From the arms' states, the planner's reference and the blocks' states, one evaluation gives what
+the coordination service computes between its inputs and the load distribution's QP: the object's
+synthesized state and wrench (synthesizers), F_e (the task's estimator), the HIC's expected motion
+and F_o^d, the internal-force PI's target, the fast path's distribution and its verdict, each arm's
+motion setpoint (decomposer), and the errors the supervisor watches. Each block's graph is its own
+(`step_sx` and friends in its module); this module only wires them, as coordinator.py did call by call.
+One call instead of a few hundred numpy calls: docs/performance.md.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from service.decomposer import decompose_sx
+from service.fast_distribution import fast_distribution_sx
+from service.hic import REFERENCE_SIZE
+from service.internal_force import measured_internal_sx
+from service.messages import ArmState
+from service.symbolic import Compiled, pose_sx, rotation_sx, rows_flat, so3_log
+from service.synthesizers import forces_sx, motion_sx
+from solvers.distribution import FAST_PATH_MARGIN
+
+ARM_SIZE = 16 + 6 + 6 + 36 + 6 + 6
+"""One arm's state in the packed input: grasp pose (row by row), twist, wrench, torque map J^T (column by
+column), torque_low, torque_high."""
+
+OUTPUTS = ("pose", "twist", "object_wrench", "squeezes", "env_estimate", "pose_s", "twist_s", "acceleration_s",
+           "wrench_command", "error", "internal_target", "integral", "estimator_state", "setpoints", "x", "fits",
+           "hic_residual", "internal_residual", "errors")
+"""The fused function's outputs, in order (see CycleGraph.evaluate)."""
+
+
+class CycleGraph:
+    """The fused cycle of a CoordinationService (its blocks, grasps and distributor), compiled once."""
+
+    def __init__(self, service):
+        n = service.n
+        self.n = n
+        self.estimator_size = service.estimator.state_size
+        k = 4 * (n - 1)
+        layout = [("arms", ARM_SIZE * n), ("reference", REFERENCE_SIZE), ("plan_rotation", 9), ("squeeze_desired", 1),
+                  ("hold_integral", 1), ("internal_gains", 2), ("relative_damping", 1), ("pose_s", 16),
+                  ("twist_s", 6), ("estimator_state", self.estimator_size), ("integral", k)]
+        self.size = sum(size for _, size in layout)
+        packed = ca.SX.sym("packed", self.size)
+        parts, at = {}, 0
+        for name, size in layout:
+            parts[name] = packed[at : at + size]
+            at += size
+        arms = [parts["arms"][ARM_SIZE * i : ARM_SIZE * (i + 1)] for i in range(n)]
+        grasp_poses = [pose_sx(a[0:16]) for a in arms]
+        grasp_twists = [a[16:22] for a in arms]
+        wrenches = [a[22:28] for a in arms]
+        torque_maps = [ca.reshape(a[28:64], 6, 6) for a in arms]
+        lows, highs = [a[64:70] for a in arms], [a[70:76] for a in arms]
+        points = [g[:3, 3] for g in grasp_poses]
+
+        grasp_T_boxes = [ca.DM(g) for g in service._grasp_T_boxes]
+        pose, twist = motion_sx(grasp_poses, grasp_T_boxes, grasp_twists)
+        center, rotation = pose[:3, 3], pose[:3, :3]
+        object_wrench, internal, squeezes = forces_sx(points, center, wrenches)
+        pose6 = ca.vertcat(center, so3_log(rotation @ rotation_sx(parts["plan_rotation"]).T))
+        env_estimate, estimator_state = service.estimator.step_sx(parts["estimator_state"], pose6, twist, rotation,
+                                                                  object_wrench)
+        pose_s, twist_s, acc_s, wrench, error = service.hic.step_sx(parts["reference"], pose, twist, env_estimate,
+                                                                    pose_sx(parts["pose_s"]), parts["twist_s"])
+        squeeze_desired = parts["squeeze_desired"]
+        desired = ca.vertcat(*[ca.vertcat(squeeze_desired, ca.SX.zeros(3)) for _ in range(n - 1)])
+        internal_target, integral = service.internal.command_sx(
+            parts["integral"], desired, measured_internal_sx(internal, squeezes), parts["hold_integral"],
+            parts["internal_gains"])
+        dist = service.distributor
+        x, fits, r_hic, r_int = fast_distribution_sx(points, center, wrench, internal_target, torque_maps, lows, highs,
+                                                     dist.Q, np.array(dist._capacity_flat), FAST_PATH_MARGIN)
+        setpoints = decompose_sx(pose_s, twist_s, acc_s, pose, twist, grasp_poses, grasp_twists,
+                                 parts["relative_damping"])
+        selected = ca.DM(np.asarray(service.task.selection, dtype=float)) * error  # position directions only
+        errors = ca.vertcat(ca.norm_2(selected[:3]), ca.norm_2(selected[3:]), ca.mmax(ca.fabs(squeezes - squeeze_desired)))
+        outs = [rows_flat(pose), twist, object_wrench, squeezes, env_estimate, rows_flat(pose_s), twist_s, acc_s, wrench,
+                error, internal_target, integral, estimator_state,
+                ca.vertcat(*[ca.vertcat(rows_flat(p), t, a) for p, t, a in setpoints]), x, fits, r_hic, r_int, errors]
+        # one output vector: one copy per cycle, each output a view of it
+        self._slices, at = {}, 0
+        for name, expression in zip(OUTPUTS, outs):
+            self._slices[name] = slice(at, at + expression.numel())
+            at += expression.numel()
+        self.compiled = Compiled(ca.Function("coordination_cycle", [packed], [ca.vertcat(*outs)]))
+
+    def evaluate(self, states: list[ArmState], reference: np.ndarray, plan_rotation: np.ndarray,
+                 squeeze_desired: float, hold_integral: bool, internal_gains: np.ndarray, relative_damping: float,
+                 pose_s: np.ndarray, twist_s: np.ndarray, estimator_state: np.ndarray,
+                 integral: np.ndarray) -> dict[str, np.ndarray]:
+        """One cycle's outputs by name (OUTPUTS): views of one fresh vector, the caller's to keep."""
+        arms = []
+        for s in states:
+            # torque_map.T.ravel(): column by column, and no copy for J^T held as a view of J
+            arms += [s.pose.ravel(), s.twist, s.wrench, s.torque_map.T.ravel(), s.torque_low, s.torque_high]
+        packed = np.concatenate([*arms, reference, plan_rotation.ravel(),
+                                 [squeeze_desired, float(hold_integral)], internal_gains, [relative_damping],
+                                 pose_s.ravel(), twist_s, estimator_state, integral])
+        flat = self.compiled.evaluate_packed(packed)[0].copy()
+        return {name: flat[part] for name, part in self._slices.items()}

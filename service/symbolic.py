@@ -1,0 +1,109 @@
+"""The service's arithmetic as CasADi SX graphs, and how they are evaluated: one C call per graph.
+
+The coordination blocks (synthesizers, HIC, F_e estimators, internal-force PI, decomposer) write
+their equations once, on CasADi SX symbols; each block's numeric interface evaluates its own graph,
+and the coordination service evaluates all of them fused into one function per cycle. CasADi's
+ordinary call costs about 80 us of conversions; its buffer interface, used here, about 1 us plus
+the graph's own instructions (docs/performance.md).
+
+Conventions: every input and output is a dense column vector; a 4x4 pose travels as its 16 entries
+row by row (numpy's order: `pose.ravel()`), a 3x3 rotation as its 9.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+SX = ca.SX
+
+
+class Compiled:
+    """A CasADi function evaluated through its buffer interface: numpy vectors in, numpy vectors out."""
+
+    def __init__(self, function: ca.Function):
+        self.function = function
+        self._buffer, self._evaluate = function.buffer()
+        self._sizes = [function.nnz_in(i) for i in range(function.n_in())]
+        self.outputs = [np.zeros(function.nnz_out(i)) for i in range(function.n_out())]
+        for i, out in enumerate(self.outputs):
+            self._buffer.set_res(i, memoryview(out))
+
+    def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
+        """Evaluate; fresh copies of the outputs. Each argument is flattened row by row."""
+        if len(args) != len(self._sizes):
+            raise ValueError(f"{self.function.name()}: expected {len(self._sizes)} inputs, got {len(args)}")
+        keep = []
+        for i, (arg, size) in enumerate(zip(args, self._sizes)):
+            flat = np.ascontiguousarray(arg, dtype=float).ravel()
+            if flat.size != size:
+                raise ValueError(f"{self.function.name()}: input {self.function.name_in(i)} has {flat.size} "
+                                 f"numbers, expected {size}")
+            keep.append(flat)  # alive until the evaluation is done
+            self._buffer.set_arg(i, memoryview(flat))
+        self._evaluate()
+        return [out.copy() for out in self.outputs]
+
+    def evaluate_packed(self, packed: np.ndarray) -> list[np.ndarray]:
+        """Evaluate a one-input function on a contiguous float vector; the outputs' own buffers (not copies)."""
+        self._buffer.set_arg(0, memoryview(packed))
+        self._evaluate()
+        return self.outputs
+
+
+def pose_sx(flat: SX) -> SX:
+    """4x4 pose from its 16 entries row by row."""
+    return ca.reshape(flat, 4, 4).T
+
+
+def rotation_sx(flat: SX) -> SX:
+    """3x3 rotation from its 9 entries row by row."""
+    return ca.reshape(flat, 3, 3).T
+
+
+def rows_flat(matrix: SX) -> SX:
+    """The entries of a matrix row by row (the inverse of pose_sx / rotation_sx)."""
+    return ca.reshape(matrix.T, -1, 1)
+
+
+def cross(a: SX, b: SX) -> SX:
+    return ca.vertcat(a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def skew(v: SX) -> SX:
+    return ca.vertcat(ca.horzcat(0, -v[2], v[1]), ca.horzcat(v[2], 0, -v[0]), ca.horzcat(-v[1], v[0], 0))
+
+
+def so3_log(r: SX) -> SX:
+    """Rotation vector [rad] of a rotation matrix, exact near 0 and near pi (as models.so3.log)."""
+    cos = ca.fmin(1.0, ca.fmax(-1.0, 0.5 * (r[0, 0] + r[1, 1] + r[2, 2] - 1.0)))
+    angle = ca.acos(cos)
+    s = ca.vertcat(r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1])
+    general = angle / (2.0 * ca.sin(angle)) * s
+    # near pi: the axis from the column of the largest diagonal entry
+    axes = [(r[:, c] + ca.DM(np.eye(3)[:, c])) / ca.sqrt(2.0 * (1.0 + r[c, c])) for c in range(3)]
+    first = ca.logic_and(r[0, 0] >= r[1, 1], r[0, 0] >= r[2, 2])
+    second = r[1, 1] >= r[2, 2]
+    near_pi = angle * ca.if_else(first, axes[0], ca.if_else(second, axes[1], axes[2]))
+    return ca.if_else(angle < 1e-9, 0.5 * s, ca.if_else(np.pi - angle < 1e-6, near_pi, general))
+
+
+def so3_exp(v: SX) -> SX:
+    """Rotation matrix of a rotation vector [rad] (Rodrigues, as models.so3.exp)."""
+    angle2 = ca.dot(v, v)
+    small = angle2 < 1e-18
+    angle = ca.sqrt(angle2)
+    a = ca.if_else(small, 1.0, ca.sin(angle) / angle)
+    b = ca.if_else(small, 0.5, (1.0 - ca.cos(angle)) / angle2)
+    k = skew(v)
+    return ca.SX.eye(3) + a * k + b * (k @ k)
+
+
+def inverse_pose(pose: SX) -> SX:
+    """Inverse of a rigid 4x4 transform."""
+    rt = pose[:3, :3].T
+    return ca.vertcat(ca.horzcat(rt, -rt @ pose[:3, 3]), ca.DM([[0.0, 0.0, 0.0, 1.0]]))
+
+
+def make_pose(rotation: SX, position: SX) -> SX:
+    return ca.vertcat(ca.horzcat(rotation, position), ca.DM([[0.0, 0.0, 0.0, 1.0]]))
