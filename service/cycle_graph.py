@@ -19,7 +19,7 @@ from service.fast_distribution import fast_distribution_sx
 from service.hic import REFERENCE_SIZE
 from service.internal_force import measured_internal_sx
 from service.messages import ArmState
-from service.symbolic import Compiled, pose_sx, rotation_sx, rows_flat, so3_log
+from service.symbolic import Compiled, native, pose_sx, rotation_sx, rows_flat, so3_log
 from service.synthesizers import forces_sx, motion_sx
 from solvers.distribution import FAST_PATH_MARGIN
 
@@ -87,7 +87,7 @@ class CycleGraph:
         for name, expression in zip(OUTPUTS, outs):
             self._slices[name] = slice(at, at + expression.numel())
             at += expression.numel()
-        self.compiled = Compiled(ca.Function("coordination_cycle", [packed], [ca.vertcat(*outs)]))
+        self.compiled = Compiled(native(ca.Function("coordination_cycle", [packed], [ca.vertcat(*outs)])))
 
     def evaluate(self, states: list[ArmState], reference: np.ndarray, plan_rotation: np.ndarray,
                  squeeze_desired: float, hold_integral: bool, internal_gains: np.ndarray, relative_damping: float,
