@@ -21,15 +21,18 @@ from models.so3 import inverse_transform
 from service.cycle_graph import CycleGraph
 from service.distributor import FrictionSpec, LoadDistributor
 from service.force_estimation import make_estimator
-from service.hic import HybridImpedanceController, reference_flat
+from service.hic import HybridImpedanceController
 from service.internal_force import InternalForceController
 from service.messages import ArmSetpoint, ArmState
 from models.errors import ConfigError
-from service.planner import PathPlanner, rectangle_moves, time_scaled, waypoint_moves
+from service.planner import PathPlanner, rectangle_moves, waypoint_moves
 from service.supervisor import Supervisor, TaskClock
 from service.synthesizers import synthesize_motion
 from service.task import TaskConfig, task_from_dict
 from solvers.backends import make_backend
+
+_NO_HOLD = np.eye(4)
+"""The hold pose the cycle graph is given while the task is not stopped (unused then)."""
 
 INTERNAL_TOLERANCE = 1e-3
 """[N] internal residual of the distribution past which the limits are said to bind (anti-windup)."""
@@ -119,6 +122,11 @@ class CoordinationService:
         self.clock = TaskClock()
         self._elapsed = 0.0  # [s] task time as of the last cycle
         self.last_errors = (0.0, 0.0, 0.0)  # position [m], orientation [rad], internal force [N], measured
+        path = task.path
+        if path.kind == "rectangle":
+            self.moves = rectangle_moves(path.width, path.height, path.peak_speed, path.corner_blend, path.laps)
+        else:
+            self.moves = waypoint_moves(path.points)
         self.graph = CycleGraph(self)
 
     @classmethod
@@ -138,12 +146,7 @@ class CoordinationService:
         Waiting, the task clock stands still in the hold phase: the box is held where it is.
         """
         pose, twist = synthesize_motion([s.pose for s in states], self.box_T_grasps, [s.twist for s in states])
-        path = self.task.path
-        if path.kind == "rectangle":
-            moves = rectangle_moves(path.width, path.height, path.peak_speed, path.corner_blend, path.laps)
-        else:
-            moves = waypoint_moves(path.points)
-        self.planner = PathPlanner(pose[:3, 3], moves, pose[:3, :3], self.box.mass, np.array(self.task.env_force))
+        self.planner = PathPlanner(pose[:3, 3], self.moves, pose[:3, :3], self.box.mass, np.array(self.task.env_force))
         self.supervisor = Supervisor(self.task, self.planner.duration)
         self.hic.reset(pose)
         self.estimator.reset()
@@ -233,14 +236,6 @@ class CoordinationService:
     def done(self) -> bool:
         return self.supervisor is not None and self.supervisor.phase(self._elapsed) == "done"
 
-    def _reference(self, phase: str, elapsed: float):
-        sup = self.supervisor
-        if phase == "stopped":
-            ref = self.planner.reference(0.0)
-            return type(ref)(self._hold_pose[:3, 3].copy(), np.zeros(3), np.zeros(3), self._hold_pose[:3, :3].copy(),
-                             np.zeros(3), np.zeros(3), ref.wrench_ff, ref.env_force)
-        return self.planner.reference(sup.path_time(elapsed))
-
     def _choose_mode(self, states: list[ArmState], squeeze_desired: float, elapsed: float) -> str:
         """The priority mode this cycle; for 'switched' the supervisor's choice from the grasp state.
 
@@ -287,18 +282,16 @@ class CoordinationService:
         if phase == "stopped" and self._hold_pose is None:
             self._hold_pose = synthesize_motion([s.pose for s in states], self.box_T_grasps, [s.twist for s in states],
                                                 self._grasp_T_boxes)[0]
-        ref = self._reference(phase, elapsed)
-        env_command = ramp * ref.env_force
-        if phase == "move":
-            ref = time_scaled(ref, *self.clock.rate(), self.box.mass)
-        ref = type(ref)(ref.position, ref.velocity, ref.acceleration, ref.rotation, ref.angular_velocity,
-                        ref.angular_acceleration, ref.wrench_ff, env_command)
+        rate, rate_dot = self.clock.rate() if phase == "move" else (1.0, 0.0)
+        path = (sup.path_time(elapsed), rate, rate_dot, ramp, float(phase == "stopped"))
         squeeze_desired = ramp * self.task.internal_force
         last = self.distributor.last_result
         limited = last is not None and last.internal_residual > INTERNAL_TOLERANCE
-        out = self.graph.evaluate(states, reference_flat(ref), self.planner.rotation, squeeze_desired, limited,
+        out = self.graph.evaluate(states, path, self._hold_pose if self._hold_pose is not None else _NO_HOLD,
+                                  self.planner.origin, self.planner.rotation, squeeze_desired, limited,
                                   self.internal.gains, self.task.gains.relative_damping, self.hic.pose_s,
                                   self.hic.twist_s, self.estimator.state, self.internal.integral)
+        env_command = out["env_command"]
         pose = out["pose"].reshape(4, 4)
         twist, env_estimate, hic_wrench = out["twist"], out["env_estimate"], out["wrench_command"]
         internal_target = out["internal_target"]
@@ -328,7 +321,7 @@ class CoordinationService:
         self.last_errors = (pos_err, rot_err, internal_err)
         sup.watch(elapsed, pos_err, rot_err, internal_err)
         record = CycleRecord(
-            phase=phase, mode=mode, ref_position=ref.position, ref_rotation=ref.rotation,
+            phase=phase, mode=mode, ref_position=out["ref_position"], ref_rotation=out["ref_rotation"].reshape(3, 3),
             object_position=pose[:3, 3], object_rotation=pose[:3, :3],
             object_twist=twist, object_wrench=object_wrench,
             env_estimate=env_estimate, env_command=env_command, wrench_command=hic_wrench,

@@ -6,6 +6,7 @@ synthesized state and wrench (synthesizers), F_e (the task's estimator), the HIC
 and F_o^d, the internal-force PI's target, the fast path's distribution and its verdict, each arm's
 motion setpoint (decomposer), and the errors the supervisor watches. Each block's graph is its own
 (`step_sx` and friends in its module); this module only wires them, as coordinator.py did call by call.
+The planner's reference is in it too (path, time scaling, the stopped task's hold).
 One call instead of a few hundred numpy calls: docs/performance.md.
 """
 
@@ -16,8 +17,8 @@ import numpy as np
 
 from service.decomposer import decompose_sx
 from service.fast_distribution import fast_distribution_sx
-from service.hic import REFERENCE_SIZE
 from service.internal_force import measured_internal_sx
+from service.planner import path_sx, time_scaled_sx
 from service.messages import ArmState
 from service.symbolic import Compiled, native, pose_sx, rotation_sx, rows_flat, so3_log
 from service.synthesizers import forces_sx, motion_sx
@@ -29,7 +30,7 @@ column), torque_low, torque_high."""
 
 OUTPUTS = ("pose", "twist", "object_wrench", "squeezes", "env_estimate", "pose_s", "twist_s", "acceleration_s",
            "wrench_command", "error", "internal_target", "integral", "estimator_state", "setpoints", "x", "fits",
-           "hic_residual", "internal_residual", "errors")
+           "hic_residual", "internal_residual", "errors", "ref_position", "ref_rotation", "env_command")
 """The fused function's outputs, in order (see CycleGraph.evaluate)."""
 
 
@@ -41,7 +42,8 @@ class CycleGraph:
         self.n = n
         self.estimator_size = service.estimator.state_size
         k = 4 * (n - 1)
-        layout = [("arms", ARM_SIZE * n), ("reference", REFERENCE_SIZE), ("plan_rotation", 9), ("squeeze_desired", 1),
+        layout = [("arms", ARM_SIZE * n), ("path", 5), ("hold_pose", 16), ("plan_origin", 3), ("plan_rotation", 9),
+                  ("squeeze_desired", 1),
                   ("hold_integral", 1), ("internal_gains", 2), ("relative_damping", 1), ("pose_s", 16),
                   ("twist_s", 6), ("estimator_state", self.estimator_size), ("integral", k)]
         self.size = sum(size for _, size in layout)
@@ -58,6 +60,19 @@ class CycleGraph:
         lows, highs = [a[64:70] for a in arms], [a[70:76] for a in arms]
         points = [g[:3, 3] for g in grasp_poses]
 
+        # the reference: the planner's path at path time, time-scaled (pause, resume), or the stopped task's hold
+        path_time, rate, rate_dot, ramp, stopped = (parts["path"][i] for i in range(5))
+        offset, velocity, acceleration = path_sx(service.moves, path_time)
+        velocity, acceleration = time_scaled_sx(velocity, acceleration, rate, rate_dot)
+        hold = pose_sx(parts["hold_pose"])
+        is_stopped = stopped >= 1
+        ref_position = ca.if_else(is_stopped, hold[:3, 3], parts["plan_origin"] + offset)
+        ref_rotation = ca.if_else(is_stopped, hold[:3, :3], rotation_sx(parts["plan_rotation"]))
+        velocity = ca.if_else(is_stopped, ca.SX.zeros(3), velocity)
+        acceleration = ca.if_else(is_stopped, ca.SX.zeros(3), acceleration)
+        env_command = ramp * ca.DM(np.asarray(service.task.env_force, dtype=float))
+        reference = ca.vertcat(ref_position, velocity, acceleration, rows_flat(ref_rotation), ca.SX.zeros(6), env_command)
+
         grasp_T_boxes = [ca.DM(g) for g in service._grasp_T_boxes]
         pose, twist = motion_sx(grasp_poses, grasp_T_boxes, grasp_twists)
         center, rotation = pose[:3, 3], pose[:3, :3]
@@ -65,7 +80,7 @@ class CycleGraph:
         pose6 = ca.vertcat(center, so3_log(rotation @ rotation_sx(parts["plan_rotation"]).T))
         env_estimate, estimator_state = service.estimator.step_sx(parts["estimator_state"], pose6, twist, rotation,
                                                                   object_wrench)
-        pose_s, twist_s, acc_s, wrench, error = service.hic.step_sx(parts["reference"], pose, twist, env_estimate,
+        pose_s, twist_s, acc_s, wrench, error = service.hic.step_sx(reference, pose, twist, env_estimate,
                                                                     pose_sx(parts["pose_s"]), parts["twist_s"])
         squeeze_desired = parts["squeeze_desired"]
         desired = ca.vertcat(*[ca.vertcat(squeeze_desired, ca.SX.zeros(3)) for _ in range(n - 1)])
@@ -81,7 +96,8 @@ class CycleGraph:
         errors = ca.vertcat(ca.norm_2(selected[:3]), ca.norm_2(selected[3:]), ca.mmax(ca.fabs(squeezes - squeeze_desired)))
         outs = [rows_flat(pose), twist, object_wrench, squeezes, env_estimate, rows_flat(pose_s), twist_s, acc_s, wrench,
                 error, internal_target, integral, estimator_state,
-                ca.vertcat(*[ca.vertcat(rows_flat(p), t, a) for p, t, a in setpoints]), x, fits, r_hic, r_int, errors]
+                ca.vertcat(*[ca.vertcat(rows_flat(p), t, a) for p, t, a in setpoints]), x, fits, r_hic, r_int, errors,
+                ref_position, rows_flat(ref_rotation), env_command]
         # one output vector: one copy per cycle, each output a view of it
         self._slices, at = {}, 0
         for name, expression in zip(OUTPUTS, outs):
@@ -89,16 +105,19 @@ class CycleGraph:
             at += expression.numel()
         self.compiled = Compiled(native(ca.Function("coordination_cycle", [packed], [ca.vertcat(*outs)])))
 
-    def evaluate(self, states: list[ArmState], reference: np.ndarray, plan_rotation: np.ndarray,
-                 squeeze_desired: float, hold_integral: bool, internal_gains: np.ndarray, relative_damping: float,
+    def evaluate(self, states: list[ArmState], path: tuple[float, float, float, float, bool], hold_pose: np.ndarray,
+                 plan_origin: np.ndarray, plan_rotation: np.ndarray, squeeze_desired: float, hold_integral: bool, internal_gains: np.ndarray, relative_damping: float,
                  pose_s: np.ndarray, twist_s: np.ndarray, estimator_state: np.ndarray,
                  integral: np.ndarray) -> dict[str, np.ndarray]:
-        """One cycle's outputs by name (OUTPUTS): views of one fresh vector, the caller's to keep."""
+        """One cycle's outputs by name (OUTPUTS): views of one fresh vector, the caller's to keep.
+
+        path: (path time [s], rate [1], rate_dot [1/s], ramp [1], stopped); hold_pose: the stopped task's (4x4).
+        """
         arms = []
         for s in states:
             # torque_map.T.ravel(): column by column, and no copy for J^T held as a view of J
             arms += [s.pose.ravel(), s.twist, s.wrench, s.torque_map.T.ravel(), s.torque_low, s.torque_high]
-        packed = np.concatenate([*arms, reference, plan_rotation.ravel(),
+        packed = np.concatenate([*arms, path, hold_pose.ravel(), plan_origin, plan_rotation.ravel(),
                                  [squeeze_desired, float(hold_integral)], internal_gains, [relative_damping],
                                  pose_s.ravel(), twist_s, estimator_state, integral])
         flat = self.compiled.evaluate_packed(packed)[0].copy()

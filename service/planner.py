@@ -5,15 +5,21 @@ leg between waypoints) is one move sigma(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5
 of its displacement; consecutive moves may overlap by a blend fraction, which
 rounds the corners without stopping. A sum of such moves has bounded jerk
 (each contributes at most 60 |d| / T^3) and starts and ends at rest.
+
+The profile and its time scaling are CasADi graphs (`path_sx`, `time_scaled_sx`), fused by the
+coordination service into its cycle; `PathPlanner.reference` and `time_scaled` evaluate them.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
+import casadi as ca
 import numpy as np
 
 from models.arms import GRAVITY
+from service.symbolic import Compiled
 
 PEAK_SPEED_FACTOR = 1.875
 """Peak of d(sigma)/d(tau): a move of length L over T seconds peaks at 1.875 L / T."""
@@ -56,29 +62,45 @@ class Reference:
         return np.concatenate([self.acceleration, self.angular_acceleration])
 
 
+def time_scaled_sx(velocity, acceleration, rate, rate_dot) -> tuple:
+    """(velocity, acceleration) when path time s runs at `rate` [1] of real time, changing at `rate_dot` [1/s]:
+    v(s) s' and a(s) s'^2 + v(s) s''."""
+    return velocity * rate, acceleration * rate**2 + velocity * rate_dot
+
+
+@lru_cache(maxsize=1)
+def _time_scaling() -> Compiled:
+    v, a, rate, rate_dot = ca.SX.sym("v", 6), ca.SX.sym("a", 6), ca.SX.sym("rate"), ca.SX.sym("rate_dot")
+    return Compiled(ca.Function("time_scaled", [v, a, rate, rate_dot], list(time_scaled_sx(v, a, rate, rate_dot))))
+
+
 def time_scaled(ref: Reference, rate: float, rate_dot: float, mass: float) -> Reference:
     """The reference when path time runs at `rate` [1] of real time, changing at `rate_dot` [1/s].
 
     With path time s(t): velocity v(s) s', acceleration a(s) s'^2 + v(s) s''; the feedforward follows
     the new acceleration. Used to pause and resume a task smoothly.
     """
-    if rate == 1.0 and rate_dot == 0.0:
-        return ref
-    velocity = ref.velocity * rate
-    acceleration = ref.acceleration * rate**2 + ref.velocity * rate_dot
+    velocity, acceleration = _time_scaling()(ref.twist, ref.accel6, np.array([rate]), np.array([rate_dot]))
     wrench = ref.wrench_ff.copy()
-    wrench[:3] += mass * (acceleration - ref.acceleration)
-    return Reference(ref.position, velocity, acceleration, ref.rotation, ref.angular_velocity * rate,
-                     ref.angular_acceleration * rate**2 + ref.angular_velocity * rate_dot, wrench, ref.env_force)
+    wrench[:3] += mass * (acceleration[:3] - ref.acceleration)
+    return Reference(ref.position, velocity[:3], acceleration[:3], ref.rotation, velocity[3:], acceleration[3:],
+                     wrench, ref.env_force)
 
 
-def _min_jerk(tau: np.ndarray | float) -> tuple[float, float, float]:
-    """sigma, sigma', sigma'' at tau in [0, 1] (0 before, 1 after)."""
-    t = min(max(float(tau), 0.0), 1.0)
-    s = t**3 * (10.0 - 15.0 * t + 6.0 * t**2)
-    ds = 30.0 * t**2 * (1.0 - t) ** 2
-    dds = 60.0 * t * (1.0 - t) * (1.0 - 2.0 * t)
-    return s, ds, dds
+def _min_jerk_sx(tau) -> tuple:
+    """sigma, sigma', sigma'' at tau, clamped to [0, 1] (0 before, 1 after)."""
+    t = ca.fmin(ca.fmax(tau, 0.0), 1.0)
+    return t**3 * (10.0 - 15.0 * t + 6.0 * t**2), 30.0 * t**2 * (1.0 - t) ** 2, 60.0 * t * (1.0 - t) * (1.0 - 2.0 * t)
+
+
+def path_sx(moves: list[Move], t) -> tuple:
+    """(offset from the path's origin [m], velocity [m/s], acceleration [m/s^2]) at path time t [s], as graphs."""
+    offset, velocity, acceleration = ca.SX.zeros(3), ca.SX.zeros(3), ca.SX.zeros(3)
+    for m in moves:
+        s, ds, dds = _min_jerk_sx((t - m.start) / m.duration)
+        d = ca.DM(np.asarray(m.displacement, dtype=float))
+        offset, velocity, acceleration = offset + s * d, velocity + ds / m.duration * d, acceleration + dds / m.duration**2 * d
+    return offset, velocity, acceleration
 
 
 class PathPlanner:
@@ -92,26 +114,14 @@ class PathPlanner:
         self.mass = mass
         self.env_force = np.zeros(6) if env_force is None else np.asarray(env_force, dtype=float)
         self.duration = max((m.start + m.duration for m in moves), default=0.0)
-        self._zero3 = np.zeros(3)
-        self._displacements = [tuple(float(x) for x in m.displacement) for m in moves]
+        t = ca.SX.sym("t")
+        self._path = Compiled(ca.Function("path", [t], list(path_sx(moves, t))))
 
     def reference(self, t: float) -> Reference:
         """The reference at time t [s] after the path's start (before: at rest at the origin)."""
-        p = self.origin.tolist()
-        v = [0.0, 0.0, 0.0]
-        a = [0.0, 0.0, 0.0]
-        for m, d in zip(self.moves, self._displacements):  # on Python floats: a handful of moves a cycle
-            if t <= m.start:
-                continue
-            s, ds, dds = _min_jerk((t - m.start) / m.duration)
-            ds, dds = ds / m.duration, dds / m.duration**2
-            for i in range(3):
-                p[i] += s * d[i]
-                v[i] += ds * d[i]
-                a[i] += dds * d[i]
+        offset, v, a = self._path(np.array([t]))
         wrench = np.array([self.mass * a[0], self.mass * a[1], self.mass * (a[2] + GRAVITY), 0.0, 0.0, 0.0])
-        return Reference(np.array(p), np.array(v), np.array(a), self.rotation, self._zero3, self._zero3, wrench,
-                         self.env_force)
+        return Reference(self.origin + offset, v, a, self.rotation, np.zeros(3), np.zeros(3), wrench, self.env_force)
 
     def max_speed(self, samples: int = 4000) -> float:
         """Largest reference speed [m/s] over the path, sampled."""
