@@ -283,14 +283,15 @@ class CoordinationService:
             self._hold_pose = synthesize_motion([s.pose for s in states], self.box_T_grasps, [s.twist for s in states],
                                                 self._grasp_T_boxes)[0]
         rate, rate_dot = self.clock.rate() if phase == "move" else (1.0, 0.0)
-        path = (sup.path_time(elapsed), rate, rate_dot, ramp, float(phase == "stopped"))
         squeeze_desired = ramp * self.task.internal_force
         last = self.distributor.last_result
         limited = last is not None and last.internal_residual > INTERNAL_TOLERANCE
-        out = self.graph.evaluate(states, path, self._hold_pose if self._hold_pose is not None else _NO_HOLD,
-                                  self.planner.origin, self.planner.rotation, squeeze_desired, limited,
-                                  self.internal.gains, self.task.gains.relative_damping, self.hic.pose_s,
-                                  self.hic.twist_s, self.estimator.state, self.internal.integral)
+        gains = self.task.gains
+        scalars = [sup.path_time(elapsed), rate, rate_dot, ramp, float(phase == "stopped"), squeeze_desired,
+                   float(limited), self.internal.kp, self.internal.ki, gains.relative_damping]  # SCALAR_INPUTS
+        out = self.graph.evaluate(states, scalars, self._hold_pose if self._hold_pose is not None else _NO_HOLD,
+                                  self.planner.origin, self.planner.rotation, self.hic.pose_s, self.hic.twist_s,
+                                  self.estimator.state, self.internal.integral)
         env_command = out["env_command"]
         pose = out["pose"].reshape(4, 4)
         twist, env_estimate, hic_wrench = out["twist"], out["env_estimate"], out["wrench_command"]
@@ -298,9 +299,8 @@ class CoordinationService:
         self.hic.commit(out["pose_s"].reshape(4, 4), out["twist_s"], out["error"])
         self.estimator.state = out["estimator_state"]
         self.internal.integral = out["integral"]
-        fast = (out["x"].copy(), bool(out["fits"][0]), float(out["hic_residual"][0]), float(out["internal_residual"][0]))
-        pos_err, rot_err, internal_err = out["errors"].tolist()
-        squeeze_measured = float(out["squeezes"][0])
+        fits, r_hic, r_int, pos_err, rot_err, internal_err, squeeze_measured = out["scalars"].tolist()  # SCALAR_OUTPUTS
+        fast = (out["x"], fits >= 1.0, r_hic, r_int)
         object_wrench = out["object_wrench"]
         motion = out["setpoints"].reshape(self.n, 28)
 

@@ -28,10 +28,21 @@ ARM_SIZE = 16 + 6 + 6 + 36 + 6 + 6
 """One arm's state in the packed input: grasp pose (row by row), twist, wrench, torque map J^T (column by
 column), torque_low, torque_high."""
 
-OUTPUTS = ("pose", "twist", "object_wrench", "squeezes", "env_estimate", "pose_s", "twist_s", "acceleration_s",
-           "wrench_command", "error", "internal_target", "integral", "estimator_state", "setpoints", "x", "fits",
-           "hic_residual", "internal_residual", "errors", "ref_position", "ref_rotation", "env_command")
+SCALAR_INPUTS = ("path_time", "rate", "rate_dot", "ramp", "stopped", "squeeze_desired", "hold_integral", "internal_kp",
+                 "internal_ki", "relative_damping")
+"""The packed input's scalars, in order: path time [s], its rate [1] and rate of change [1/s], the squeeze
+phase's ramp [1], stopped (0 or 1), the desired squeeze [N], hold the PI's integral (0 or 1), the PI's gains
+[1, 1/s], the decomposer's relative damping [1]."""
+
+OUTPUTS = ("pose", "twist", "object_wrench", "env_estimate", "pose_s", "twist_s", "wrench_command", "error",
+           "internal_target", "integral", "estimator_state", "setpoints", "x", "scalars", "ref_position",
+           "ref_rotation", "env_command")
 """The fused function's outputs, in order (see CycleGraph.evaluate)."""
+
+SCALAR_OUTPUTS = ("fits", "hic_residual", "internal_residual", "position_error", "orientation_error",
+                  "internal_error", "squeeze")
+"""The "scalars" output, in order: the fast path's verdict (0 or 1) and residuals [N, N m], the errors the
+supervisor watches [m, rad, N], the first pair's measured squeeze [N]."""
 
 
 class CycleGraph:
@@ -42,10 +53,9 @@ class CycleGraph:
         self.n = n
         self.estimator_size = service.estimator.state_size
         k = 4 * (n - 1)
-        layout = [("arms", ARM_SIZE * n), ("path", 5), ("hold_pose", 16), ("plan_origin", 3), ("plan_rotation", 9),
-                  ("squeeze_desired", 1),
-                  ("hold_integral", 1), ("internal_gains", 2), ("relative_damping", 1), ("pose_s", 16),
-                  ("twist_s", 6), ("estimator_state", self.estimator_size), ("integral", k)]
+        layout = [("arms", ARM_SIZE * n), ("scalars", len(SCALAR_INPUTS)), ("hold_pose", 16), ("plan_origin", 3),
+                  ("plan_rotation", 9), ("pose_s", 16), ("twist_s", 6), ("estimator_state", self.estimator_size),
+                  ("integral", k)]
         self.size = sum(size for _, size in layout)
         packed = ca.SX.sym("packed", self.size)
         parts, at = {}, 0
@@ -61,7 +71,8 @@ class CycleGraph:
         points = [g[:3, 3] for g in grasp_poses]
 
         # the reference: the planner's path at path time, time-scaled (pause, resume), or the stopped task's hold
-        path_time, rate, rate_dot, ramp, stopped = (parts["path"][i] for i in range(5))
+        scalar = {name: parts["scalars"][i] for i, name in enumerate(SCALAR_INPUTS)}
+        path_time, rate, rate_dot, ramp, stopped = (scalar[k] for k in ("path_time", "rate", "rate_dot", "ramp", "stopped"))
         offset, velocity, acceleration = path_sx(service.moves, path_time)
         velocity, acceleration = time_scaled_sx(velocity, acceleration, rate, rate_dot)
         hold = pose_sx(parts["hold_pose"])
@@ -82,21 +93,22 @@ class CycleGraph:
                                                                   object_wrench)
         pose_s, twist_s, acc_s, wrench, error = service.hic.step_sx(reference, pose, twist, env_estimate,
                                                                     pose_sx(parts["pose_s"]), parts["twist_s"])
-        squeeze_desired = parts["squeeze_desired"]
+        squeeze_desired = scalar["squeeze_desired"]
         desired = ca.vertcat(*[ca.vertcat(squeeze_desired, ca.SX.zeros(3)) for _ in range(n - 1)])
         internal_target, integral = service.internal.command_sx(
-            parts["integral"], desired, measured_internal_sx(internal, squeezes), parts["hold_integral"],
-            parts["internal_gains"])
+            parts["integral"], desired, measured_internal_sx(internal, squeezes), scalar["hold_integral"],
+            ca.vertcat(scalar["internal_kp"], scalar["internal_ki"]))
         dist = service.distributor
         x, fits, r_hic, r_int = fast_distribution_sx(points, center, wrench, internal_target, torque_maps, lows, highs,
                                                      dist.Q, np.array(dist._capacity_flat), FAST_PATH_MARGIN)
         setpoints = decompose_sx(pose_s, twist_s, acc_s, pose, twist, grasp_poses, grasp_twists,
-                                 parts["relative_damping"])
+                                 scalar["relative_damping"])
         selected = ca.DM(np.asarray(service.task.selection, dtype=float)) * error  # position directions only
-        errors = ca.vertcat(ca.norm_2(selected[:3]), ca.norm_2(selected[3:]), ca.mmax(ca.fabs(squeezes - squeeze_desired)))
-        outs = [rows_flat(pose), twist, object_wrench, squeezes, env_estimate, rows_flat(pose_s), twist_s, acc_s, wrench,
-                error, internal_target, integral, estimator_state,
-                ca.vertcat(*[ca.vertcat(rows_flat(p), t, a) for p, t, a in setpoints]), x, fits, r_hic, r_int, errors,
+        scalars = ca.vertcat(fits, r_hic, r_int, ca.norm_2(selected[:3]), ca.norm_2(selected[3:]),
+                             ca.mmax(ca.fabs(squeezes - squeeze_desired)), squeezes[0])
+        outs = [rows_flat(pose), twist, object_wrench, env_estimate, rows_flat(pose_s), twist_s, wrench, error,
+                internal_target, integral, estimator_state,
+                ca.vertcat(*[ca.vertcat(rows_flat(p), t, a) for p, t, a in setpoints]), x, scalars,
                 ref_position, rows_flat(ref_rotation), env_command]
         # one output vector: one copy per cycle, each output a view of it
         self._slices, at = {}, 0
@@ -105,20 +117,18 @@ class CycleGraph:
             at += expression.numel()
         self.compiled = Compiled(native(ca.Function("coordination_cycle", [packed], [ca.vertcat(*outs)])))
 
-    def evaluate(self, states: list[ArmState], path: tuple[float, float, float, float, bool], hold_pose: np.ndarray,
-                 plan_origin: np.ndarray, plan_rotation: np.ndarray, squeeze_desired: float, hold_integral: bool, internal_gains: np.ndarray, relative_damping: float,
-                 pose_s: np.ndarray, twist_s: np.ndarray, estimator_state: np.ndarray,
+    def evaluate(self, states: list[ArmState], scalars: list[float], hold_pose: np.ndarray, plan_origin: np.ndarray,
+                 plan_rotation: np.ndarray, pose_s: np.ndarray, twist_s: np.ndarray, estimator_state: np.ndarray,
                  integral: np.ndarray) -> dict[str, np.ndarray]:
         """One cycle's outputs by name (OUTPUTS): views of one fresh vector, the caller's to keep.
 
-        path: (path time [s], rate [1], rate_dot [1/s], ramp [1], stopped); hold_pose: the stopped task's (4x4).
+        scalars: the SCALAR_INPUTS' values; hold_pose: the stopped task's (4x4).
         """
         arms = []
         for s in states:
             # torque_map.T.ravel(): column by column, and no copy for J^T held as a view of J
             arms += [s.pose.ravel(), s.twist, s.wrench, s.torque_map.T.ravel(), s.torque_low, s.torque_high]
-        packed = np.concatenate([*arms, path, hold_pose.ravel(), plan_origin, plan_rotation.ravel(),
-                                 [squeeze_desired, float(hold_integral)], internal_gains, [relative_damping],
+        packed = np.concatenate([*arms, np.array(scalars), hold_pose.ravel(), plan_origin, plan_rotation.ravel(),
                                  pose_s.ravel(), twist_s, estimator_state, integral])
         flat = self.compiled.evaluate_packed(packed)[0].copy()
         return {name: flat[part] for name, part in self._slices.items()}

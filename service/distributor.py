@@ -170,6 +170,11 @@ class LoadDistributor:
                                                                              internal_target)
             if fits:
                 result = DistributionResult(x, "fast", True, hic_residual=r_hic, internal_residual=r_int)
+                if not secondary:  # most cycles: finite and within every limit, nothing else to decide
+                    self.counters.solves += 1
+                    self.counters.fast += 1
+                    self.last_result = result
+                    return self._good(x), result, False
         if result is None:
             points = np.array([s.pose[:3, 3] for s in states])
             W, a_int = grasp_matrix(points, center), self.internal_rows(points)

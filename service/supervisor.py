@@ -8,9 +8,10 @@ kept) and records why; the task then ends after the final hold.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field
 
-import numpy as np
 
 from service.task import TaskConfig
 
@@ -132,6 +133,6 @@ class Supervisor:
         if self.phase(t) in ("move", "settle", "final_hold"):
             checks.append((internal_error, lim.internal_force_error, "internal force error", "N"))
         for value, limit, what, unit in checks:
-            if not np.isfinite(value) or value > limit:
+            if not math.isfinite(value) or value > limit:
                 self.stop(t, f"{what} {value:.4g} {unit} passed its limit {limit:g} {unit}")
                 return
