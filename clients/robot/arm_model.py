@@ -14,7 +14,6 @@ import tempfile
 
 import numpy as np
 import pinocchio as pin
-from scipy.linalg.lapack import dgesv
 
 from models.arms import GRAVITY, ArmSpec
 from models.errors import ModelError
@@ -120,17 +119,6 @@ class ArmModel:
     def op_bias(self) -> np.ndarray:
         """Operational-space bias at the grasp frame, Lambda (J M^-1 b - Jdot dq) [N; N m] (on demand)."""
         return self._operational()[1]
-
-    def motion_torques(self, grasp_acceleration: np.ndarray) -> np.ndarray:
-        """J^T (Lambda a + mu) [N m]: the torques that give the grasp frame the acceleration a [m/s^2; rad/s^2].
-
-        For this non-redundant arm J is square, and J^T Lambda = M J^-1, so this is M J^-1 (a - Jdot dq) + b:
-        one 6x6 solve instead of the operational-space inverses (the same numbers, a fifth of the time).
-        """
-        _, _, qdd, info = dgesv(self.jacobian, grasp_acceleration - self.jdot_dq)  # LAPACK directly: a third of
-        if info != 0:  # numpy's solve on 6 x 6; a singular Jacobian falls back to least squares
-            qdd = np.linalg.lstsq(self.jacobian, grasp_acceleration - self.jdot_dq, rcond=None)[0]
-        return self.mass_matrix @ qdd + self.bias
 
     @property
     def position(self) -> np.ndarray:

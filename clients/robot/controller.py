@@ -17,12 +17,13 @@ motion only, because the decomposer hands each arm the object's error.
 
 from __future__ import annotations
 
+import casadi as ca
 import numpy as np
 
 from clients.plant.sensors import SensorFrame
 from clients.robot.arm_model import ArmModel
-from models.so3 import rotation_error
 from service.messages import ArmSetpoint, ArmState
+from service.symbolic import Compiled, native, pose_sx, so3_log
 
 
 class RobotController:
@@ -44,10 +45,11 @@ class RobotController:
         # the share of a new reading the filtered velocity takes each period (exact first-order discretisation)
         self._velocity_gain = 1.0 - np.exp(-2.0 * np.pi * velocity_cutoff * period) if velocity_cutoff > 0.0 else 1.0
         self._dq: np.ndarray | None = None  # the filtered joint velocities [rad/s]
+        self._command = self._compile_command()
 
     def reset(self) -> None:
-        self.integral[:] = 0.0
-        self._motion_torque[:] = 0.0
+        self.integral = np.zeros(6)
+        self._motion_torque = np.zeros_like(self._motion_torque)
         self.saturated = 0
         self._dq = None
 
@@ -75,21 +77,46 @@ class RobotController:
             torque_high=self._high - motion,
         )
 
+    def command_sx(self, setpoint_pose, setpoint_twist, setpoint_acc, setpoint_wrench, pose, twist, jacobian, jdot_dq,
+                   mass_matrix, bias, integral) -> tuple:
+        """Eqs. (14)-(15) as a graph: (clipped torques, motion torques, new integral, saturated (0 or 1)).
+
+        The motion torques J^T (M_i F'_mi + C_i) are M J^-1 (F'_mi - Jdot dq) + b for this square Jacobian:
+        one 6x6 solve; where J is singular, damped least squares (1e-9) stands in.
+        """
+        error = ca.vertcat(setpoint_pose[:3, 3] - pose[:3, 3], so3_log(setpoint_pose[:3, :3] @ pose[:3, :3].T))
+        f_prime = setpoint_acc + self.kv * (setpoint_twist - twist) + self.kp * error  # eq. (14)
+        if self.ki:
+            integral = ca.fmin(ca.fmax(integral + self.period * error, -self.integral_limit), self.integral_limit)
+            f_prime = f_prime + self.ki * integral
+        rhs = f_prime - jdot_dq
+        exact = ca.solve(jacobian, rhs)
+        damped = jacobian.T @ ca.solve(jacobian @ jacobian.T + 1e-18 * ca.SX.eye(6), rhs)
+        qdd = ca.if_else(ca.mmax(ca.fabs(exact)) < ca.inf, exact, damped)  # a NaN fails the comparison too
+        motion = mass_matrix @ qdd + bias  # eq. (15)
+        tau = motion + jacobian.T @ setpoint_wrench
+        clipped = ca.fmin(ca.fmax(tau, ca.DM(self._low)), ca.DM(self._high))
+        return clipped, motion, integral, ca.mmax(ca.fabs(clipped - tau)) > 0
+
+    def _compile_command(self) -> Compiled:
+        packed = ca.SX.sym("packed", 16 + 6 + 6 + 6 + 16 + 6 + 36 + 6 + 36 + 6 + 6)
+        sizes = (16, 6, 6, 6, 16, 6, 36, 6, 36, 6, 6)
+        parts, at = [], 0
+        for size in sizes:
+            parts.append(packed[at : at + size])
+            at += size
+        sp_pose, sp_twist, sp_acc, sp_wrench, pose, twist, jac, jdot, mass, bias, integral = parts
+        outs = self.command_sx(pose_sx(sp_pose), sp_twist, sp_acc, sp_wrench, pose_sx(pose), twist,
+                               ca.reshape(jac, 6, 6).T, jdot, ca.reshape(mass, 6, 6).T, bias, integral)
+        return Compiled(native(ca.Function(f"robot_command_{self.model.spec.name}", [packed], [ca.vertcat(*outs)])))
+
     def command(self, setpoint: ArmSetpoint) -> np.ndarray:
         """Joint torques for this cycle from eqs. (14)-(15); the model was updated by state()."""
         arm = self.model
-        pose = arm.pose
-        error = np.empty(6)
-        error[:3] = setpoint.pose[:3, 3] - pose[:3, 3]
-        error[3:] = rotation_error(setpoint.pose[:3, :3], pose[:3, :3])
-        f_prime = setpoint.acceleration + self.kv * (setpoint.twist - arm.twist) + self.kp * error
-        if self.ki:
-            self.integral = np.minimum(np.maximum(self.integral + self.period * error, -self.integral_limit),
-                                       self.integral_limit)
-            f_prime += self.ki * self.integral
-        self._motion_torque = arm.motion_torques(f_prime)  # J^T (M_i F'_mi + C_i), eq. (15)
-        tau = self._motion_torque + arm.jacobian.T @ setpoint.wrench
-        clipped = np.minimum(np.maximum(tau, self._low), self._high)
-        if clipped.tolist() != tau.tolist():
-            self.saturated += 1
-        return clipped
+        packed = np.concatenate([setpoint.pose.ravel(), setpoint.twist, setpoint.acceleration, setpoint.wrench,
+                                 arm.pose.ravel(), arm.twist, arm.jacobian.ravel(), arm.jdot_dq, arm.mass_matrix.ravel(),
+                                 arm.bias, self.integral])
+        out = self._command.evaluate_packed(packed)[0].copy()
+        self._motion_torque, self.integral = out[6:12], out[12:18]
+        self.saturated += int(out[18])
+        return out[:6]

@@ -53,3 +53,45 @@ def test_cutoff_zero_passes_the_readings_and_reset_restarts_the_filter():
 def test_a_negative_cutoff_is_refused():
     with pytest.raises(ValueError, match="velocity_cutoff"):
         _controller(-1.0)
+
+
+def _numpy_command(controller, setpoint):
+    """Eqs. (14)-(15) on numpy, for comparison with the compiled graph (ki = 0)."""
+    from models.so3 import rotation_error
+
+    arm = controller.model
+    error = np.r_[setpoint.pose[:3, 3] - arm.pose[:3, 3], rotation_error(setpoint.pose[:3, :3], arm.pose[:3, :3])]
+    f_prime = setpoint.acceleration + controller.kv * (setpoint.twist - arm.twist) + controller.kp * error
+    qdd = np.linalg.solve(arm.jacobian, f_prime - arm.jdot_dq)
+    tau = arm.mass_matrix @ qdd + arm.bias + arm.jacobian.T @ setpoint.wrench
+    return np.clip(tau, -arm.torque_limits, arm.torque_limits), tau
+
+
+def test_compiled_command_is_eqs_14_15_and_counts_saturation():
+    from service.messages import ArmSetpoint
+
+    rng = np.random.default_rng(11)
+    controller = _controller(0.0)
+    for k in range(50):
+        q = rng.uniform(-1.0, 1.0, 6) * 0.8
+        state = controller.state_from(q, rng.normal(scale=0.05, size=6), rng.normal(size=6))
+        pose = state.pose.copy()
+        pose[:3, 3] += rng.normal(scale=1e-3, size=3)
+        scale = 1.0 if k % 5 else 2000.0  # every fifth cycle asks for more than the motors have
+        setpoint = ArmSetpoint(pose, state.twist + rng.normal(scale=0.01, size=6), rng.normal(scale=0.1, size=6) * scale,
+                               rng.normal(size=6))
+        before = controller.saturated
+        expected, unclipped = _numpy_command(controller, setpoint)
+        np.testing.assert_allclose(controller.command(setpoint), expected, rtol=1e-9, atol=1e-9)
+        assert controller.saturated - before == int(np.any(np.abs(unclipped) > controller.model.torque_limits))
+    assert 0 < controller.saturated < 50
+
+
+def test_a_singular_jacobian_still_gives_finite_torques():
+    from service.messages import ArmSetpoint
+
+    controller = _controller(0.0)
+    state = controller.state_from(np.zeros(6), np.zeros(6), np.zeros(6))  # q = 0: arm stretched, J singular
+    assert np.linalg.matrix_rank(controller.model.jacobian, tol=1e-9) < 6
+    tau = controller.command(ArmSetpoint(state.pose, np.zeros(6), np.ones(6), np.zeros(6)))
+    assert np.all(np.isfinite(tau))
