@@ -8,8 +8,9 @@ Problem sets
   capacity limits tight enough that some bind.
 
 Each backend solves every problem in sequence (warm starts carry over, as in
-the loop) with the QP stages forced (no fast path); the fast path's own time
-is reported beside them. Times: the backends' solve time, and the wall time
+the loop) with the QP stages forced (no fast path). Beside them, the loop's
+default path on the same calls: the distributor's compiled fast path, and
+ProxSuite's QP where a limit binds. Times: the backends' solve time, and the wall time
 of the whole distribution (building the stages, updating, solving).
 """
 
@@ -24,23 +25,24 @@ from service.distributor import LoadDistributor
 from service.messages import ArmState
 from service.task import RectanglePath, TaskConfig, builtin_task
 from solvers.backends import available_backends, make_backend
-from solvers.distribution import DistributionData, equality_solution, solve_distribution
+from models.arms import GRAVITY
+from solvers.distribution import DistributionData, solve_distribution
 
 SHIFT_US = 10.0
 """Shift of the shifted geometric mean [us]."""
 
 
-def record_problems(task: TaskConfig, stride: int = 5) -> list[DistributionData]:
-    """The distribution problems a run of `task` posed, every `stride`-th cycle."""
+def record_calls(task: TaskConfig, stride: int = 5) -> list[tuple]:
+    """The load distributor's calls in a run of `task`, every `stride`-th cycle: (distributor, its arguments)."""
     cell = InProcessCell(task, plant_config_for(task))
-    recorded: list[DistributionData] = []
+    recorded: list[tuple] = []
     distributor = cell.service.distributor
     original = distributor.distribute
     count = [0]
 
     def spy(states, center, wrench, internal, mode, weights=(1.0, 1.0), secondary=False, fast=None):
-        if count[0] % stride == 0:
-            recorded.append(distributor.problem(states, center, wrench, internal, mode, weights))
+        if count[0] % stride == 0 and not secondary:
+            recorded.append((distributor, (list(states), center.copy(), wrench.copy(), internal.copy(), mode, weights)))
         count[0] += 1
         return original(states, center, wrench, internal, mode, weights, secondary, fast)
 
@@ -49,13 +51,13 @@ def record_problems(task: TaskConfig, stride: int = 5) -> list[DistributionData]
     return recorded
 
 
-def generated_problems(n_arms: int, count: int, seed: int = 0) -> list[DistributionData]:
+def generated_calls(n_arms: int, count: int, seed: int = 0) -> list[tuple]:
     """Random grasps on a 0.1-0.3 m object, random loads, capacities 1-6 kg: some limits bind."""
     rng = np.random.default_rng(seed)
-    problems = []
+    calls = []
     for _ in range(count):
         capacities = rng.uniform(1.0, 6.0, n_arms)
-        dist = LoadDistributor(list(capacities), None)
+        dist = LoadDistributor(list(capacities), make_backend("proxsuite"))
         angles = np.sort(rng.uniform(0, 2 * np.pi, n_arms))
         radius = rng.uniform(0.05, 0.15)
         points = np.stack([radius * np.cos(angles), radius * np.sin(angles), rng.normal(0, 0.02, n_arms)], axis=1)
@@ -67,19 +69,44 @@ def generated_problems(n_arms: int, count: int, seed: int = 0) -> list[Distribut
         wrench = np.r_[rng.normal(0, 5, 3) + [0, 0, rng.uniform(5, 40)], rng.normal(0, 0.3, 3)]
         internal = np.zeros(4 * (n_arms - 1))
         internal[0::4] = rng.uniform(0, 20, n_arms - 1)
-        problems.append(dist.problem(states, points.mean(axis=0), wrench, internal, "hic_first"))
-    return problems
+        calls.append((dist, (states, points.mean(axis=0), wrench, internal, "hic_first", (1.0, 1.0))))
+    return calls
 
 
-def problem_sets(stride: int = 5, generated: int = 100) -> dict[str, list[DistributionData]]:
+def problems_of(calls: list[tuple]) -> list[DistributionData]:
+    """The whole QP data of each recorded call."""
+    return [dist.problem(*args) for dist, args in calls]
+
+
+def generated_problems(n_arms: int, count: int, seed: int = 0) -> list[DistributionData]:
+    return problems_of(generated_calls(n_arms, count, seed))
+
+
+def default_path_times(calls: list[tuple]) -> dict:
+    """The loop's own path per call: a fresh distributor like the recorded one (ProxSuite), its compiled fast
+    path, and the QP when a limit binds; wall time per call [us], and the share that took the fast path."""
+    times, fast = [], 0
+    for dist, args in calls:
+        fresh = LoadDistributor(list(dist.capacity_force / GRAVITY), make_backend("proxsuite"), dist.friction)
+        fresh.distribute(*args)  # a first call warms the backend, as the loop's previous cycles do
+        t0 = time.perf_counter()
+        _, result, _ = fresh.distribute(*args)
+        times.append((time.perf_counter() - t0) * 1e6)
+        fast += int(result is not None and result.fast_path)
+    t = np.array(times)
+    return {"median_us": float(np.median(t)), "p99_us": float(np.percentile(t, 99)), "max_us": float(t.max()),
+            "fast_share": fast / len(calls)}
+
+
+def call_sets(stride: int = 5, generated: int = 100) -> dict[str, list[tuple]]:
     short = RectanglePath(width=0.04, height=0.03)
     frictional = builtin_task("frictional").model_copy(update={"path": short})
     sets = {
-        "rectangle": record_problems(TaskConfig(path=short), stride),
-        "frictional": record_problems(frictional, stride),
+        "rectangle": record_calls(TaskConfig(path=short), stride),
+        "frictional": record_calls(frictional, stride),
     }
     for n in (2, 4, 8):
-        sets[f"generated_{n}_arms"] = generated_problems(n, generated, seed=n)
+        sets[f"generated_{n}_arms"] = generated_calls(n, generated, seed=n)
     return sets
 
 
@@ -120,20 +147,11 @@ def bench_backend(name: str, problems: list[DistributionData], tolerance: str = 
     return stats
 
 
-def fast_path_times(problems: list[DistributionData]) -> dict:
-    times = []
-    for data in problems:
-        t0 = time.perf_counter()
-        equality_solution(data)
-        times.append((time.perf_counter() - t0) * 1e6)
-    t = np.array(times)
-    return {"median_us": float(np.median(t)), "p99_us": float(np.percentile(t, 99))}
-
-
 def bench_solvers(backends: list[str] | None = None, tolerance: str = "mid", stride: int = 5,
                   generated: int = 100, progress=None) -> dict:
     """Every backend on every problem set, side by side."""
-    sets = problem_sets(stride, generated)
+    calls = call_sets(stride, generated)
+    sets = {name: problems_of(c) for name, c in calls.items()}
     backends = backends or available_backends()
     results = []
     for set_name, problems in sets.items():
@@ -147,7 +165,7 @@ def bench_solvers(backends: list[str] | None = None, tolerance: str = "mid", str
         "benchmark": "solvers",
         "tolerance": tolerance,
         "problem_sets": {k: len(v) for k, v in sets.items()},
-        "fast_path": {k: fast_path_times(v) for k, v in sets.items()},
+        "default_path": {k: default_path_times(v) for k, v in calls.items()},
         "results": results,
     }
 

@@ -9,7 +9,8 @@ costs several times as much (docs/performance.md).
 
 The packed input, per cycle: the grasp points p_i [m] (3 each), the object's centre [m] (3), F_o^d
 [N; N m] (6), the internal target t (4 per pair), each arm's torque map J_i^T (36, column by column), then
-each arm's torque_low (6) and torque_high (6) [N m].
+each arm's torque_low (6) and torque_high (6) [N m], then the diagonal of Q (6N) and the capacity
+box (6N) [N, N m].
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import casadi as ca
 import numpy as np
 
 from service.messages import ArmState
-from service.symbolic import skew
+from service.symbolic import native, skew
 
 
 def spd_solve(a: ca.SX, b: ca.SX) -> ca.SX:
@@ -52,6 +53,11 @@ def spd_solve(a: ca.SX, b: ca.SX) -> ca.SX:
     return ca.vertcat(*x)
 
 
+def _column(values):
+    """Numbers (baked into the graph) or symbols (inputs of it), as a column."""
+    return values if isinstance(values, (ca.SX, ca.MX)) else ca.DM(np.asarray(values, dtype=float))
+
+
 def fast_distribution_sx(points: list, center, wrench_target, internal_target, torque_maps: list, low: list,
                          high: list, q_diag: np.ndarray, capacity: np.ndarray, margin: float) -> tuple:
     """The fast path as a graph: (x (6N), ok (1: finite and within every limit), |W x - F_o^d|, |A_int x - t|).
@@ -70,10 +76,10 @@ def fast_distribution_sx(points: list, center, wrench_target, internal_target, t
         for j in range(3):
             a_int[4 * k + 1 + j, a + 3 + j], a_int[4 * k + 1 + j, b + 3 + j] = 0.5, -0.5
     rows = ca.vertcat(w, a_int)
-    q_inv_rt = ca.diag(ca.DM(1.0 / np.asarray(q_diag, dtype=float))) @ rows.T
+    q_inv_rt = ca.diag(1.0 / _column(q_diag)) @ rows.T
     x = q_inv_rt @ spd_solve(rows @ q_inv_rt, ca.vertcat(wrench_target, internal_target))
     checks = [ca.fabs(x) < ca.inf]  # finite (NaN fails every comparison)
-    checks.append(ca.fabs(x) * (1.0 + margin) + margin <= ca.DM(np.asarray(capacity, dtype=float)))
+    checks.append(ca.fabs(x) * (1.0 + margin) + margin <= _column(capacity))
     for i in range(n):
         torques = torque_maps[i] @ x[6 * i : 6 * i + 6]
         slack = margin * (1.0 + ca.fabs(torques))
@@ -83,9 +89,10 @@ def fast_distribution_sx(points: list, center, wrench_target, internal_target, t
     return x, ok, ca.norm_2(r_hic), ca.norm_2(r_int)
 
 
-def fast_distribution_function(n: int, q_diag: np.ndarray, capacity: np.ndarray, margin: float) -> ca.Function:
-    """fast_distribution_sx of one packed input vector (the module's layout)."""
-    size = 3 * n + 3 + 6 + 4 * (n - 1) + 36 * n + 12 * n
+def fast_distribution_function(n: int, margin: float) -> ca.Function:
+    """fast_distribution_sx of one packed input vector (the module's layout), Q and the capacities last: the
+    function depends on N alone, so one compiled copy serves every distributor of N arms."""
+    size = 3 * n + 3 + 6 + 4 * (n - 1) + 36 * n + 12 * n + 12 * n
     packed = ca.SX.sym("packed", size)
     at = 0
 
@@ -100,6 +107,7 @@ def fast_distribution_function(n: int, q_diag: np.ndarray, capacity: np.ndarray,
     torque_maps = [ca.reshape(take(36), 6, 6) for _ in range(n)]  # each arrives column by column
     low = [take(6) for _ in range(n)]
     high = [take(6) for _ in range(n)]
+    q_diag, capacity = take(6 * n), take(6 * n)
     outs = fast_distribution_sx(points, center, wrench_target, internal_target, torque_maps, low, high, q_diag,
                                 capacity, margin)
     return ca.Function("fast_distribution", [packed], list(outs))
@@ -110,7 +118,8 @@ class FastDistribution:
 
     def __init__(self, n: int, q_diag: np.ndarray, capacity: np.ndarray, margin: float):
         self.n = n
-        self.function = fast_distribution_function(n, q_diag, capacity, margin)
+        self.function = native(fast_distribution_function(n, margin))
+        self._limits = np.concatenate([np.asarray(q_diag, dtype=float), np.asarray(capacity, dtype=float)])
         self._buffer, self._evaluate = self.function.buffer()
         self._x, self._ok, self._r_hic, self._r_int = np.zeros(6 * n), np.zeros(1), np.zeros(1), np.zeros(1)
         for i, out in enumerate((self._x, self._ok, self._r_hic, self._r_int)):
@@ -123,6 +132,7 @@ class FastDistribution:
             *[s.pose[:3, 3] for s in states], center, wrench_target, internal_target,
             # torque_map.T.ravel(): column by column, and no copy for J^T held as a view of J
             *[s.torque_map.T.ravel() for s in states], *[s.torque_low for s in states], *[s.torque_high for s in states],
+            self._limits,
         ])
         self._buffer.set_arg(0, memoryview(packed))
         self._evaluate()

@@ -315,8 +315,9 @@ def bench_solvers_cmd(
                       f"{r['sgm_us']:.1f}", f"{r['update_solve_p99_us']:.1f}", str(r["failures"]),
                       f"{r['primal_residual_max']:.1e}")
     console.print(table)
-    for name, t in slim["fast_path"].items():
-        console.print(f"fast path on {name}: median {t['median_us']:.1f} us, p99 {t['p99_us']:.1f} us")
+    for name, t in slim["default_path"].items():
+        console.print(f"default path on {name}: median {t['median_us']:.1f} us, p99 {t['p99_us']:.1f} us "
+                      f"({100 * t['fast_share']:.0f} % on the fast path)")
     console.print(f"report: {folder / 'solvers.json'}, {folder / 'solvers.png'}")
 
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from clients.bench_solvers import _sgm, bench_backend, fast_path_times, generated_problems
+from clients.bench_solvers import _sgm, bench_backend, default_path_times, generated_calls, generated_problems
 
 
 def test_generated_problems_have_the_shapes_of_n_arms():
@@ -20,7 +20,8 @@ def test_bench_backend_reports_times_failures_and_residuals():
     assert 0 < stats["median_us"] <= stats["p99_us"] <= stats["max_us"]
     assert stats["update_solve_median_us"] >= stats["median_us"]
     assert stats["primal_residual_max"] < 1e-5
-    assert fast_path_times(problems)["median_us"] > 0
+    default = default_path_times(generated_calls(2, 5, seed=2))
+    assert 0 < default["median_us"] <= default["p99_us"] and 0.0 <= default["fast_share"] <= 1.0
 
 
 def test_shifted_geometric_mean():
