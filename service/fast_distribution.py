@@ -15,6 +15,8 @@ box (6N) [N, N m].
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import casadi as ca
 import numpy as np
 
@@ -113,12 +115,18 @@ def fast_distribution_function(n: int, margin: float) -> ca.Function:
     return ca.Function("fast_distribution", [packed], list(outs))
 
 
+@lru_cache(maxsize=16)
+def _function(n: int, margin: float) -> ca.Function:
+    """One compiled fast path per arm count (building the graph for 8 arms takes seconds)."""
+    return native(fast_distribution_function(n, margin))
+
+
 class FastDistribution:
     """The compiled fast path for N arms; call it with the cycle's states and targets."""
 
     def __init__(self, n: int, q_diag: np.ndarray, capacity: np.ndarray, margin: float):
         self.n = n
-        self.function = native(fast_distribution_function(n, margin))
+        self.function = _function(n, float(margin))
         self._limits = np.concatenate([np.asarray(q_diag, dtype=float), np.asarray(capacity, dtype=float)])
         self._buffer, self._evaluate = self.function.buffer()
         self._x, self._ok, self._r_hic, self._r_int = np.zeros(6 * n), np.zeros(1), np.zeros(1), np.zeros(1)

@@ -38,3 +38,22 @@ def test_compiled_checks_its_inputs():
         LOG(np.eye(3).ravel(), np.zeros(3))
     with pytest.raises(ValueError, match="9"):
         LOG(np.zeros(4))
+
+
+def test_native_code_gives_casadis_numbers_and_can_be_turned_off(monkeypatch):
+    import shutil
+
+    from service.symbolic import native
+
+    v = ca.SX.sym("v", 3)
+    function = ca.Function("so3_roundtrip", [v], [so3_log(so3_exp(v)), rows_flat(so3_exp(v))])
+    if shutil.which("cc") is None:
+        pytest.skip("no C compiler here: native() returns the function itself")
+    compiled = native(function)
+    assert compiled is not function
+    rng = np.random.default_rng(5)
+    for x in [np.zeros(3), *(rng.normal(size=3) * s for s in (1e-7, 1.0, 3.0))]:
+        for a, b in zip(Compiled(function)(x), Compiled(compiled)(x)):
+            np.testing.assert_array_equal(a, b)  # bit for bit: no fused multiply-adds
+    monkeypatch.setenv("TANDEM_NATIVE", "0")
+    assert native(function) is function
