@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Annotated
@@ -166,7 +167,8 @@ def register(app: typer.Typer) -> None:
         if as_json:
             print(json.dumps({"cell": cell, "processes": answers}))
             return
-        console.print(_status_table(cell, answers))
+        now = time.monotonic()
+        console.print(_status_table(cell, {a.get("role", "?"): (a, now) for a in answers}, now))
 
     @app.command("task")
     def task_cmd(
@@ -216,13 +218,41 @@ def register(app: typer.Typer) -> None:
         with open_session(e) as session, Live(console=console, refresh_per_second=rate) as live:
             wait_for_links(session, len(e.connect), 2.0)
             try:
+                known: dict[str, tuple[dict, float]] = {}  # role -> (its newest answer, when it came)
                 while time.monotonic() < end:
                     answers = query(session, f"tandem/{cell}/**/query/status", timeout=min(1.0, 1.0 / rate),
                                     bounded=True)
-                    live.update(_status_table(cell, answers))
+                    now = time.monotonic()
+                    known.update({a.get("role", "?"): (a, now) for a in answers})
+                    live.update(_status_table(cell, known, now))
                     time.sleep(1.0 / rate)
             except KeyboardInterrupt:
                 pass
+            _exit_if_stuck(CLOSE_WAIT, "monitor")  # the table is out; closing the session must not hang us
+
+
+CLOSE_WAIT = 5.0
+"""[s] a verb that has printed its answer waits this long for its Zenoh session to close, then exits anyway."""
+
+
+def _exit_if_stuck(limit: float, verb: str) -> None:
+    """From now on, if the process is still alive after `limit` [s], say where it is stuck and exit 0.
+
+    For a verb whose output is complete: once seen, in a CI run, a monitor stalled for a minute after its
+    last refresh; its stacks are printed, so the next time says where.
+    """
+    import faulthandler
+    import os
+
+    def watchdog() -> None:
+        time.sleep(limit)
+        sys.stderr.write(f"{verb}: the Zenoh session did not close within {limit:g} s; exiting (stacks follow)\n")
+        faulthandler.dump_traceback(file=sys.stderr)
+        sys.stderr.flush()
+        sys.stdout.flush()
+        os._exit(0)
+
+    threading.Thread(target=watchdog, daemon=True).start()
 
 
 def _parse_changes(words: list[str]) -> dict:
@@ -272,12 +302,14 @@ def _ask_service(cell, wiring, name, payload, timeout) -> dict:
     return answer
 
 
-def _status_table(cell: str, answers: list[dict]) -> Table:
+def _status_table(cell: str, known: dict[str, tuple[dict, float]], now: float) -> Table:
+    """One row per process seen so far, from its newest answer; a process silent this refresh says since when."""
     table = Table(title=f"cell {cell}")
     for col in ("process", "pid", "state / phase", "rate [1/s]", "errors", "forces [N] / counters"):
         table.add_column(escape(col))
-    for a in sorted(answers, key=lambda a: a.get("role", "")):
-        role = a.get("role", "?")
+    for name in sorted(known):
+        a, seen = known[name]
+        role = name if seen >= now else f"{name} (silent {now - seen:.1f} s)"
         if "error" in a:
             table.add_row(role, "", "error", "", escape(a["error"]), "")
         elif role == "service":

@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -115,3 +116,12 @@ def test_bench_solvers_refuses_an_unknown_backend():
     result = tandem("bench", "solvers", "--backend", "qpsolvers:nope")
     assert result.returncode == 2
     assert "backend 'qpsolvers:nope' is not installed here; installed:" in result.stderr
+
+
+def test_a_verb_stuck_after_its_answer_exits_and_says_where():
+    code = "import time; from clients.cli.network import _exit_if_stuck; _exit_if_stuck(0.2, 'monitor'); time.sleep(30)"
+    t0 = time.monotonic()
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=20)
+    assert done.returncode == 0 and time.monotonic() - t0 < 10
+    assert "did not close within 0.2 s" in done.stderr
+    assert "File" in done.stderr  # the stacks of where it was stuck
