@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.so3 import matrix_from_quaternion, quaternion_from_matrix
+from models.so3 import pose_from_position_quaternion, quaternion_from_matrix
 
 
 def pose_to_wire(pose: np.ndarray) -> np.ndarray:
@@ -20,10 +20,7 @@ def pose_to_wire(pose: np.ndarray) -> np.ndarray:
 
 def pose_from_wire(values: np.ndarray) -> np.ndarray:
     """[x, y, z, qw, qx, qy, qz] -> 4x4 pose."""
-    pose = np.eye(4)
-    pose[:3, 3] = values[:3]
-    pose[:3, :3] = matrix_from_quaternion(values[3:7])
-    return pose
+    return pose_from_position_quaternion(values)
 
 
 @dataclass(frozen=True)

@@ -215,6 +215,8 @@ def register(app: typer.Typer) -> None:
 
         e = endpoints(None, connect, multicast, lowlatency=lowlatency)
         end = time.monotonic() + seconds if seconds else float("inf")
+        if seconds:
+            _dump_stacks_if_stuck(seconds + 2.0 + CLOSE_WAIT + 20.0)
         with open_session(e) as session, Live(console=console, refresh_per_second=rate) as live:
             wait_for_links(session, len(e.connect), 2.0)
             try:
@@ -255,6 +257,14 @@ def _exit_if_stuck(limit: float, verb: str) -> None:
     threading.Thread(target=watchdog, daemon=True).start()
 
 
+def _dump_stacks_if_stuck(limit: float) -> None:
+    """A verb still running after `limit` [s] is stuck somewhere no timeout of ours covers: print every
+    thread's stack to stderr and exit 1 (a CI run saw a verb silent for a minute; this says where)."""
+    import faulthandler
+
+    faulthandler.dump_traceback_later(limit, exit=True)
+
+
 def _parse_changes(words: list[str]) -> dict:
     """FIELD=VALUE words as a nested dict (values as JSON when they parse, else strings)."""
     out: dict = {}
@@ -282,6 +292,7 @@ def _ask(cell, wiring, role, name, payload, timeout) -> list[dict]:
     from service.transport import TransportError, open_session, query, wait_for_links, wait_for_queryable
 
     key = f"tandem/{cell}/{role}/query/{name}"
+    _dump_stacks_if_stuck(2 * LINK_WAIT + timeout + CLOSE_WAIT + 10.0)
     try:
         with open_session(wiring) as session:
             wait_for_links(session, len(wiring.connect), LINK_WAIT)
