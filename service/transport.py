@@ -181,6 +181,16 @@ def wait_for_links(session: zenoh.Session, count: int, timeout: float) -> int:
         time.sleep(0.01)
 
 
+def alive_roles(session: zenoh.Session, cell: str, timeout: float = 1.0) -> list[str]:
+    """The roles whose liveliness tokens this session sees in `cell` now (asked, not subscribed)."""
+    prefix = f"tandem/{cell}/alive/"
+    roles = []
+    for reply in session.liveliness().get(prefix + "**", timeout=timeout):
+        if reply.ok is not None:
+            roles.append(str(reply.ok.key_expr)[len(prefix):])
+    return sorted(set(roles))
+
+
 def wait_for_queryable(session: zenoh.Session, key: str, timeout: float) -> bool:
     """Wait until a queryable on `key` is known to this session (matching status), at most `timeout` [s]."""
     querier = session.declare_querier(key, target=zenoh.QueryTarget.ALL)

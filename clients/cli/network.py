@@ -157,10 +157,11 @@ def register(app: typer.Typer) -> None:
     def status_cmd(
         cell: Cell = "cell", connect: Connect = None, multicast: Multicast = None, lowlatency: LowLatency = False,
         as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
-        timeout: Annotated[float, typer.Option(help="[s] to wait for answers", min=0.05, max=60.0)] = 2.0,
+        timeout: Annotated[float, typer.Option(help="[s] to wait for answers", min=0.05, max=60.0)] = 5.0,
     ) -> None:
         """What every process of the cell says of itself: task state, phase, errors, counters, rates."""
-        answers = _ask(cell, endpoints(None, connect, multicast, lowlatency=lowlatency), "**", "status", None,
+        wiring = endpoints(None, connect, multicast, mode=_verb_mode(connect), lowlatency=lowlatency)
+        answers = _ask(cell, wiring, "**", "status", None,
                        timeout)
         if not answers:
             _fail(f"no process of cell {cell!r} answered within {timeout:g} s")
@@ -174,12 +175,13 @@ def register(app: typer.Typer) -> None:
     def task_cmd(
         command: Annotated[str, typer.Argument(help="start, pause, resume or stop")],
         cell: Cell = "cell", connect: Connect = None, multicast: Multicast = None, lowlatency: LowLatency = False,
-        timeout: Annotated[float, typer.Option(help="[s] to wait for the service", min=0.05, max=60.0)] = 2.0,
+        timeout: Annotated[float, typer.Option(help="[s] to wait for the service", min=0.05, max=60.0)] = 5.0,
     ) -> None:
         """Start, pause (slow to a stop on the path), resume or stop (safe hold) the cell's task."""
         if command not in ("start", "pause", "resume", "stop"):
             _fail(f"task command must be start, pause, resume or stop, got {command!r}")
-        answer = _ask_service(cell, endpoints(None, connect, multicast, lowlatency=lowlatency), "command",
+        wiring = endpoints(None, connect, multicast, mode=_verb_mode(connect), lowlatency=lowlatency)
+        answer = _ask_service(cell, wiring, "command",
                               {"command": command}, timeout)
         console.print(f"task {command}: the task is now {answer['state']}")
 
@@ -189,11 +191,12 @@ def register(app: typer.Typer) -> None:
                                                                  "gains.internal_ki=400")] = None,
         cell: Cell = "cell", connect: Connect = None, multicast: Multicast = None, lowlatency: LowLatency = False,
         as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
-        timeout: Annotated[float, typer.Option(help="[s] to wait for the service", min=0.05, max=60.0)] = 2.0,
+        timeout: Annotated[float, typer.Option(help="[s] to wait for the service", min=0.05, max=60.0)] = 5.0,
     ) -> None:
         """Read the service's changeable settings, or change some (validated; applied at a cycle boundary)."""
         request = _parse_changes(changes or [])
-        answer = _ask_service(cell, endpoints(None, connect, multicast, lowlatency=lowlatency), "config",
+        wiring = endpoints(None, connect, multicast, mode=_verb_mode(connect), lowlatency=lowlatency)
+        answer = _ask_service(cell, wiring, "config",
                               request or None, timeout)
         if as_json:
             print(json.dumps(answer))
@@ -213,12 +216,12 @@ def register(app: typer.Typer) -> None:
         """A live table of the cell's processes: rates, errors, forces, counters."""
         from service.transport import open_session, query, wait_for_links
 
-        e = endpoints(None, connect, multicast, lowlatency=lowlatency)
+        e = endpoints(None, connect, multicast, mode=_verb_mode(connect), lowlatency=lowlatency)
         end = time.monotonic() + seconds if seconds else float("inf")
         if seconds:
             _dump_stacks_if_stuck(seconds + 2.0 + CLOSE_WAIT + 20.0)
         with open_session(e) as session, Live(console=console, refresh_per_second=rate) as live:
-            wait_for_links(session, len(e.connect), 2.0)
+            wait_for_links(session, _links_expected(e), 2.0)
             try:
                 known: dict[str, tuple[dict, float]] = {}  # role -> (its newest answer, when it came)
                 while time.monotonic() < end:
@@ -288,17 +291,42 @@ LINK_WAIT = 5.0
 """[s] an operator verb waits for its session's links (and for the queryable it asks) before asking."""
 
 
+def _verb_mode(connect) -> str:
+    """An operator verb given endpoints joins as a Zenoh client through one of them, not as a peer of the
+    cell's mesh: a peer joining a busy mesh can deadlock inside Zenoh 1.10 (seen here: a verb stuck in
+    Face::send_interest on a contended lock, about one in thirty; upstream eclipse-zenoh/zenoh#2637);
+    as a client, none in 60 runs. Without endpoints it scouts as a peer."""
+    return "client" if connect else "peer"
+
+
+def _links_expected(wiring) -> int:
+    """Links an operator verb's session should have: a client has one (the peer or router it goes through)."""
+    return 1 if wiring.mode == "client" else len(wiring.connect)
+
+
 def _ask(cell, wiring, role, name, payload, timeout) -> list[dict]:
-    from service.transport import TransportError, open_session, query, wait_for_links, wait_for_queryable
+    from service.transport import (TransportError, alive_roles, open_session, query, wait_for_links,
+                                   wait_for_queryable)
 
     key = f"tandem/{cell}/{role}/query/{name}"
     _dump_stacks_if_stuck(2 * LINK_WAIT + timeout + CLOSE_WAIT + 10.0)
     try:
         with open_session(wiring) as session:
-            wait_for_links(session, len(wiring.connect), LINK_WAIT)
+            wait_for_links(session, _links_expected(wiring), LINK_WAIT)
             if "*" not in role:  # one process asked: send once it is reachable, never twice
                 wait_for_queryable(session, key, LINK_WAIT)
-            return query(session, key, payload, timeout)
+                return query(session, key, payload, timeout)
+            # every process asked (status, a read): wait for each live one's queryable, ask all at once, then
+            # ask again, one by one, those whose answer did not come (CI saw one answer missing under load)
+            alive = alive_roles(session, cell)
+            for one in alive:
+                wait_for_queryable(session, f"tandem/{cell}/{one}/query/{name}", LINK_WAIT)
+            answers = query(session, key, payload, timeout)
+            answered = {a.get("role") for a in answers}
+            for one in alive:
+                if one not in answered:
+                    answers += query(session, f"tandem/{cell}/{one}/query/{name}", payload, timeout)
+            return answers
     except TransportError as err:
         _fail(str(err))
 
