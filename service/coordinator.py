@@ -9,8 +9,6 @@ joints: it sees arm states and sends setpoints, all in task space.
 
 from __future__ import annotations
 
-import math
-
 from dataclasses import dataclass
 
 import numpy as np
@@ -100,7 +98,6 @@ class CoordinationService:
     def __init__(self, task: TaskConfig, box: BoxSpec, box_T_grasps: list[np.ndarray], capacities_kg: list[float],
                  period: float, friction: FrictionSpec | None = None):
         self.task = task
-        self._selected = np.array(task.selection, dtype=float)
         self.box = box
         self.box_T_grasps = box_T_grasps
         self._grasp_T_boxes = [inverse_transform(b) for b in box_T_grasps]
@@ -222,7 +219,6 @@ class CoordinationService:
         task = task_from_dict(data, "settings")
         old_priority = self.task.priority
         self.task = task
-        self._selected = np.array(task.selection, dtype=float)
         self.internal.kp, self.internal.ki = task.gains.internal_kp, task.gains.internal_ki
         if self.supervisor is not None:
             self.supervisor.task = task

@@ -99,8 +99,11 @@ class CycleGraph:
             parts["integral"], desired, measured_internal_sx(internal, squeezes), scalar["hold_integral"],
             ca.vertcat(scalar["internal_kp"], scalar["internal_ki"]))
         dist = service.distributor
-        x, fits, r_hic, r_int = fast_distribution_sx(points, center, wrench, internal_target, torque_maps, lows, highs,
-                                                     dist.Q, np.array(dist._capacity_flat), FAST_PATH_MARGIN)
+        if dist.allow_fast_path and dist.friction is None:
+            x, fits, r_hic, r_int = fast_distribution_sx(points, center, wrench, internal_target, torque_maps, lows,
+                                                         highs, dist.Q, np.array(dist._capacity_flat), FAST_PATH_MARGIN)
+        else:  # the distributor never takes the fast path (friction pyramids, or turned off): not computed
+            x, fits, r_hic, r_int = ca.SX.zeros(6 * n), 0.0, 0.0, 0.0
         setpoints = decompose_sx(pose_s, twist_s, acc_s, pose, twist, grasp_poses, grasp_twists,
                                  scalar["relative_damping"])
         selected = ca.DM(np.asarray(service.task.selection, dtype=float)) * error  # position directions only

@@ -21,7 +21,7 @@ import casadi as ca
 import numpy as np
 
 from service.messages import ArmState
-from service.symbolic import native, skew
+from service.symbolic import Compiled, native, skew
 
 
 def spd_solve(a: ca.SX, b: ca.SX) -> ca.SX:
@@ -128,10 +128,7 @@ class FastDistribution:
         self.n = n
         self.function = _function(n, float(margin))
         self._limits = np.concatenate([np.asarray(q_diag, dtype=float), np.asarray(capacity, dtype=float)])
-        self._buffer, self._evaluate = self.function.buffer()
-        self._x, self._ok, self._r_hic, self._r_int = np.zeros(6 * n), np.zeros(1), np.zeros(1), np.zeros(1)
-        for i, out in enumerate((self._x, self._ok, self._r_hic, self._r_int)):
-            self._buffer.set_res(i, memoryview(out))
+        self._compiled = Compiled(self.function)
 
     def __call__(self, states: list[ArmState], center: np.ndarray, wrench_target: np.ndarray,
                  internal_target: np.ndarray) -> tuple[np.ndarray, bool, float, float]:
@@ -142,6 +139,5 @@ class FastDistribution:
             *[s.torque_map.T.ravel() for s in states], *[s.torque_low for s in states], *[s.torque_high for s in states],
             self._limits,
         ])
-        self._buffer.set_arg(0, memoryview(packed))
-        self._evaluate()
-        return self._x.copy(), bool(self._ok[0]), float(self._r_hic[0]), float(self._r_int[0])
+        x, ok, r_hic, r_int = self._compiled.evaluate_packed(packed)
+        return x.copy(), bool(ok[0]), float(r_hic[0]), float(r_int[0])

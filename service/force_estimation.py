@@ -33,6 +33,18 @@ def object_bias_sx(mass: float, inertia_world, angular_velocity):
     return ca.vertcat(0.0, 0.0, mass * GRAVITY, cross(angular_velocity, inertia_world @ angular_velocity))
 
 
+def world_inertia_sx(rotation, inertia_body: np.ndarray):
+    """R I_body R^T [kg m^2] as a graph; an isotropic inertia (the cubic box's) is the same in every frame."""
+    if is_isotropic(inertia_body):
+        return ca.DM(inertia_body)
+    return rotation @ ca.DM(inertia_body) @ rotation.T
+
+
+def momentum_sx(mass: float, inertia_world, v):
+    """M_o v = [m v_linear; I_o v_angular] as a graph, without forming M_o."""
+    return ca.vertcat(mass * v[:3], inertia_world @ v[3:])
+
+
 def is_isotropic(inertia_body: np.ndarray) -> bool:
     """A multiple of the identity: R I R^T = I for every rotation."""
     inertia_body = np.asarray(inertia_body, dtype=float)
@@ -56,12 +68,6 @@ class GraphEstimator:
 
     def reset(self) -> None:
         self.state = np.zeros(self.state_size)
-
-    def inertia_sx(self, rotation):
-        """R I_body R^T (the box's isotropic inertia is the same in every frame)."""
-        if is_isotropic(self.inertia_body):
-            return ca.DM(self.inertia_body)
-        return rotation @ ca.DM(self.inertia_body) @ rotation.T
 
     def step_sx(self, state, pose6, twist, rotation, object_wrench) -> tuple:
         raise NotImplementedError
@@ -97,10 +103,9 @@ class FiniteDifference(GraphEstimator):
         return acc, ca.vertcat(pose6, state[:6], ca.fmin(state[12] + 1.0, 2.0))
 
     def step_sx(self, state, pose6, twist, rotation, object_wrench):
-        inertia = self.inertia_sx(rotation)
+        inertia = world_inertia_sx(rotation, self.inertia_body)
         acc, new_state = self.acceleration_sx(state, pose6, twist)
-        f_e = ca.vertcat(self.mass * acc[:3], inertia @ acc[3:]) + object_bias_sx(self.mass, inertia, twist[3:]) \
-            - object_wrench  # eq. (7)
+        f_e = momentum_sx(self.mass, inertia, acc) + object_bias_sx(self.mass, inertia, twist[3:]) - object_wrench  # (7)
         return f_e, new_state
 
 
@@ -141,8 +146,7 @@ class MomentumObserver(GraphEstimator):
         super().__init__(period, mass, inertia_body)
 
     def step_sx(self, state, pose6, twist, rotation, object_wrench):
-        inertia = self.inertia_sx(rotation)
-        p = ca.vertcat(self.mass * twist[:3], inertia @ twist[3:])
+        p = momentum_sx(self.mass, world_inertia_sx(rotation, self.inertia_body), twist)
         p0 = ca.if_else(state[6] >= 1, state[:6], p)
         weight = ca.DM([0.0, 0.0, self.mass * GRAVITY, 0.0, 0.0, 0.0])
         # d/dt [m v; I w] = W F_C + F_e + [m g; 0]: the gyroscopic term of C_o is part of d(I w)/dt

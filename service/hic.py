@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from service.force_estimation import is_isotropic, object_bias_sx
+from service.force_estimation import momentum_sx, object_bias_sx, world_inertia_sx
 from service.planner import Reference
 from service.symbolic import Compiled, make_pose, pose_sx, rotation_sx, rows_flat, so3_exp, so3_log
 
@@ -108,9 +108,8 @@ class HybridImpedanceController:
         dt = self.period
         new_twist = twist_s + dt * acc  # eq. (3), integrated once ...
         new_pose = make_pose(so3_exp(dt * new_twist[3:]) @ pose_s[:3, :3], pose_s[:3, 3] + dt * new_twist[:3])  # ... twice
-        inertia = ca.DM(self.inertia_body) if is_isotropic(self.inertia_body) else rotation @ ca.DM(self.inertia_body) @ rotation.T
-        wrench = ca.vertcat(self.mass * acc[:3], inertia @ acc[3:]) + object_bias_sx(self.mass, inertia, twist[3:]) \
-            - env_estimate  # eq. (8)
+        inertia = world_inertia_sx(rotation, self.inertia_body)
+        wrench = momentum_sx(self.mass, inertia, acc) + object_bias_sx(self.mass, inertia, twist[3:]) - env_estimate  # (8)
         return new_pose, new_twist, acc, wrench, error
 
     def update(self, ref: Reference, pose: np.ndarray, twist: np.ndarray, env_estimate: np.ndarray) -> HICOutput:

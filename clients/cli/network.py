@@ -240,32 +240,31 @@ CLOSE_WAIT = 5.0
 """[s] a verb that has printed its answer waits this long for its Zenoh session to close, then exits anyway."""
 
 
-def _exit_if_stuck(limit: float, verb: str) -> None:
-    """From now on, if the process is still alive after `limit` [s], say where it is stuck and exit 0.
-
-    For a verb whose output is complete: once seen, in a CI run, a monitor stalled for a minute after its
-    last refresh; its stacks are printed, so the next time says where.
-    """
+def _watchdog(limit: float, message: str, code: int) -> None:
+    """If the process is still alive `limit` [s] from now: the message and every thread's stack to stderr,
+    then exit with `code`. A CI run once saw a verb silent for a minute; this says where the next one is."""
     import faulthandler
     import os
 
-    def watchdog() -> None:
+    def watch() -> None:
         time.sleep(limit)
-        sys.stderr.write(f"{verb}: the Zenoh session did not close within {limit:g} s; exiting (stacks follow)\n")
+        sys.stderr.write(message + " (stacks follow)\n")
         faulthandler.dump_traceback(file=sys.stderr)
         sys.stderr.flush()
         sys.stdout.flush()
-        os._exit(0)
+        os._exit(code)
 
-    threading.Thread(target=watchdog, daemon=True).start()
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def _exit_if_stuck(limit: float, verb: str) -> None:
+    """For a verb whose output is complete: its session gets `limit` [s] to close, then it exits 0."""
+    _watchdog(limit, f"{verb}: the Zenoh session did not close within {limit:g} s; exiting", 0)
 
 
 def _dump_stacks_if_stuck(limit: float) -> None:
-    """A verb still running after `limit` [s] is stuck somewhere no timeout of ours covers: print every
-    thread's stack to stderr and exit 1 (a CI run saw a verb silent for a minute; this says where)."""
-    import faulthandler
-
-    faulthandler.dump_traceback_later(limit, exit=True)
+    """A verb still running after `limit` [s] is stuck where no timeout of ours reaches: it exits 1."""
+    _watchdog(limit, f"still running after {limit:g} s, past every timeout of its own", 1)
 
 
 def _parse_changes(words: list[str]) -> dict:
