@@ -12,45 +12,30 @@ row by row (numpy's order: `pose.ravel()`), a 3x3 rotation as its 9.
 
 from __future__ import annotations
 
-import hashlib
 import os
-import shutil
-import subprocess
 import tempfile
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
+from service.native_code import native_enabled, shared_library
+
 SX = ca.SX
-
-CACHE_DIR = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "tandem" / "native"
-"""Where compiled graphs are kept, one shared library per distinct generated source."""
-
-CC_FLAGS = ["-O1", "-fPIC", "-shared", "-ffp-contract=off"]
-"""No contraction into fused multiply-adds: the machine code gives the same numbers as CasADi's own evaluation."""
-
 
 def native(function: ca.Function) -> ca.Function:
     """`function` compiled to machine code with the system's C compiler (about 0.5 s, once: the library is
     cached by its source's hash), or `function` itself where there is no compiler (`TANDEM_NATIVE=0` asks
     for that). Same numbers either way; the compiled one evaluates some ten times faster."""
-    compiler = shutil.which(os.environ.get("CC", "cc"))
-    if compiler is None or os.environ.get("TANDEM_NATIVE", "1") == "0":
+    if not native_enabled():
         return function
     with tempfile.TemporaryDirectory(prefix="tandem_native_") as tmp:
         generator = ca.CodeGenerator(f"{function.name()}.c")
         generator.add(function)
-        source = Path(generator.generate(tmp + os.sep))
-        digest = hashlib.sha256(source.read_bytes() + " ".join(CC_FLAGS).encode()).hexdigest()[:16]
-        library = CACHE_DIR / f"{function.name()}-{digest}.so"
-        if not library.exists():
-            CACHE_DIR.mkdir(parents=True, exist_ok=True)
-            partial = Path(tmp) / library.name
-            done = subprocess.run([compiler, *CC_FLAGS, str(source), "-o", str(partial)], capture_output=True, text=True)
-            if done.returncode != 0:
-                return function  # a compiler that cannot build this: evaluate in CasADi instead
-            os.replace(partial, library)  # atomic: a concurrent process sees no half-written library
+        source = Path(generator.generate(tmp + os.sep)).read_text()
+    library = shared_library(function.name(), source)
+    if library is None:
+        return function  # a compiler that cannot build this: evaluate in CasADi instead
     return ca.external(function.name(), str(library))
 
 

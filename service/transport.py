@@ -10,6 +10,7 @@ Presence is a liveliness token per process under tandem/<cell>/alive/.
 from __future__ import annotations
 
 import json
+import os
 import queue
 import struct
 import threading
@@ -23,6 +24,17 @@ from models.errors import ConfigError, TandemError
 
 SEND_TIME = struct.Struct("<q")
 """Attachment of every control message: the sender's CLOCK_MONOTONIC [ns], for per-hop latency on one machine."""
+
+
+ZENOH_RUNTIME = ("(app: (worker_threads: 2), rx: (handover: app), tx: (handover: app), net: (handover: app), "
+                 "acc: (handover: app))")
+"""Zenoh's async runtimes folded into one of two threads (Zenoh reads ZENOH_RUNTIME when it starts its runtime).
+
+Measured in lockstep on the 2-core machine: 530 -> 570 cycles/s, about 40 us less CPU per cycle in every
+process (fewer threads handing each message on); one worker thread gave the same rate. A ZENOH_RUNTIME set in
+the environment wins.
+"""
+os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
 
 
 class TransportError(TandemError):

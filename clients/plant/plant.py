@@ -17,6 +17,7 @@ import mujoco
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from clients.plant.native_step import NativeStep
 from clients.plant.sensors import SensorConfig, SensorFrame, SensorModel
 from models.cell import Cell, CellConfig
 from models.errors import ModelError
@@ -70,7 +71,8 @@ class TrueState:
 class Plant:
     """The MuJoCo cell with sensors. One step() is one control period."""
 
-    def __init__(self, config: PlantConfig | None = None):
+    def __init__(self, config: PlantConfig | None = None, native: bool = True):
+        """native: step in C where it can be built and there is no wall (same numbers; False: always Python)."""
         self.config = config or PlantConfig()
         self.cell = Cell(self.config.cell)
         self.model = mujoco.MjModel.from_xml_string(self.cell.mjcf(self.config.physics_timestep))
@@ -106,6 +108,9 @@ class Plant:
             self._wall_point = np.array(self._wall.point)
         self._substeps = self.config.substeps
         self.sensors = SensorModel(self.config.sensors, self.n_arms, self.dof, raw_sign)
+        self._native = None if self._wall is not None or not native else NativeStep.build(
+            self.model, self.data, n, dof, self._substeps, self.sensors.noise, self.sensors.signed_inv_step,
+            self.sensors.step, self.sensors.sign)
         self.tick = 0
         self._wall_force = 0.0
         self.reset()
@@ -134,6 +139,8 @@ class Plant:
         tau = np.asarray(torques, dtype=float)
         if tau.shape != self._ctrl.shape:
             raise ModelError(f"torques must have shape {self._ctrl.shape}, got {tau.shape}")
+        if self._native is not None:
+            return self._step_native(tau)
         if not math.isfinite(tau.sum()):  # one reduction: NaN and infinity both propagate
             raise ModelError("torques must be finite numbers")
         self._ctrl[...] = tau  # MuJoCo clamps each motor to its ctrlrange, the joint's torque limit
@@ -147,6 +154,22 @@ class Plant:
             mujoco.mj_step1(self.model, self.data)
         self.tick += 1
         return self._read()
+
+    def _step_native(self, tau: np.ndarray) -> SensorFrame:
+        native = self._native
+        native.torques[...] = tau
+        row = self.sensors.noise_row()
+        if not native.step(row):
+            raise ModelError("torques must be finite numbers")
+        if row >= 0:
+            self.sensors.advance()
+        self.tick += 1
+        return self.sensors.frame(self.tick, self.data.time, native.reading.copy(), 0.0)
+
+    @property
+    def steps_natively(self) -> bool:
+        """Whether step() runs in C (clients/plant/plant_step.c)."""
+        return self._native is not None
 
     def _check_layout(self) -> None:
         """The fast paths rely on this order: actuators, then sensors (q, dq, force, torque) arm by arm."""

@@ -95,6 +95,8 @@ class SensorModel:
         # raw_sign flips channels whose raw value has the opposite sign convention
         self._sign = np.ones(width) if raw_sign is None else np.asarray(raw_sign, dtype=float)
         self._signed_inv_step = self._sign / step
+        self.noise = np.zeros((NOISE_BATCH, n_arms, width))
+        """Noise of NOISE_BATCH readings, bias folded in, in the raw convention; refilled in place."""
         self.reset()
 
     def reset(self) -> None:
@@ -105,28 +107,61 @@ class SensorModel:
 
     def _refill(self) -> None:
         shape = (NOISE_BATCH, self.n_arms, self._std.size)
-        # noise and bias are drawn in reading convention; stored in raw convention
-        self._noise = (self.bias + self._std * self.rng.standard_normal(shape)) * self._sign
+        # noise and bias are drawn in reading convention; stored in raw convention, in place (the plant's C
+        # step holds the buffer's address)
+        np.multiply(self.bias + self._std * self.rng.standard_normal(shape), self._sign, out=self.noise)
         self._contact_noise = self.config.contact_noise * self.rng.standard_normal(NOISE_BATCH)
         self._next = 0
+
+    def noise_row(self) -> int:
+        """The row of `noise` for the next reading (drawing a new batch when the last is used up); -1 when off.
+
+        The row is taken by `advance()`, once the reading is made.
+        """
+        if not self.config.enabled:
+            return -1
+        if self._next == NOISE_BATCH:
+            self._refill()
+        return self._next
+
+    def advance(self) -> None:
+        """The noise row of this reading is used."""
+        self._next += 1
+
+    @property
+    def signed_inv_step(self) -> np.ndarray:
+        """Per channel of a raw block: sign / quantization step [1/unit]."""
+        return self._signed_inv_step
+
+    @property
+    def step(self) -> np.ndarray:
+        """Per channel of a raw block: quantization step [unit]."""
+        return self._step
+
+    @property
+    def sign(self) -> np.ndarray:
+        """Per channel of a raw block: +1, or -1 where the raw value has the reading's opposite sign."""
+        return self._sign
 
     def read(self, tick: int, time: float, raw: np.ndarray, contact_force: float | None) -> SensorFrame:
         """A SensorFrame from the true raw blocks (n_arms, 2*dof + 6) and wall force (None: no wall).
 
         The frame owns its arrays: it never changes after it is made.
         """
-        dof = self.dof
-        if not self.config.enabled:
+        i = self.noise_row()
+        if i < 0:
             y = raw * self._sign
             contact = 0.0 if contact_force is None else float(contact_force)
         else:
-            if self._next == NOISE_BATCH:
-                self._refill()
-            i = self._next
-            self._next += 1
-            y = raw + self._noise[i]
+            y = raw + self.noise[i]
             y *= self._signed_inv_step
             np.rint(y, out=y)
             y *= self._step
             contact = 0.0 if contact_force is None else float(contact_force + self._contact_noise[i])
+            self.advance()
+        return self.frame(tick, time, y, contact)
+
+    def frame(self, tick: int, time: float, y: np.ndarray, contact: float) -> SensorFrame:
+        """The SensorFrame over readings `y` (n_arms, 2*dof + 6), which it then owns."""
+        dof = self.dof
         return SensorFrame(tick, time, y[:, :dof], y[:, dof : 2 * dof], y[:, 2 * dof :], contact)

@@ -32,6 +32,44 @@ def test_bad_torques_are_refused_and_nothing_is_stepped(exact_plant, bad):
     assert exact_plant.time == t0
 
 
+@pytest.mark.parametrize("sensors", [SensorConfig(seed=3), SensorConfig.exact()], ids=["noisy", "exact"])
+def test_the_c_step_equals_the_python_step_bit_for_bit(sensors):
+    compiled, python = Plant(PlantConfig(sensors=sensors)), Plant(PlantConfig(sensors=sensors), native=False)
+    if not compiled.steps_natively:
+        pytest.skip("no C compiler here: the plant steps in Python only")
+    assert not python.steps_natively
+    hold, rng = GravityHold(python), np.random.default_rng(7)
+    a, b = compiled.reset(), python.reset()
+    for _ in range(600):  # more than two noise batches
+        tau = hold.torques(b) + rng.normal(0.0, 3.0, (2, 6))
+        a, b = compiled.step(tau), python.step(tau)
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(compiled.data.qpos, python.data.qpos)
+
+
+def test_the_c_step_refuses_a_bad_torque_with_nothing_applied():
+    plant = Plant(PlantConfig(sensors=SensorConfig(seed=1)))
+    reference = Plant(PlantConfig(sensors=SensorConfig(seed=1)), native=False)
+    if not plant.steps_natively:
+        pytest.skip("no C compiler here: the plant steps in Python only")
+    plant.reset(), reference.reset()
+    bad = np.zeros((2, 6))
+    bad[1, 4] = np.nan
+    with pytest.raises(ModelError, match="finite"):
+        plant.step(bad)
+    assert plant.time == 0.0 and plant.tick == 0
+    # nothing consumed either: the next good step reads what the Python plant reads
+    np.testing.assert_array_equal(plant.step(np.zeros((2, 6))).wrench_sensor,
+                                  reference.step(np.zeros((2, 6))).wrench_sensor)
+
+
+def test_a_plant_with_a_wall_steps_in_python():
+    from models.cell import CellConfig, WallConfig
+
+    assert not Plant(PlantConfig(cell=CellConfig(wall=WallConfig()))).steps_natively
+
+
 def test_exact_sensors_read_the_true_state(exact_plant):
     frame = exact_plant.reset()
     np.testing.assert_array_equal(frame.q, np.array(exact_plant.cell.q_nominal))

@@ -1,0 +1,84 @@
+"""The plant's step in C (clients/plant/plant_step.c): torques, physics substeps and sensors in one call.
+
+MuJoCo's own step is about 30 us of the plant's 1 ms period; the Python around it (the torque check,
+the two binding calls, the sensor model's numpy operations) cost as much again, most of it on cold
+caches in a running cell. The C step takes MuJoCo's model and data by address and calls the library
+the bindings loaded. Built once per machine like the service's graphs (service/native_code.py); where
+it cannot be built, the plant steps in Python with the same numbers.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from service.native_code import shared_library
+
+SOURCE = Path(__file__).with_name("plant_step.c")
+
+
+class _PlantStep(ctypes.Structure):
+    _fields_ = [
+        ("model", ctypes.c_void_p), ("data", ctypes.c_void_p), ("torques", ctypes.c_void_p),
+        ("n_torques", ctypes.c_int), ("substeps", ctypes.c_int), ("noise", ctypes.c_void_p),
+        ("signed_inv_step", ctypes.c_void_p), ("step", ctypes.c_void_p), ("sign", ctypes.c_void_p),
+        ("n_raw", ctypes.c_int), ("reading", ctypes.c_void_p),
+    ]
+
+
+@functools.lru_cache(maxsize=1)
+def _function():
+    """tandem_plant_step from the compiled library, or None (no compiler, TANDEM_NATIVE=0, no MuJoCo library)."""
+    package = Path(mujoco.__file__).parent
+    libraries = sorted(package.glob("libmujoco.so*"))
+    if not libraries or not (package / "include" / "mujoco" / "mujoco.h").exists():
+        return None
+    path = shared_library("plant_step", SOURCE.read_text(),
+                          [f"-I{package / 'include'}", str(libraries[-1]), f"-Wl,-rpath,{package}"])
+    if path is None:
+        return None
+    function = ctypes.CDLL(str(path)).tandem_plant_step
+    function.argtypes = [ctypes.POINTER(_PlantStep), ctypes.c_int]
+    function.restype = ctypes.c_int
+    return function
+
+
+def _address(array: np.ndarray) -> int:
+    return array.__array_interface__["data"][0]
+
+
+class NativeStep:
+    """One control period in C for a plant without a wall (the wall's force is Python, applied every substep).
+
+    torques: the input buffer (n_arms, dof) the caller fills; step(noise_row) -> False when a torque is not
+    finite (nothing applied); reading: the sensors' raw blocks (n_arms, 2*dof + 6) after a step.
+    """
+
+    def __init__(self, function, model: mujoco.MjModel, data: mujoco.MjData, n_arms: int, dof: int, substeps: int,
+                 noise: np.ndarray, signed_inv_step: np.ndarray, step: np.ndarray, sign: np.ndarray):
+        width = 2 * dof + 6
+        self._function = function
+        self.torques = np.zeros((n_arms, dof))
+        self.reading = np.zeros((n_arms, width))
+        # per-channel constants tiled over the arms: the C loop runs over one flat block
+        self._constants = [np.ascontiguousarray(np.tile(c, n_arms), dtype=float) for c in (signed_inv_step, step, sign)]
+        self._noise = noise  # kept alive: the struct holds its address
+        self._keep = (model, data)
+        sis, stp, sgn = (_address(c) for c in self._constants)
+        self._struct = _PlantStep(model._address, data._address, _address(self.torques), n_arms * dof, substeps,
+                                  _address(noise), sis, stp, sgn, n_arms * width, _address(self.reading))
+        self._pointer = ctypes.byref(self._struct)
+
+    @classmethod
+    def build(cls, *args, **kwargs) -> "NativeStep | None":
+        """A NativeStep, or None where the C step cannot be built."""
+        function = _function()
+        return None if function is None else cls(function, *args, **kwargs)
+
+    def step(self, noise_row: int) -> bool:
+        """Apply `torques`, step, read; noise_row -1 for exact readings. False (and nothing done) on a non-finite torque."""
+        return self._function(self._pointer, noise_row) == 0
