@@ -131,7 +131,7 @@ class CycleGraph:
         for s in states:
             # torque_map.T.ravel(): column by column, and no copy for J^T held as a view of J
             arms += [s.pose.ravel(), s.twist, s.wrench, s.torque_map.T.ravel(), s.torque_low, s.torque_high]
-        packed = np.concatenate([*arms, np.array(scalars), hold_pose.ravel(), plan_origin, plan_rotation.ravel(),
-                                 pose_s.ravel(), twist_s, estimator_state, integral])
-        flat = self.compiled.evaluate_packed(packed)[0].copy()
+        flat = self.compiled.evaluate_parts([*arms, np.array(scalars), hold_pose.ravel(), plan_origin,
+                                             plan_rotation.ravel(), pose_s.ravel(), twist_s, estimator_state,
+                                             integral])[0].copy()
         return {name: flat[part] for name, part in self._slices.items()}

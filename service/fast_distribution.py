@@ -133,11 +133,10 @@ class FastDistribution:
     def __call__(self, states: list[ArmState], center: np.ndarray, wrench_target: np.ndarray,
                  internal_target: np.ndarray) -> tuple[np.ndarray, bool, float, float]:
         """(x (6N, a fresh array), within every limit, |W x - F_o^d| [N, N m], |A_int x - t| [N, N m])."""
-        packed = np.concatenate([
+        x, ok, r_hic, r_int = self._compiled.evaluate_parts([
             *[s.pose[:3, 3] for s in states], center, wrench_target, internal_target,
             # torque_map.T.ravel(): column by column, and no copy for J^T held as a view of J
             *[s.torque_map.T.ravel() for s in states], *[s.torque_low for s in states], *[s.torque_high for s in states],
             self._limits,
         ])
-        x, ok, r_hic, r_int = self._compiled.evaluate_packed(packed)
         return x.copy(), bool(ok[0]), float(r_hic[0]), float(r_int[0])

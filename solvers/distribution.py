@@ -23,7 +23,8 @@ from __future__ import annotations
 
 import math
 
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg.lapack import dposv
@@ -67,8 +68,8 @@ class DistributionResult:
     x: np.ndarray
     status: str  # "fast", "solved", or the failing stage's status
     fast_path: bool
-    stages: list[Solution] = field(default_factory=list)
-    problems: list[QPProblem] = field(default_factory=list)
+    stages: Sequence[Solution] = ()
+    problems: Sequence[QPProblem] = ()
     hic_residual: float = 0.0
     internal_residual: float = 0.0
 

@@ -113,10 +113,9 @@ class RobotController:
     def command(self, setpoint: ArmSetpoint) -> np.ndarray:
         """Joint torques for this cycle from eqs. (14)-(15); the model was updated by state()."""
         arm = self.model
-        packed = np.concatenate([setpoint.pose.ravel(), setpoint.twist, setpoint.acceleration, setpoint.wrench,
-                                 arm.pose.ravel(), arm.twist, arm.jacobian.ravel(), arm.jdot_dq, arm.mass_matrix.ravel(),
-                                 arm.bias, self.integral])
-        out = self._command.evaluate_packed(packed)[0].copy()
+        out = self._command.evaluate_parts([
+            setpoint.pose.ravel(), setpoint.twist, setpoint.acceleration, setpoint.wrench, arm.pose.ravel(), arm.twist,
+            arm.jacobian.ravel(), arm.jdot_dq, arm.mass_matrix.ravel(), arm.bias, self.integral])[0].copy()
         self._motion_torque, self.integral = out[6:12], out[12:18]
         self.saturated += int(out[18])
         return out[:6]
