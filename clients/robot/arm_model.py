@@ -12,14 +12,22 @@ from __future__ import annotations
 import os
 import tempfile
 
+import casadi as ca
 import numpy as np
 import pinocchio as pin
 
 from models.arms import GRAVITY, ArmSpec
 from models.errors import ModelError
 from models.mjcf import arm_mjcf
+from service.symbolic import SX, Compiled, native
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+TERMS = {"pose": slice(0, 16), "jacobian": slice(16, 52), "jdot_dq": slice(52, 58), "mass_matrix": slice(58, 94),
+         "bias": slice(94, 100)}
+"""Layout of `ArmModel.terms`, one vector per update: the grasp pose (16, row by row), its Jacobian (36, row by
+row), Jdot dq (6), the joint-space mass matrix (36) and bias (6). The robot controller's graphs read it whole."""
+TERMS_SIZE = 100
 
 
 def load_pinocchio(spec: ArmSpec) -> pin.Model:
@@ -61,8 +69,10 @@ class ArmModel:
         self.grasp_in_flange = np.array([0.0, 0.0, spec.claw.length if claw_length is None else claw_length])
         self.q = np.zeros(self.model.nq)
         self.dq = np.zeros(self.model.nv)
-        self._claw_com = tuple(float(v) for v in self.claw_com_flange)
-        self._grasp_point = tuple(float(v) for v in self.grasp_in_flange)
+        if self.model.nv != 6:
+            raise ModelError(f"{spec.name}: the controller's layout (TERMS) is for 6 joints, the model has {self.model.nv}")
+        self._claw_wrench: Compiled | None = None
+        self.terms = np.zeros(TERMS_SIZE)
         self._q_shape, self._v_shape = (self.model.nq,), (self.model.nv,)
         # the grasp frame is the flange moved along its z axis: the sensor's axes are the grasp frame's
         flange_T_grasp = self.model.frames[self.flange_frame].placement.inverse() * self.model.frames[self.grasp_frame].placement
@@ -73,29 +83,53 @@ class ArmModel:
     def update(self, q: np.ndarray, dq: np.ndarray) -> None:
         """Compute everything for joint angles q [rad] and rates dq [rad/s] (arrays of nq and nv entries).
 
-        Every quantity is a fresh array each update (none is overwritten later), so callers may keep them.
+        Every quantity is a view of `terms`, a fresh vector each update (none is overwritten later), so callers
+        may keep them.
         """
         if not isinstance(q, np.ndarray) or not isinstance(dq, np.ndarray):
             q, dq = np.asarray(q, dtype=float), np.asarray(dq, dtype=float)
         if q.shape != self._q_shape or dq.shape != self._v_shape:
             raise ModelError(f"q and dq must have {self.model.nq} entries each")
         self.q, self.dq = q, dq
-        m, d = self.model, self.data
+        m, d, frame = self.model, self.data, self.grasp_frame
         # kinematics with dq (and zero joint acceleration, for Jdot dq), joint Jacobians, M and b in one pass
         pin.computeAllTerms(m, d, q, dq)
-        pin.updateFramePlacements(m, d)
-        self.mass_matrix = d.M.copy()  # the whole symmetric matrix (the model check compares it)
-        self.bias = d.nle.copy()
-        self.jacobian = pin.getFrameJacobian(m, d, self.grasp_frame, _LWA)
-        self.jdot_dq = pin.getFrameClassicalAcceleration(m, d, self.grasp_frame, _LWA).vector
-        self.twist = self.jacobian @ dq
-        self.pose = d.oMf[self.grasp_frame].homogeneous
+        # M whole (the model check compares it with MuJoCo's); the Jacobian's ravel is row by row
+        self.terms = np.concatenate((pin.updateFramePlacement(m, d, frame).homogeneous.ravel(),
+                                     pin.getFrameJacobian(m, d, frame, _LWA).ravel(),
+                                     pin.getFrameClassicalAcceleration(m, d, frame, _LWA).vector, d.M.ravel(), d.nle))
+        self.pose = self.terms[TERMS["pose"]].reshape(4, 4)
         self._op = None
+
+    @property
+    def jacobian(self) -> np.ndarray:
+        """Grasp-frame Jacobian, world axes (6 x nv): twist = J dq."""
+        return self.terms[TERMS["jacobian"]].reshape(6, 6)
+
+    @property
+    def jdot_dq(self) -> np.ndarray:
+        """Grasp-frame classical acceleration at zero joint acceleration, Jdot dq [m/s^2; rad/s^2], world axes."""
+        return self.terms[TERMS["jdot_dq"]]
+
+    @property
+    def mass_matrix(self) -> np.ndarray:
+        """Joint-space mass matrix M(q) (nv x nv) [kg m^2]."""
+        return self.terms[TERMS["mass_matrix"]].reshape(6, 6)
+
+    @property
+    def bias(self) -> np.ndarray:
+        """Joint-space bias b(q, dq): Coriolis, centrifugal and gravity torques [N m]."""
+        return self.terms[TERMS["bias"]]
+
+    @property
+    def twist(self) -> np.ndarray:
+        """Grasp-frame twist J dq [m/s; rad/s], world axes."""
+        return self.jacobian @ self.dq
 
     @property
     def flange_pose(self) -> np.ndarray:
         """Flange frame (DH frame 6) in the world (4x4), as of the last update (computed on demand)."""
-        return self.data.oMf[self.flange_frame].homogeneous
+        return pin.updateFramePlacement(self.model, self.data, self.flange_frame).homogeneous
 
     def update_kinematics(self, q: np.ndarray) -> None:
         """Only the poses (pose, flange_pose) for joint angles q [rad]: for evaluating logs, not for control."""
@@ -130,27 +164,28 @@ class ArmModel:
         """Grasp-frame orientation in the world (3x3)."""
         return self.pose[:3, :3]
 
-    def grasp_wrench_from_sensor(self, wrench_sensor: np.ndarray) -> np.ndarray:
-        """Wrench [N; N m] the claw applies to the object, at the grasp point, world axes.
+    def grasp_wrench_sx(self, rotation: SX, wrench_sensor: SX) -> SX:
+        """Wrench [N; N m] the claw applies to the object, at the grasp point, world axes, as a graph.
 
-        wrench_sensor is the claw's load on the flange in the sensor (flange)
-        frame. The claw is taken as static: its weight is removed, its inertial
-        forces are neglected (0.4-0.6 kg at the accelerations of this task).
+        rotation: the grasp frame's 9 entries row by row (the flange's axes: checked at construction);
+        wrench_sensor: the claw's load on the flange in the sensor (flange) frame. The claw is taken as
+        static: its weight is removed, its inertial forces are neglected (0.4-0.6 kg at this task's
+        accelerations).
         """
-        # on Python floats: a dozen numpy calls on 3-vectors cost four times the arithmetic; the flange's
-        # axes are the grasp frame's (checked at construction)
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = self.pose[:3, :3].ravel().tolist()
-        w0, w1, w2, w3, w4, w5 = wrench_sensor.tolist()
-        mg = GRAVITY * self.claw_mass
-        gx, gy, gz = -mg * r20, -mg * r21, -mg * r22  # the claw's weight in the flange frame, R^T (0, 0, -m g)
-        fx, fy, fz = gx - w0, gy - w1, gz - w2
-        cx, cy, cz = self._claw_com
-        lx, ly, lz = self._grasp_point
-        tx = (cy * gz - cz * gy) - w3 - (ly * fz - lz * fy)  # c x g - sensor torque - l x f
-        ty = (cz * gx - cx * gz) - w4 - (lz * fx - lx * fz)
-        tz = (cx * gy - cy * gx) - w5 - (lx * fy - ly * fx)
-        return np.array([r00 * fx + r01 * fy + r02 * fz, r10 * fx + r11 * fy + r12 * fz, r20 * fx + r21 * fy + r22 * fz,
-                         r00 * tx + r01 * ty + r02 * tz, r10 * tx + r11 * ty + r12 * tz, r20 * tx + r21 * ty + r22 * tz])
+        r = ca.reshape(rotation, 3, 3).T
+        weight = r.T @ ca.DM([0.0, 0.0, -GRAVITY * self.claw_mass])  # the claw's weight in the flange frame
+        force = weight - wrench_sensor[:3]
+        torque = (ca.cross(ca.DM(self.claw_com_flange), weight) - wrench_sensor[3:]
+                  - ca.cross(ca.DM(self.grasp_in_flange), force))
+        return ca.vertcat(r @ force, r @ torque)
+
+    def grasp_wrench_from_sensor(self, wrench_sensor: np.ndarray) -> np.ndarray:
+        """`grasp_wrench_sx` for the current pose and a sensor reading [N; N m] (a compiled graph)."""
+        if self._claw_wrench is None:
+            rotation, sensor = SX.sym("rotation", 9), SX.sym("wrench_sensor", 6)
+            self._claw_wrench = Compiled(native(ca.Function(
+                f"claw_wrench_{self.spec.name}", [rotation, sensor], [self.grasp_wrench_sx(rotation, sensor)])))
+        return self._claw_wrench(self.pose[:3, :3], wrench_sensor)[0]
 
     def torques_for_wrench(self, wrench_world: np.ndarray) -> np.ndarray:
         """Joint torques [N m] that apply `wrench_world` at the grasp frame: J^T F."""

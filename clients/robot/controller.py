@@ -21,9 +21,9 @@ import casadi as ca
 import numpy as np
 
 from clients.plant.sensors import SensorFrame
-from clients.robot.arm_model import ArmModel
+from clients.robot.arm_model import TERMS, TERMS_SIZE, ArmModel
 from service.messages import ArmSetpoint, ArmState
-from service.symbolic import Compiled, native, pose_sx, so3_log
+from service.symbolic import SX, Compiled, native, pose_sx, so3_log
 
 
 class RobotController:
@@ -45,13 +45,16 @@ class RobotController:
         # the share of a new reading the filtered velocity takes each period (exact first-order discretisation)
         self._velocity_gain = 1.0 - np.exp(-2.0 * np.pi * velocity_cutoff * period) if velocity_cutoff > 0.0 else 1.0
         self._dq: np.ndarray | None = None  # the filtered joint velocities [rad/s]
+        self._twist = np.zeros(6)  # the grasp frame's, from the last state
         self._command = self._compile_command()
+        self._state = self._compile_state()
 
     def reset(self) -> None:
         self.integral = np.zeros(6)
         self._motion_torque = np.zeros_like(self._motion_torque)
         self.saturated = 0
         self._dq = None
+        self._twist = np.zeros(6)
 
     def state(self, frame: SensorFrame) -> ArmState:
         """Update the model from the cell's sensor frame and report the arm's state (world frame)."""
@@ -66,16 +69,28 @@ class RobotController:
         else:
             self._dq = self._dq + self._velocity_gain * (dq - self._dq)
         arm.update(q, self._dq)
-        motion = self._motion_torque
-        # the model's arrays are fresh each update: the state may hold them without copies
-        return ArmState(
-            pose=arm.pose,
-            twist=arm.twist,
-            wrench=arm.grasp_wrench_from_sensor(wrench_sensor),
-            torque_map=arm.jacobian.T,
-            torque_low=self._low - motion,
-            torque_high=self._high - motion,
-        )
+        # twist, the claw's wrench and the torque headroom in one compiled call; a fresh vector each cycle, so
+        # the state may hold views of it
+        out = self._state.evaluate_parts([arm.terms, self._dq, wrench_sensor, self._motion_torque])[0].copy()
+        self._twist = out[:6]
+        return ArmState(pose=arm.pose, twist=out[:6], wrench=out[6:12], torque_map=out[12:48].reshape(6, 6),
+                        torque_low=out[48:54], torque_high=out[54:60])
+
+    def state_sx(self, terms: SX, dq: SX, wrench_sensor: SX, motion: SX) -> tuple:
+        """The state's arithmetic as a graph: (twist J dq, the claw's wrench on the object, J^T row by row,
+        torque_low, torque_high)."""
+        pose = pose_sx(terms[TERMS["pose"]])
+        jacobian = ca.reshape(terms[TERMS["jacobian"]], 6, 6).T
+        wrench = self.model.grasp_wrench_sx(ca.reshape(pose[:3, :3].T, 9, 1), wrench_sensor)
+        # J^T row by row is J column by column: CasADi's own flattening
+        return jacobian @ dq, wrench, ca.reshape(jacobian, 36, 1), ca.DM(self._low) - motion, ca.DM(self._high) - motion
+
+    def _compile_state(self) -> Compiled:
+        packed = SX.sym("packed", TERMS_SIZE + 18)
+        terms, dq, sensor, motion = (packed[:TERMS_SIZE], packed[TERMS_SIZE : TERMS_SIZE + 6],
+                                     packed[TERMS_SIZE + 6 : TERMS_SIZE + 12], packed[TERMS_SIZE + 12 :])
+        outs = self.state_sx(terms, dq, sensor, motion)
+        return Compiled(native(ca.Function(f"robot_state_{self.model.spec.name}", [packed], [ca.vertcat(*outs)])))
 
     def command_sx(self, setpoint_pose, setpoint_twist, setpoint_acc, setpoint_wrench, pose, twist, jacobian, jdot_dq,
                    mass_matrix, bias, integral) -> tuple:
@@ -99,23 +114,19 @@ class RobotController:
         return clipped, motion, integral, ca.mmax(ca.fabs(clipped - tau)) > 0
 
     def _compile_command(self) -> Compiled:
-        packed = ca.SX.sym("packed", 16 + 6 + 6 + 6 + 16 + 6 + 36 + 6 + 36 + 6 + 6)
-        sizes = (16, 6, 6, 6, 16, 6, 36, 6, 36, 6, 6)
-        parts, at = [], 0
-        for size in sizes:
-            parts.append(packed[at : at + size])
-            at += size
-        sp_pose, sp_twist, sp_acc, sp_wrench, pose, twist, jac, jdot, mass, bias, integral = parts
-        outs = self.command_sx(pose_sx(sp_pose), sp_twist, sp_acc, sp_wrench, pose_sx(pose), twist,
-                               ca.reshape(jac, 6, 6).T, jdot, ca.reshape(mass, 6, 6).T, bias, integral)
+        packed = SX.sym("packed", 34 + TERMS_SIZE + 12)
+        sp_pose, sp_twist, sp_acc, sp_wrench = packed[:16], packed[16:22], packed[22:28], packed[28:34]
+        terms = packed[34 : 34 + TERMS_SIZE]
+        twist, integral = packed[34 + TERMS_SIZE : 40 + TERMS_SIZE], packed[40 + TERMS_SIZE :]
+        outs = self.command_sx(pose_sx(sp_pose), sp_twist, sp_acc, sp_wrench, pose_sx(terms[TERMS["pose"]]), twist,
+                               ca.reshape(terms[TERMS["jacobian"]], 6, 6).T, terms[TERMS["jdot_dq"]],
+                               ca.reshape(terms[TERMS["mass_matrix"]], 6, 6).T, terms[TERMS["bias"]], integral)
         return Compiled(native(ca.Function(f"robot_command_{self.model.spec.name}", [packed], [ca.vertcat(*outs)])))
 
     def command(self, setpoint: ArmSetpoint) -> np.ndarray:
         """Joint torques for this cycle from eqs. (14)-(15); the model was updated by state()."""
-        arm = self.model
-        out = self._command.evaluate_parts([
-            setpoint.pose.ravel(), setpoint.twist, setpoint.acceleration, setpoint.wrench, arm.pose.ravel(), arm.twist,
-            arm.jacobian.ravel(), arm.jdot_dq, arm.mass_matrix.ravel(), arm.bias, self.integral])[0].copy()
+        out = self._command.evaluate_parts([setpoint.pose.ravel(), setpoint.twist, setpoint.acceleration,
+                                            setpoint.wrench, self.model.terms, self._twist, self.integral])[0].copy()
         self._motion_torque, self.integral = out[6:12], out[12:18]
         self.saturated += int(out[18])
         return out[:6]

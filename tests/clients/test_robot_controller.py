@@ -95,3 +95,23 @@ def test_a_singular_jacobian_still_gives_finite_torques():
     assert np.linalg.matrix_rank(controller.model.jacobian, tol=1e-9) < 6
     tau = controller.command(ArmSetpoint(state.pose, np.zeros(6), np.ones(6), np.zeros(6)))
     assert np.all(np.isfinite(tau))
+
+
+def test_compiled_state_is_the_arm_models_quantities():
+    """The state graph: twist J dq, the claw's wrench, J^T and the headroom left after the motion torques."""
+    from service.messages import ArmSetpoint
+
+    rng = np.random.default_rng(5)
+    controller = _controller(0.0)
+    arm = controller.model
+    for _ in range(20):
+        q, dq, sensor = rng.uniform(-0.8, 0.8, 6), rng.normal(scale=0.1, size=6), rng.normal(size=6)
+        state = controller.state_from(q, dq, sensor)
+        np.testing.assert_allclose(state.twist, arm.jacobian @ dq, rtol=1e-12, atol=1e-14)
+        np.testing.assert_array_equal(state.torque_map, arm.jacobian.T)
+        np.testing.assert_allclose(state.wrench, arm.grasp_wrench_from_sensor(sensor), rtol=1e-12, atol=1e-12)
+        motion = controller._motion_torque
+        np.testing.assert_allclose(state.torque_low, -arm.torque_limits - motion, rtol=1e-15)
+        np.testing.assert_allclose(state.torque_high, arm.torque_limits - motion, rtol=1e-15)
+        controller.command(ArmSetpoint(state.pose, state.twist, rng.normal(size=6), rng.normal(size=6)))
+        assert np.any(controller._motion_torque != 0.0)  # the next state's headroom is not the bare limits
