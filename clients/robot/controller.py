@@ -73,17 +73,17 @@ class RobotController:
         # the state may hold views of it
         out = self._state.evaluate_parts([arm.terms, self._dq, wrench_sensor, self._motion_torque])[0].copy()
         self._twist = out[:6]
-        return ArmState(pose=arm.pose, twist=out[:6], wrench=out[6:12], torque_map=out[12:48].reshape(6, 6),
+        # torque_map: J^T as a view of J row by row, which is how the service's graphs read it (no copy there)
+        return ArmState(pose=arm.pose, twist=out[:6], wrench=out[6:12], torque_map=out[12:48].reshape(6, 6).T,
                         torque_low=out[48:54], torque_high=out[54:60])
 
     def state_sx(self, terms: SX, dq: SX, wrench_sensor: SX, motion: SX) -> tuple:
-        """The state's arithmetic as a graph: (twist J dq, the claw's wrench on the object, J^T row by row,
+        """The state's arithmetic as a graph: (twist J dq, the claw's wrench on the object, J row by row,
         torque_low, torque_high)."""
         pose = pose_sx(terms[TERMS["pose"]])
         jacobian = ca.reshape(terms[TERMS["jacobian"]], 6, 6).T
         wrench = self.model.grasp_wrench_sx(ca.reshape(pose[:3, :3].T, 9, 1), wrench_sensor)
-        # J^T row by row is J column by column: CasADi's own flattening
-        return jacobian @ dq, wrench, ca.reshape(jacobian, 36, 1), ca.DM(self._low) - motion, ca.DM(self._high) - motion
+        return jacobian @ dq, wrench, terms[TERMS["jacobian"]], ca.DM(self._low) - motion, ca.DM(self._high) - motion
 
     def _compile_state(self) -> Compiled:
         packed = SX.sym("packed", TERMS_SIZE + 18)
