@@ -35,15 +35,19 @@ def shared_library(name: str, source: str, flags: Sequence[str] = ()) -> Path | 
     library = CACHE_DIR / f"{name}-{digest}.so"
     if library.exists():
         return library
-    CACHE_DIR.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(prefix="tandem_native_") as tmp:
-        path = Path(tmp) / f"{name}.c"
-        path.write_text(source)
-        partial = Path(tmp) / library.name
-        compiler = shutil.which(os.environ.get("CC", "cc"))
-        done = subprocess.run([compiler, *CC_FLAGS, str(path), "-o", str(partial), *flags],
-                              capture_output=True, text=True)
-        if done.returncode != 0:
-            return None
-        os.replace(partial, library)  # atomic: a concurrent process sees no half-written library
+    try:
+        CACHE_DIR.mkdir(parents=True, exist_ok=True)
+        # built beside its final place (one filesystem), then renamed: a concurrent process never sees half a file
+        with tempfile.TemporaryDirectory(prefix=f".{name}-", dir=CACHE_DIR) as tmp:
+            path = Path(tmp) / f"{name}.c"
+            path.write_text(source)
+            partial = Path(tmp) / library.name
+            compiler = shutil.which(os.environ.get("CC", "cc"))
+            done = subprocess.run([compiler, *CC_FLAGS, str(path), "-o", str(partial), *flags],
+                                  capture_output=True, text=True)
+            if done.returncode != 0:
+                return None
+            os.replace(partial, library)
+    except OSError:  # a cache that cannot be written: the caller's own path instead
+        return None
     return library

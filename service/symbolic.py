@@ -72,8 +72,10 @@ class Compiled:
                                  f"numbers, expected {size}")
             keep.append(flat)  # alive until the evaluation is done
             self._buffer.set_arg(i, memoryview(flat))
-        self._evaluate()
-        self._bind_input()
+        try:
+            self._evaluate()
+        finally:
+            self._bind_input()
         return [out.copy() for out in self.outputs]
 
     def evaluate_parts(self, parts: list[np.ndarray]) -> list[np.ndarray]:
@@ -81,6 +83,9 @@ class Compiled:
 
         ValueError when the parts do not add up to the input's size.
         """
+        if self._input is None:
+            raise ValueError(f"{self.function.name()}: evaluate_parts needs a one-input function, this one has "
+                             f"{len(self._sizes)}")
         np.concatenate(parts, out=self._input)
         self._evaluate()
         return self.outputs

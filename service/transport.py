@@ -18,13 +18,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import zenoh
-
-from models.errors import ConfigError, TandemError
-
-SEND_TIME = struct.Struct("<q")
-"""Attachment of every control message: the sender's CLOCK_MONOTONIC [ns], for per-hop latency on one machine."""
-
 
 ZENOH_RUNTIME = ("(app: (worker_threads: 2), rx: (handover: app), tx: (handover: app), net: (handover: app), "
                  "acc: (handover: app))")
@@ -32,9 +25,16 @@ ZENOH_RUNTIME = ("(app: (worker_threads: 2), rx: (handover: app), tx: (handover:
 
 Measured in lockstep on the 2-core machine: 530 -> 570 cycles/s, about 40 us less CPU per cycle in every
 process (fewer threads handing each message on); one worker thread gave the same rate. A ZENOH_RUNTIME set in
-the environment wins.
+the environment wins; child processes inherit it.
 """
-os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
+os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)  # before zenoh is imported, to be safe
+
+import zenoh  # noqa: E402
+
+from models.errors import ConfigError, TandemError  # noqa: E402
+
+SEND_TIME = struct.Struct("<q")
+"""Attachment of every control message: the sender's CLOCK_MONOTONIC [ns], for per-hop latency on one machine."""
 
 
 class TransportError(TandemError):

@@ -32,7 +32,10 @@ class _PlantStep(ctypes.Structure):
 
 @functools.lru_cache(maxsize=1)
 def _function():
-    """tandem_plant_step from the compiled library, or None (no compiler, TANDEM_NATIVE=0, no MuJoCo library)."""
+    """tandem_plant_step from the compiled library, or None (no compiler, TANDEM_NATIVE=0, no MuJoCo library).
+
+    Decided once per process (TANDEM_NATIVE is read at the first plant's construction).
+    """
     package = Path(mujoco.__file__).parent
     libraries = sorted(package.glob("libmujoco.so*"))
     if not libraries or not (package / "include" / "mujoco" / "mujoco.h").exists():
@@ -41,7 +44,10 @@ def _function():
                           [f"-I{package / 'include'}", str(libraries[-1]), f"-Wl,-rpath,{package}"])
     if path is None:
         return None
-    function = ctypes.CDLL(str(path)).tandem_plant_step
+    try:
+        function = ctypes.CDLL(str(path)).tandem_plant_step
+    except OSError:  # built but not loadable here (a cache on a noexec mount, say)
+        return None
     function.argtypes = [ctypes.POINTER(_PlantStep), ctypes.c_int]
     function.restype = ctypes.c_int
     return function

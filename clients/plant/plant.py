@@ -9,7 +9,6 @@ sensor frames.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -141,7 +140,7 @@ class Plant:
             raise ModelError(f"torques must have shape {self._ctrl.shape}, got {tau.shape}")
         if self._native is not None:
             return self._step_native(tau)
-        if not math.isfinite(tau.sum()):  # one reduction: NaN and infinity both propagate
+        if not np.isfinite(tau).all():  # value by value, as the C step checks
             raise ModelError("torques must be finite numbers")
         self._ctrl[...] = tau  # MuJoCo clamps each motor to its ctrlrange, the joint's torque limit
         # mj_step2 then mj_step1: the encoders (position and velocity stage) are

@@ -72,7 +72,7 @@ class ArmModel:
         if self.model.nv != 6:
             raise ModelError(f"{spec.name}: the controller's layout (TERMS) is for 6 joints, the model has {self.model.nv}")
         self._claw_wrench: Compiled | None = None
-        self.terms = np.zeros(TERMS_SIZE)
+        self.terms = np.full(TERMS_SIZE, np.nan)  # until the first update: nothing computed from it is a number
         self._q_shape, self._v_shape = (self.model.nq,), (self.model.nv,)
         # the grasp frame is the flange moved along its z axis: the sensor's axes are the grasp frame's
         flange_T_grasp = self.model.frames[self.flange_frame].placement.inverse() * self.model.frames[self.grasp_frame].placement
@@ -83,8 +83,8 @@ class ArmModel:
     def update(self, q: np.ndarray, dq: np.ndarray) -> None:
         """Compute everything for joint angles q [rad] and rates dq [rad/s] (arrays of nq and nv entries).
 
-        Every quantity is a view of `terms`, a fresh vector each update (none is overwritten later), so callers
-        may keep them.
+        The pose, Jacobian, Jdot dq, M and b are views of `terms`, a fresh vector each update (none is overwritten
+        later), so callers may keep them; the twist and the operational-space terms are computed on demand.
         """
         if not isinstance(q, np.ndarray) or not isinstance(dq, np.ndarray):
             q, dq = np.asarray(q, dtype=float), np.asarray(dq, dtype=float)

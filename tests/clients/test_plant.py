@@ -32,9 +32,11 @@ def test_bad_torques_are_refused_and_nothing_is_stepped(exact_plant, bad):
     assert exact_plant.time == t0
 
 
-@pytest.mark.parametrize("sensors", [SensorConfig(seed=3), SensorConfig.exact()], ids=["noisy", "exact"])
-def test_the_c_step_equals_the_python_step_bit_for_bit(sensors):
-    compiled, python = Plant(PlantConfig(sensors=sensors)), Plant(PlantConfig(sensors=sensors), native=False)
+@pytest.mark.parametrize("sensors, timestep", [(SensorConfig(seed=3), 0.001), (SensorConfig.exact(), 0.001),
+                                               (SensorConfig(seed=4), 0.00025)], ids=["noisy", "exact", "4-substeps"])
+def test_the_c_step_equals_the_python_step_bit_for_bit(sensors, timestep):
+    config = PlantConfig(sensors=sensors, physics_timestep=timestep)
+    compiled, python = Plant(config), Plant(config, native=False)
     if not compiled.steps_natively:
         pytest.skip("no C compiler here: the plant steps in Python only")
     assert not python.steps_natively
