@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from clients.plant.plant import Plant, PlantConfig, TrueState
+from clients.plant.plant import Plant, PlantConfig
 from clients.plant.sensors import SensorConfig
 from clients.robot.arm_model import ArmModel, cell_arm_models
 from clients.robot.controller import RobotController
@@ -31,15 +31,6 @@ def plant_config_for(task: TaskConfig, noise: bool = True, mismatch: bool = True
     )
     sensors = SensorConfig(seed=seed) if noise else SensorConfig.exact()
     return PlantConfig(cell=cell, sensors=sensors)
-
-
-def plant_columns(truth: TrueState, torques: np.ndarray) -> dict:
-    """The plant's part of one cycle's log row: the exact state before the step, and the torques applied."""
-    return {
-        "true_position": truth.box_position, "true_rotation": truth.box_rotation, "true_twist": truth.box_twist,
-        "true_q": truth.q, "wrench_sensor_true": truth.wrench_sensor, "env_true": truth.wall_force,
-        "torques": torques,
-    }
 
 
 def derive_truth(log: dict[str, np.ndarray], cell: Cell) -> dict[str, np.ndarray]:
@@ -117,15 +108,17 @@ class InProcessCell:
         while not service.done and frame.time < max_seconds:
             setpoints, rec = service.cycle(states)
             torques = np.array([r.command(sp) for r, sp in zip(robots, setpoints)])
-            log.add(t=frame.time, **rec.columns(), **plant_columns(plant.true_state(), torques))
+            log.add(t=frame.time, **rec.columns(), truth=plant.truth_row(torques))
             frame = plant.step(torques)
             states = [r.state(frame) for r in robots]
             cycles += 1
             if progress is not None and cycles % 100 == 0:
                 progress(frame.time, total, rec.phase)
         c = service.distributor.counters
+        columns = log.arrays()
+        columns.update(plant.truth_columns(columns.pop("truth", np.zeros((0, 0)))))
         return RunResult(
-            task=self.task, log=derive_truth(log.arrays(), plant.cell), cycles=cycles, qp_solves=c.solves, qp_failures=c.failures,
+            task=self.task, log=derive_truth(columns, plant.cell), cycles=cycles, qp_solves=c.solves, qp_failures=c.failures,
             qp_fallbacks=c.fallbacks, qp_fast=c.fast, stop_reason=service.supervisor.stop_reason,
             saturated_cycles=[r.saturated for r in robots],
         )

@@ -21,7 +21,7 @@ from typing import Literal
 import numpy as np
 
 from clients.plant.plant import Plant
-from clients.runner import plant_columns, plant_config_for
+from clients.runner import plant_config_for
 from service.protocol import Decoder, Kind, encode, key, query_key
 from service.run_log import RunLog
 from service.task import TaskConfig
@@ -94,7 +94,7 @@ class PlantProcess:
     def step(self) -> None:
         """Record the row of this tick (true state, torques applied) and step one period."""
         if self.config.record is not None:
-            self.log.add(**{"tick": self.frame.tick, **plant_columns(self.plant.true_state(), self.torques.copy())})
+            self.log.add(tick=self.frame.tick, truth=self.plant.truth_row(self.torques))
         self.meter.tick()
         self.frame = self.plant.step(self.torques)
 
@@ -114,6 +114,7 @@ class PlantProcess:
             return
         folder.mkdir(parents=True, exist_ok=True)
         columns = self.log.arrays()
+        columns.update(self.plant.truth_columns(columns.pop("truth", np.zeros((0, 0)))))
         np.savez(folder / "plant.npz", **columns, latency_us=np.array(self.latency_us),
                  cycle_us=np.array(self.cycle_us))
         (folder / "plant.json").write_text(json.dumps(self.status()))

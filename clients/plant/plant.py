@@ -85,6 +85,7 @@ class Plant:
         self.dof_adr = np.array(
             [[m.jnt_dofadr[m.joint(f"{p}j{i}").id] for i in range(1, self.dof + 1)] for p in self.cell.prefixes]
         )
+        self._q_flat = self.qpos_adr.ravel()
         self._check_layout()
         n, dof = self.n_arms, self.dof
         width = 2 * dof + 6
@@ -220,6 +221,30 @@ class Plant:
             force[3:] = cross(point - center, f)
         d.xfrc_applied[self._box_body] = force
         self._wall_force = normal_force
+
+    def truth_row(self, torques: np.ndarray) -> np.ndarray:
+        """The true state now and the torques about to be applied, as one vector, for a run's log (one numpy
+        call a tick, where a TrueState and its columns cost some 45 us); `truth_columns` expands the rows."""
+        d, box, dof = self.data, self._box_body, self._box_dof
+        return np.concatenate((d.xpos[box], d.xmat[box], d.qvel[dof : dof + 6], d.qpos[self._q_flat],
+                               self._raw[:, 2 * self.dof :].ravel(), (self._wall_force,), np.ravel(torques)))
+
+    def truth_columns(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+        """Rows of `truth_row` (ticks x width) as the log's columns: true_position [m], true_rotation (3x3),
+        true_twist [m/s; rad/s] (world), true_q [rad], wrench_sensor_true [N; N m], env_true [N], torques [N m]."""
+        n, dof = self.n_arms, self.dof
+        rows = np.asarray(rows, dtype=float).reshape(-1, 18 + n * dof + n * 6 + 1 + n * dof)
+        rotation = rows[:, 3:12].reshape(-1, 3, 3)
+        at = 18 + n * dof
+        return {
+            "true_position": rows[:, :3], "true_rotation": rotation,
+            # the free joint's angular velocity is in the box's axes
+            "true_twist": np.concatenate([rows[:, 12:15], np.einsum("kij,kj->ki", rotation, rows[:, 15:18])], axis=1),
+            "true_q": rows[:, 18:at].reshape(-1, n, dof),
+            "wrench_sensor_true": -rows[:, at : at + 6 * n].reshape(-1, n, 6),
+            "env_true": rows[:, at + 6 * n],
+            "torques": rows[:, at + 6 * n + 1 :].reshape(-1, n, dof),
+        }
 
     def true_state(self) -> TrueState:
         """The exact state now (not what the sensors read)."""

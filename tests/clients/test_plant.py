@@ -143,3 +143,25 @@ def test_frictional_grasp_slips_when_squeezed_too_little_and_holds_when_enough()
 def test_wall_is_a_spring_of_the_chosen_stiffness():
     for result in check_wall():
         assert result.passed, result
+
+
+def test_truth_rows_expand_to_the_true_state():
+    """The run log's one vector a tick gives back what true_state() says, column by column."""
+    plant = Plant(PlantConfig())
+    hold, rng = GravityHold(plant), np.random.default_rng(2)
+    frame = plant.reset()
+    rows, states, torques = [], [], []
+    for _ in range(50):
+        tau = hold.torques(frame) + rng.normal(0.0, 1.0, (2, 6))
+        rows.append(plant.truth_row(tau))
+        states.append(plant.true_state())
+        torques.append(tau)
+        frame = plant.step(tau)
+    columns = plant.truth_columns(np.array(rows))
+    np.testing.assert_array_equal(columns["true_position"], [s.box_position for s in states])
+    np.testing.assert_array_equal(columns["true_rotation"], [s.box_rotation for s in states])
+    np.testing.assert_allclose(columns["true_twist"], [s.box_twist for s in states], rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(columns["true_q"], [s.q for s in states])
+    np.testing.assert_array_equal(columns["wrench_sensor_true"], [s.wrench_sensor for s in states])
+    np.testing.assert_array_equal(columns["env_true"], [s.wall_force for s in states])
+    np.testing.assert_array_equal(columns["torques"], torques)
