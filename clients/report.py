@@ -94,15 +94,12 @@ def compare_estimators(result: RunResult, kinds=("eq5", "eq6", "filtered", "obse
     wall = result.task.wall
     truth_z = log["env_true"] * wall.normal[2] if wall is not None else np.zeros(len(log["t"]))
     rot0 = log["measured_rotation"][0]
+    pose6 = np.array([np.concatenate([pos, rotation_error(rot, rot0)])
+                      for pos, rot in zip(log["measured_position"], log["measured_rotation"])]).reshape(-1, 6)
     out, series = {}, {}
     for kind in kinds:
         est = make_estimator(kind, period, box.mass, np.diag(box.inertia))
-        values = []
-        for pos, rot, twist, wrench in zip(log["measured_position"], log["measured_rotation"], log["measured_twist"],
-                                           log["measured_object_wrench"]):
-            pose6 = np.concatenate([pos, rotation_error(rot, rot0)])
-            values.append(est.update(pose6, twist, rot, wrench)[2])
-        values = np.array(values)
+        values = est.replay(pose6, log["measured_twist"], log["measured_rotation"], log["measured_object_wrench"])[:, 2]
         series[kind] = values
         move = log["phase"] == "move"
         out[kind] = _stats((values - truth_z)[move])

@@ -51,6 +51,10 @@ def is_isotropic(inertia_body: np.ndarray) -> bool:
     return bool(np.array_equal(inertia_body, inertia_body[0, 0] * np.eye(3)))
 
 
+REPLAY_CHUNK = 1024
+"""Samples per evaluation when an estimator replays a recorded series."""
+
+
 class GraphEstimator:
     """An estimator whose cycle is a graph of its state: F_e, state' = step_sx(state, pose6, twist, R, W F_C)."""
 
@@ -64,6 +68,10 @@ class GraphEstimator:
                                                  sym("rotation", 9), sym("object_wrench", 6))
         f_e, new_state = self.step_sx(state, pose6, twist, rotation_sx(rotation), wrench)
         self._step = Compiled(ca.Function(type(self).__name__, [state, pose6, twist, rotation, wrench], [f_e, new_state]))
+        # the same cycle with the state first, for replaying a recorded series in one evaluation (mapaccum)
+        self._accumulate = ca.Function(f"{type(self).__name__}_accumulate", [state, pose6, twist, rotation, wrench],
+                                       [new_state, f_e])
+        self._replays: dict[int, ca.Function] = {}
         self.reset()
 
     def reset(self) -> None:
@@ -76,6 +84,25 @@ class GraphEstimator:
         """The F_e estimate [N; N m] of this cycle."""
         f_e, self.state = self._step(self.state, pose6, twist, rotation, object_wrench)
         return f_e
+
+    def replay(self, pose6: np.ndarray, twist: np.ndarray, rotation: np.ndarray,
+               object_wrench: np.ndarray) -> np.ndarray:
+        """`update` over a recorded series in one evaluation: pose6, twist, object_wrench (n x 6), rotation
+        (n x 3 x 3); the n estimates (n x 6). The state carries on from the current one to after the last sample."""
+        n = len(pose6)
+        columns = [np.asarray(pose6, dtype=float).reshape(n, 6).T, np.asarray(twist, dtype=float).reshape(n, 6).T,
+                   np.asarray(rotation, dtype=float).reshape(n, 9).T, np.asarray(object_wrench, dtype=float).reshape(n, 6).T]
+        estimates = []
+        # in chunks: CasADi builds a mapaccum in time that grows faster than its length (0.28 s for 15620 steps,
+        # 18 ms for 1024)
+        for start in range(0, n, REPLAY_CHUNK):
+            stop = min(start + REPLAY_CHUNK, n)
+            if stop - start not in self._replays:
+                self._replays[stop - start] = self._accumulate.mapaccum(stop - start)
+            states, chunk = self._replays[stop - start](self.state, *(c[:, start:stop] for c in columns))
+            self.state = np.array(states[:, -1]).ravel()
+            estimates.append(np.array(chunk).T)
+        return np.concatenate(estimates) if estimates else np.zeros((0, 6))
 
 
 class FiniteDifference(GraphEstimator):

@@ -108,3 +108,19 @@ def test_observer_and_filter_converge_to_the_applied_wrench():
     for est in (MomentumObserver(0.001, 1.3, np.diag([5.6e-3] * 3)),
                 FilteredFiniteDifference(0.001, 1.3, np.diag([5.6e-3] * 3))):
         np.testing.assert_allclose(_object_run(est, f_e)[:3], f_e[:3], atol=0.02)
+
+
+@pytest.mark.parametrize("kind", ["eq5", "eq6", "filtered", "observer"])
+def test_replaying_a_series_equals_updating_sample_by_sample(kind):
+    from models.so3 import exp as exp_so3
+    from service.force_estimation import REPLAY_CHUNK, make_estimator
+
+    rng = np.random.default_rng(3)
+    n = 2 * REPLAY_CHUNK + 37  # whole chunks and a partial one
+    pose6, twist, wrench = (rng.normal(scale=0.1, size=(n, 6)) for _ in range(3))
+    rotation = np.array([exp_so3(rng.normal(scale=0.5, size=3)) for _ in range(n)])
+    inertia = np.diag([5.6e-3, 4.1e-3, 3.0e-3])  # not isotropic: the rotation matters
+    one_by_one, replayed = make_estimator(kind, 0.001, 1.3, inertia), make_estimator(kind, 0.001, 1.3, inertia)
+    expected = np.array([one_by_one.update(*row) for row in zip(pose6, twist, rotation, wrench)])
+    np.testing.assert_allclose(replayed.replay(pose6, twist, rotation, wrench), expected, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(replayed.state, one_by_one.state, rtol=1e-12, atol=1e-12)
