@@ -169,7 +169,7 @@ class LoadDistributor:
             x, fits, r_hic, r_int = fast if fast is not None else self._fast(states, center, wrench_target,
                                                                              internal_target)
             if fits:
-                result = DistributionResult(x, "fast", True, hic_residual=r_hic, internal_residual=r_int)
+                result = DistributionResult(x, "fast", True, (), (), r_hic, r_int)  # positional: the cheapest call
                 if not secondary:  # most cycles: finite and within every limit, nothing else to decide
                     self.counters.solves += 1
                     self.counters.fast += 1

@@ -7,10 +7,10 @@ joint-torque limit with the fast path's margin, and gives both objectives' resid
 CasADi's buffer interface it is one C call: the same arithmetic as two dozen numpy calls on 6-vectors
 costs several times as much (docs/performance.md).
 
-The packed input, per cycle: the grasp points p_i [m] (3 each), the object's centre [m] (3), F_o^d
-[N; N m] (6), the internal target t (4 per pair), each arm's torque map J_i^T (36, column by column), then
-each arm's torque_low (6) and torque_high (6) [N m], then the diagonal of Q (6N) and the capacity
-box (6N) [N, N m].
+The packed input, per cycle: the object's centre [m] (3), F_o^d [N; N m] (6), the internal target t (4
+per pair), then arm by arm its grasp point p_i [m] (3), torque map J_i^T (36, column by column),
+torque_low (6) and torque_high (6) [N m], then the diagonal of Q (6N) and the capacity box (6N) [N, N m].
+The output is one vector: x (6N), ok, |W x - F_o^d|, |A_int x - t|.
 """
 
 from __future__ import annotations
@@ -104,15 +104,17 @@ def fast_distribution_function(n: int, margin: float) -> ca.Function:
         at += k
         return out
 
-    points = [take(3) for _ in range(n)]
     center, wrench_target, internal_target = take(3), take(6), take(4 * (n - 1))
-    torque_maps = [ca.reshape(take(36), 6, 6) for _ in range(n)]  # each arrives column by column
-    low = [take(6) for _ in range(n)]
-    high = [take(6) for _ in range(n)]
+    points, torque_maps, low, high = [], [], [], []
+    for _ in range(n):
+        points.append(take(3))
+        torque_maps.append(ca.reshape(take(36), 6, 6))  # it arrives column by column
+        low.append(take(6))
+        high.append(take(6))
     q_diag, capacity = take(6 * n), take(6 * n)
     outs = fast_distribution_sx(points, center, wrench_target, internal_target, torque_maps, low, high, q_diag,
                                 capacity, margin)
-    return ca.Function("fast_distribution", [packed], list(outs))
+    return ca.Function("fast_distribution", [packed], [ca.vertcat(*outs)])
 
 
 @lru_cache(maxsize=16)
@@ -129,14 +131,16 @@ class FastDistribution:
         self.function = _function(n, float(margin))
         self._limits = np.concatenate([np.asarray(q_diag, dtype=float), np.asarray(capacity, dtype=float)])
         self._compiled = Compiled(self.function)
+        self._x_size = 6 * n
 
     def __call__(self, states: list[ArmState], center: np.ndarray, wrench_target: np.ndarray,
                  internal_target: np.ndarray) -> tuple[np.ndarray, bool, float, float]:
         """(x (6N, a fresh array), within every limit, |W x - F_o^d| [N, N m], |A_int x - t| [N, N m])."""
-        x, ok, r_hic, r_int = self._compiled.evaluate_parts([
-            *[s.pose[:3, 3] for s in states], center, wrench_target, internal_target,
+        parts = [center, wrench_target, internal_target]
+        for s in states:
             # torque_map.T.ravel(): column by column, and no copy for J^T held as a view of J
-            *[s.torque_map.T.ravel() for s in states], *[s.torque_low for s in states], *[s.torque_high for s in states],
-            self._limits,
-        ])
-        return x.copy(), bool(ok[0]), float(r_hic[0]), float(r_int[0])
+            parts += (s.pose[:3, 3], s.torque_map.T.ravel(), s.torque_low, s.torque_high)
+        parts.append(self._limits)
+        out = self._compiled.evaluate_parts(parts)[0]
+        ok, r_hic, r_int = out[self._x_size :].tolist()
+        return out[: self._x_size].copy(), ok >= 1.0, r_hic, r_int
