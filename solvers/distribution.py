@@ -161,8 +161,11 @@ def solve_distribution(data: DistributionData, backend, allow_fast_path: bool = 
     s1 = backend.solve(p1)
     if not s1.ok:
         return _finish(DistributionResult(s1.x, s1.status, False, [s1], [p1]), data)
-    p2 = _stage(f"{data.mode}_2", [(*second, 1.0), (*share, eps)], data, keep_rows=first[0],
-                keep_values=first[0] @ s1.x)
+    attained = first[0] @ s1.x
+    # the higher objective held in its band, and pulled (eps^2) toward what stage 1 attained: without that pull
+    # the Hessian is singular along the higher objective's rows, which DAQP and qrqp cannot take
+    p2 = _stage(f"{data.mode}_2", [(*second, 1.0), (*share, eps), (first[0], attained, eps * eps)], data,
+                keep_rows=first[0], keep_values=attained)
     s2 = backend.solve(p2)
     if not s2.ok:
         # the higher objective's answer still honours the limits: keep it, say the second stage failed

@@ -19,7 +19,6 @@ BACKEND_NAMES = available_backends()  # every backend installed here: the loop's
 # Backends that report failure on second stages (their band holds the first stage's attained values, on
 # the limits when the objectives conflict): a finding for the benchmark, kept visible here as xfail.
 DEGENERATE_FAILS = {
-    "casadi:daqp": "DAQP returns status 0 (no solution) on any second stage: its band is two nearly equal bounds",
     "casadi:highs": "HiGHS runs into its time limit on the degenerate second stage",
 }
 CONFLICT_BACKENDS = [
