@@ -115,10 +115,8 @@ class InProcessCell:
             if progress is not None and cycles % 100 == 0:
                 progress(frame.time, total, rec.phase)
         c = service.distributor.counters
-        columns = log.arrays()
-        columns.update(plant.truth_columns(columns.pop("truth", np.zeros((0, 0)))))
         return RunResult(
-            task=self.task, log=derive_truth(columns, plant.cell), cycles=cycles, qp_solves=c.solves, qp_failures=c.failures,
+            task=self.task, log=derive_truth(plant.expand_truth(log.arrays()), plant.cell), cycles=cycles, qp_solves=c.solves, qp_failures=c.failures,
             qp_fallbacks=c.fallbacks, qp_fast=c.fast, stop_reason=service.supervisor.stop_reason,
             saturated_cycles=[r.saturated for r in robots],
         )

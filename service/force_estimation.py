@@ -87,7 +87,7 @@ class GraphEstimator:
 
     def replay(self, pose6: np.ndarray, twist: np.ndarray, rotation: np.ndarray,
                object_wrench: np.ndarray) -> np.ndarray:
-        """`update` over a recorded series in one evaluation: pose6, twist, object_wrench (n x 6), rotation
+        """`update` over a recorded series, a chunk per evaluation: pose6, twist, object_wrench (n x 6), rotation
         (n x 3 x 3); the n estimates (n x 6). The state carries on from the current one to after the last sample."""
         n = len(pose6)
         columns = [np.asarray(pose6, dtype=float).reshape(n, 6).T, np.asarray(twist, dtype=float).reshape(n, 6).T,

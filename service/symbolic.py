@@ -23,6 +23,7 @@ from service.native_code import native_enabled, shared_library
 
 SX = ca.SX
 
+
 def native(function: ca.Function) -> ca.Function:
     """`function` compiled to machine code with the system's C compiler (about 0.5 s, once: the library is
     cached by its source's hash), or `function` itself where there is no compiler (`TANDEM_NATIVE=0` asks
@@ -91,18 +92,23 @@ class Compiled:
         return self.outputs
 
 
+def rows_matrix(flat: SX, rows: int, cols: int) -> SX:
+    """A rows x cols matrix from its entries row by row (numpy's order)."""
+    return ca.reshape(flat, cols, rows).T
+
+
 def pose_sx(flat: SX) -> SX:
     """4x4 pose from its 16 entries row by row."""
-    return ca.reshape(flat, 4, 4).T
+    return rows_matrix(flat, 4, 4)
 
 
 def rotation_sx(flat: SX) -> SX:
     """3x3 rotation from its 9 entries row by row."""
-    return ca.reshape(flat, 3, 3).T
+    return rows_matrix(flat, 3, 3)
 
 
 def rows_flat(matrix: SX) -> SX:
-    """The entries of a matrix row by row (the inverse of pose_sx / rotation_sx)."""
+    """The entries of a matrix row by row (the inverse of rows_matrix, pose_sx and rotation_sx)."""
     return ca.reshape(matrix.T, -1, 1)
 
 

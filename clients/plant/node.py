@@ -113,8 +113,7 @@ class PlantProcess:
         if folder is None:
             return
         folder.mkdir(parents=True, exist_ok=True)
-        columns = self.log.arrays()
-        columns.update(self.plant.truth_columns(columns.pop("truth", np.zeros((0, 0)))))
+        columns = self.plant.expand_truth(self.log.arrays())
         np.savez(folder / "plant.npz", **columns, latency_us=np.array(self.latency_us),
                  cycle_us=np.array(self.cycle_us))
         (folder / "plant.json").write_text(json.dumps(self.status()))

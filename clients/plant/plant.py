@@ -246,6 +246,12 @@ class Plant:
             "torques": rows[:, at + 6 * n + 1 :].reshape(-1, n, dof),
         }
 
+    def expand_truth(self, columns: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """A run log's arrays with its "truth" rows (`truth_row`, one a tick) replaced by their columns."""
+        columns = dict(columns)
+        columns.update(self.truth_columns(columns.pop("truth", np.zeros((0, 0)))))
+        return columns
+
     def true_state(self) -> TrueState:
         """The exact state now (not what the sensors read)."""
         d = self.data

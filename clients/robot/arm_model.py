@@ -19,7 +19,7 @@ import pinocchio as pin
 from models.arms import GRAVITY, ArmSpec
 from models.errors import ModelError
 from models.mjcf import arm_mjcf
-from service.symbolic import SX, Compiled, native
+from service.symbolic import SX, Compiled, native, rotation_sx
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
@@ -172,7 +172,7 @@ class ArmModel:
         static: its weight is removed, its inertial forces are neglected (0.4-0.6 kg at this task's
         accelerations).
         """
-        r = ca.reshape(rotation, 3, 3).T
+        r = rotation_sx(rotation)
         weight = r.T @ ca.DM([0.0, 0.0, -GRAVITY * self.claw_mass])  # the claw's weight in the flange frame
         force = weight - wrench_sensor[:3]
         torque = (ca.cross(ca.DM(self.claw_com_flange), weight) - wrench_sensor[3:]

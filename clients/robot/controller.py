@@ -23,7 +23,7 @@ import numpy as np
 from clients.plant.sensors import SensorFrame
 from clients.robot.arm_model import TERMS, TERMS_SIZE, ArmModel
 from service.messages import ArmSetpoint, ArmState
-from service.symbolic import SX, Compiled, native, pose_sx, so3_log
+from service.symbolic import SX, Compiled, native, pose_sx, rows_flat, rows_matrix, so3_log
 
 
 class RobotController:
@@ -81,8 +81,8 @@ class RobotController:
         """The state's arithmetic as a graph: (twist J dq, the claw's wrench on the object, J row by row,
         torque_low, torque_high)."""
         pose = pose_sx(terms[TERMS["pose"]])
-        jacobian = ca.reshape(terms[TERMS["jacobian"]], 6, 6).T
-        wrench = self.model.grasp_wrench_sx(ca.reshape(pose[:3, :3].T, 9, 1), wrench_sensor)
+        jacobian = rows_matrix(terms[TERMS["jacobian"]], 6, 6)
+        wrench = self.model.grasp_wrench_sx(rows_flat(pose[:3, :3]), wrench_sensor)
         return jacobian @ dq, wrench, terms[TERMS["jacobian"]], ca.DM(self._low) - motion, ca.DM(self._high) - motion
 
     def _compile_state(self) -> Compiled:
@@ -119,8 +119,8 @@ class RobotController:
         terms = packed[34 : 34 + TERMS_SIZE]
         twist, integral = packed[34 + TERMS_SIZE : 40 + TERMS_SIZE], packed[40 + TERMS_SIZE :]
         outs = self.command_sx(pose_sx(sp_pose), sp_twist, sp_acc, sp_wrench, pose_sx(terms[TERMS["pose"]]), twist,
-                               ca.reshape(terms[TERMS["jacobian"]], 6, 6).T, terms[TERMS["jdot_dq"]],
-                               ca.reshape(terms[TERMS["mass_matrix"]], 6, 6).T, terms[TERMS["bias"]], integral)
+                               rows_matrix(terms[TERMS["jacobian"]], 6, 6), terms[TERMS["jdot_dq"]],
+                               rows_matrix(terms[TERMS["mass_matrix"]], 6, 6), terms[TERMS["bias"]], integral)
         return Compiled(native(ca.Function(f"robot_command_{self.model.spec.name}", [packed], [ca.vertcat(*outs)])))
 
     def command(self, setpoint: ArmSetpoint) -> np.ndarray:
