@@ -1,12 +1,14 @@
-"""Shared libraries built from C sources with the system's compiler, cached by the source's hash.
+"""Shared libraries and programs built with the system's compilers, cached by the source's hash.
 
-Used for the service's generated CasADi graphs (service/symbolic.py) and the plant's step
-(clients/plant/plant_step.c). No compiler, `TANDEM_NATIVE=0`, or a source that does not build:
-`shared_library` returns None and the caller keeps its Python or CasADi path (same numbers).
+Used for the service's generated CasADi graphs (service/symbolic.py), the plant's step
+(clients/plant/plant_step.c) and the generator of the arms' Pinocchio graphs
+(clients/robot/pinocchio_terms.cpp). No compiler, `TANDEM_NATIVE=0`, or a source that does not
+build: the builders return None and the caller keeps its Python or CasADi path (same numbers).
 """
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import os
 import shutil
@@ -31,23 +33,41 @@ def shared_library(name: str, source: str, flags: Sequence[str] = ()) -> Path | 
     """The library built from C `source` with CC_FLAGS + `flags` (compiled once, about 0.5 s), or None."""
     if not native_enabled():
         return None
-    digest = hashlib.sha256(source.encode() + " ".join([*CC_FLAGS, *flags]).encode()).hexdigest()[:16]
-    library = CACHE_DIR / f"{name}-{digest}.so"
-    if library.exists():
-        return library
+    return _cached_build(f"{name}.so", source, ".c", [shutil.which(os.environ.get("CC", "cc")), *CC_FLAGS], list(flags))
+
+
+def cxx_program(name: str, source: str, flags: Sequence[str] = (), libraries: Sequence[str] = ()) -> Path | None:
+    """The program built from C++ `source` with `flags` and linked with `libraries` (once per machine), or None
+    when there is no C++ compiler, TANDEM_NATIVE is 0, or the source does not build."""
+    compiler = shutil.which(os.environ.get("CXX", "c++"))
+    if os.environ.get("TANDEM_NATIVE", "1") == "0" or compiler is None:
+        return None
+    return _cached_build(name, source, ".cpp", [compiler, *flags], list(libraries))
+
+
+def _cached_build(name: str, source: str, source_suffix: str, before: list[str], after: list[str]) -> Path | None:
+    """`before` source -o target `after`, into the cache under `name` with the hash of all of it."""
+    digest = hashlib.sha256(source.encode() + " ".join([*before[1:], *after]).encode()).hexdigest()[:16]
+    stem, dot, suffix = name.partition(".")
+    target = CACHE_DIR / f"{stem}-{digest}{dot}{suffix}"
+    if target.exists():
+        return target
     try:
         CACHE_DIR.mkdir(parents=True, exist_ok=True)
-        # built beside its final place (one filesystem), then renamed: a concurrent process never sees half a file
-        with tempfile.TemporaryDirectory(prefix=f".{name}-", dir=CACHE_DIR) as tmp:
-            path = Path(tmp) / f"{name}.c"
-            path.write_text(source)
-            partial = Path(tmp) / library.name
-            compiler = shutil.which(os.environ.get("CC", "cc"))
-            done = subprocess.run([compiler, *CC_FLAGS, str(path), "-o", str(partial), *flags],
-                                  capture_output=True, text=True)
-            if done.returncode != 0:
-                return None
-            os.replace(partial, library)
+        # one build at a time per target (processes started together wait for the first one's result); built
+        # beside its final place (one filesystem), then renamed: nobody ever sees half a file
+        with open(CACHE_DIR / f".{target.name}.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            if target.exists():
+                return target
+            with tempfile.TemporaryDirectory(prefix=f".{stem}-", dir=CACHE_DIR) as tmp:
+                path = Path(tmp) / f"{stem}{source_suffix}"
+                path.write_text(source)
+                partial = Path(tmp) / target.name
+                done = subprocess.run([*before, str(path), "-o", str(partial), *after], capture_output=True, text=True)
+                if done.returncode != 0:
+                    return None
+                os.replace(partial, target)
     except OSError:  # a cache that cannot be written: the caller's own path instead
         return None
-    return library
+    return target
