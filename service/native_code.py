@@ -13,6 +13,7 @@ import hashlib
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -36,16 +37,19 @@ def shared_library(name: str, source: str, flags: Sequence[str] = ()) -> Path | 
     return _cached_build(f"{name}.so", source, ".c", [shutil.which(os.environ.get("CC", "cc")), *CC_FLAGS], list(flags))
 
 
-def cxx_program(name: str, source: str, flags: Sequence[str] = (), libraries: Sequence[str] = ()) -> Path | None:
+def cxx_program(name: str, source: str, flags: Sequence[str] = (), libraries: Sequence[str] = (),
+                announce: str | None = None) -> Path | None:
     """The program built from C++ `source` with `flags` and linked with `libraries` (once per machine), or None
-    when there is no C++ compiler, TANDEM_NATIVE is 0, or the source does not build."""
+    when there is no C++ compiler, TANDEM_NATIVE is 0, or the source does not build. `announce` goes to stderr
+    when the build starts (for a long one)."""
     compiler = shutil.which(os.environ.get("CXX", "c++"))
     if os.environ.get("TANDEM_NATIVE", "1") == "0" or compiler is None:
         return None
-    return _cached_build(name, source, ".cpp", [compiler, *flags], list(libraries))
+    return _cached_build(name, source, ".cpp", [compiler, *flags], list(libraries), announce)
 
 
-def _cached_build(name: str, source: str, source_suffix: str, before: list[str], after: list[str]) -> Path | None:
+def _cached_build(name: str, source: str, source_suffix: str, before: list[str], after: list[str],
+                  announce: str | None = None) -> Path | None:
     """`before` source -o target `after`, into the cache under `name` with the hash of all of it."""
     digest = hashlib.sha256(source.encode() + " ".join([*before[1:], *after]).encode()).hexdigest()[:16]
     stem, dot, suffix = name.partition(".")
@@ -60,6 +64,8 @@ def _cached_build(name: str, source: str, source_suffix: str, before: list[str],
             fcntl.flock(lock, fcntl.LOCK_EX)
             if target.exists():
                 return target
+            if announce:
+                print(announce, file=sys.stderr, flush=True)
             with tempfile.TemporaryDirectory(prefix=f".{stem}-", dir=CACHE_DIR) as tmp:
                 path = Path(tmp) / f"{stem}{source_suffix}"
                 path.write_text(source)

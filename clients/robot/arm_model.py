@@ -101,6 +101,13 @@ class ArmModel:
         self.pose = self.terms[TERMS["pose"]].reshape(4, 4)
         self._op = None
 
+    def take_terms(self, q: np.ndarray, dq: np.ndarray, terms: np.ndarray) -> None:
+        """The state of `update(q, dq)` from its TERMS vector computed elsewhere (the robot controller's graph
+        of Pinocchio's terms); `terms` is kept, not copied."""
+        self.q, self.dq, self.terms = q, dq, terms
+        self.pose = terms[TERMS["pose"]].reshape(4, 4)
+        self._op = None
+
     @property
     def jacobian(self) -> np.ndarray:
         """Grasp-frame Jacobian, world axes (6 x nv): twist = J dq."""

@@ -22,6 +22,7 @@ import numpy as np
 
 from clients.plant.sensors import SensorFrame
 from clients.robot.arm_model import TERMS, TERMS_SIZE, ArmModel
+from clients.robot.pinocchio_graph import terms_function
 from service.messages import ArmSetpoint, ArmState
 from service.symbolic import SX, Compiled, native, pose_sx, rows_flat, rows_matrix, so3_log
 
@@ -30,7 +31,7 @@ class RobotController:
     """One arm: sensor frame -> ArmState for the service; ArmSetpoint -> joint torques [N m]."""
 
     def __init__(self, index: int, model: ArmModel, period: float, kp: float, kv: float, ki: float,
-                 integral_limit: float = 0.002, velocity_cutoff: float = 0.0):
+                 integral_limit: float = 0.002, velocity_cutoff: float = 0.0, pinocchio_in_graph: bool = True):
         self.index = index
         self.model = model
         self.period = period
@@ -47,7 +48,11 @@ class RobotController:
         self._dq: np.ndarray | None = None  # the filtered joint velocities [rad/s]
         self._twist = np.zeros(6)  # the grasp frame's, from the last state
         self._command = self._compile_command()
-        self._state = self._compile_state()
+        # Pinocchio's terms inside the state graph (clients/robot/pinocchio_graph.py) where they can be built:
+        # the whole state is then one compiled call; else Pinocchio is called from Python first
+        terms = terms_function(model.model, model.grasp_frame) if pinocchio_in_graph else None
+        self.pinocchio_in_graph = terms is not None
+        self._state = self._compile_state() if terms is None else self._compile_state_with_terms(terms)
 
     def reset(self) -> None:
         self.integral = np.zeros(6)
@@ -64,14 +69,18 @@ class RobotController:
     def state_from(self, q: np.ndarray, dq: np.ndarray, wrench_sensor: np.ndarray) -> ArmState:
         """The same from this arm's own readings: q [rad], dq [rad/s], the wrist sensor's wrench [N; N m]."""
         arm = self.model
-        if self._dq is None:  # the first reading after reset() starts the filter
-            self._dq = np.array(dq, dtype=float)
+        if self.pinocchio_in_graph:
+            # the filter, Pinocchio's terms and the state's arithmetic in one compiled call; the first reading
+            # after reset() starts the filter (previous = dq)
+            out = self._state.evaluate_parts([q, dq, dq if self._dq is None else self._dq, wrench_sensor,
+                                              self._motion_torque])[0].copy()
+            self._dq = out[60:66]
+            arm.take_terms(q, self._dq, out[66:])
         else:
-            self._dq = self._dq + self._velocity_gain * (dq - self._dq)
-        arm.update(q, self._dq)
-        # twist, the claw's wrench and the torque headroom in one compiled call; a fresh vector each cycle, so
-        # the state may hold views of it
-        out = self._state.evaluate_parts([arm.terms, self._dq, wrench_sensor, self._motion_torque])[0].copy()
+            self._dq = np.array(dq, dtype=float) if self._dq is None else self._dq + self._velocity_gain * (dq - self._dq)
+            arm.update(q, self._dq)
+            out = self._state.evaluate_parts([arm.terms, self._dq, wrench_sensor, self._motion_torque])[0].copy()
+        # out is a fresh vector each cycle, so the state may hold views of it
         self._twist = out[:6]
         # torque_map: J^T as a view of J row by row, which is how the service's graphs read it (no copy there)
         return ArmState(pose=arm.pose, twist=out[:6], wrench=out[6:12], torque_map=out[12:48].reshape(6, 6).T,
@@ -91,6 +100,17 @@ class RobotController:
                                      packed[TERMS_SIZE + 6 : TERMS_SIZE + 12], packed[TERMS_SIZE + 12 :])
         outs = self.state_sx(terms, dq, sensor, motion)
         return Compiled(native(ca.Function(f"robot_state_{self.model.spec.name}", [packed], [ca.vertcat(*outs)])))
+
+    def _compile_state_with_terms(self, terms_of: ca.Function) -> Compiled:
+        """The state from the raw readings: (q, dq, the previous filtered dq, sensor, motion torques) -> the
+        state graph's outputs, the filtered dq and the arm model's terms (Pinocchio's, as a graph)."""
+        packed = SX.sym("packed", 30)
+        q, dq, previous, sensor, motion = (packed[6 * k : 6 * k + 6] for k in range(5))
+        filtered = previous + self._velocity_gain * (dq - previous)
+        terms = terms_of(q, filtered)
+        outs = self.state_sx(terms, filtered, sensor, motion)
+        return Compiled(native(ca.Function(f"robot_state_pinocchio_{self.model.spec.name}", [packed],
+                                           [ca.vertcat(*outs, filtered, terms)])))
 
     def command_sx(self, setpoint_pose, setpoint_twist, setpoint_acc, setpoint_wrench, pose, twist, jacobian, jdot_dq,
                    mass_matrix, bias, integral) -> tuple:

@@ -47,7 +47,10 @@ def _build_flags() -> tuple[list[str], list[str]] | None:
 def generator() -> Path | None:
     """The built generator program (built now if it is not in the cache), or None."""
     flags = _build_flags()
-    return None if flags is None else cxx_program("pinocchio_terms", SOURCE.read_text(), *flags)
+    if flags is None:
+        return None
+    return cxx_program("pinocchio_terms", SOURCE.read_text(), *flags,
+                       announce="tandem: building the generator of the arms' Pinocchio graphs (about 35 s, once)")
 
 
 def arm_description(model: pin.Model, frame: int) -> str | None:
@@ -88,3 +91,12 @@ def terms_function(model: pin.Model, frame: int) -> ca.Function | None:
             f.write(done.stdout.strip())
         os.replace(f.name, cached)
     return ca.Function.deserialize(cached.read_text())
+
+
+if __name__ == "__main__":  # `make` builds it with the environment, so that no run waits for it
+    import time
+
+    start = time.perf_counter()
+    built = generator()
+    print(f"pinocchio graph generator: {built or 'not built (no C++ compiler?): Pinocchio is called from Python'} "
+          f"({time.perf_counter() - start:.1f} s)")
