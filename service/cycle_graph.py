@@ -127,11 +127,8 @@ class CycleGraph:
 
         scalars: the SCALAR_INPUTS' values; hold_pose: the stopped task's (4x4).
         """
-        arms = []
-        for s in states:
-            # torque_map.T.ravel(): column by column, and no copy for J^T held as a view of J
-            arms += [s.pose.ravel(), s.twist, s.wrench, s.torque_map.T.ravel(), s.torque_low, s.torque_high]
-        flat = self.compiled.evaluate_parts([*arms, np.array(scalars), hold_pose.ravel(), plan_origin,
+        # each arm one part: a controller's state is already one vector (ArmState.packed)
+        flat = self.compiled.evaluate_parts([*[s.vector() for s in states], np.array(scalars), hold_pose.ravel(), plan_origin,
                                              plan_rotation.ravel(), pose_s.ravel(), twist_s, estimator_state,
                                              integral])[0].copy()
         return {name: flat[part] for name, part in self._slices.items()}

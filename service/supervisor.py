@@ -73,6 +73,10 @@ class TaskClock:
         self.real_time += period
 
 
+INTERNAL_WATCHED = ("move", "settle", "final_hold")
+"""The phases in which the internal force error is held to its limit (it is built up before)."""
+
+
 @dataclass
 class Supervisor:
     """Phase clock and safety watch for one task."""
@@ -82,6 +86,8 @@ class Supervisor:
     stop_reason: str | None = None
     stopped_at: float | None = None
     boundaries: dict = field(default_factory=dict)
+    _phase_at: float = field(default=math.nan, repr=False)  # the instant of the last phase() answer, and it
+    _phase: str = field(default="", repr=False)
 
     def __post_init__(self):
         p = self.task.phases
@@ -93,12 +99,14 @@ class Supervisor:
         self.total = t
 
     def phase(self, t: float) -> str:
+        if t == self._phase_at:  # the cycle, its watch and the loop's `done` all ask at the cycle's instant
+            return self._phase
         if self.stop_reason is not None:
-            return "stopped" if t < self.stopped_at + self.task.phases.final_hold else "done"
-        for name, (a, b) in self.boundaries.items():
-            if a <= t < b:
-                return name
-        return "done"
+            phase = "stopped" if t < self.stopped_at + self.task.phases.final_hold else "done"
+        else:
+            phase = next((name for name, (a, b) in self.boundaries.items() if a <= t < b), "done")
+        self._phase_at, self._phase = t, phase
+        return phase
 
     def path_time(self, t: float) -> float:
         """Time along the path [s] (0 before the move, its end after)."""
@@ -120,17 +128,21 @@ class Supervisor:
         if self.stop_reason is None:
             self.stop_reason = f"{reason} at t = {t:.3f} s"
             self.stopped_at = t
+            self._phase_at = math.nan
 
     def watch(self, t: float, position_error: float, orientation_error: float, internal_error: float) -> None:
         """Stop safely the first time an error passes its limit (measured values)."""
         if self.stop_reason is not None:
             return
         lim = self.task.limits
+        if (position_error <= lim.position_error and orientation_error <= lim.orientation_error
+                and (internal_error <= lim.internal_force_error or self.phase(t) not in INTERNAL_WATCHED)):
+            return  # the usual cycle (a NaN fails every comparison and goes on to the checks)
         checks = [
             (position_error, lim.position_error, "object position error", "m"),
             (orientation_error, lim.orientation_error, "object orientation error", "rad"),
         ]
-        if self.phase(t) in ("move", "settle", "final_hold"):
+        if self.phase(t) in INTERNAL_WATCHED:
             checks.append((internal_error, lim.internal_force_error, "internal force error", "N"))
         for value, limit, what, unit in checks:
             if not math.isfinite(value) or value > limit:

@@ -23,7 +23,7 @@ import numpy as np
 from clients.plant.sensors import SensorFrame
 from clients.robot.arm_model import TERMS, TERMS_SIZE, ArmModel
 from clients.robot.pinocchio_graph import terms_function
-from service.messages import ArmSetpoint, ArmState
+from service.messages import ARM_STATE_SIZE, ArmSetpoint, ArmState
 from service.symbolic import SX, Compiled, native, pose_sx, rows_flat, rows_matrix, so3_log
 
 
@@ -74,25 +74,25 @@ class RobotController:
             # after reset() starts the filter (previous = dq)
             out = self._state.evaluate_parts([q, dq, dq if self._dq is None else self._dq, wrench_sensor,
                                               self._motion_torque])[0].copy()
-            self._dq = out[60:66]
-            arm.take_terms(q, self._dq, out[66:])
+            self._dq = out[ARM_STATE_SIZE : ARM_STATE_SIZE + 6]
+            arm.take_terms(q, self._dq, out[ARM_STATE_SIZE + 6 :])
         else:
             self._dq = np.array(dq, dtype=float) if self._dq is None else self._dq + self._velocity_gain * (dq - self._dq)
             arm.update(q, self._dq)
             out = self._state.evaluate_parts([arm.terms, self._dq, wrench_sensor, self._motion_torque])[0].copy()
         # out is a fresh vector each cycle, so the state may hold views of it
-        self._twist = out[:6]
-        # torque_map: J^T as a view of J row by row, which is how the service's graphs read it (no copy there)
-        return ArmState(pose=arm.pose, twist=out[:6], wrench=out[6:12], torque_map=out[12:48].reshape(6, 6).T,
-                        torque_low=out[48:54], torque_high=out[54:60])
+        state = ArmState.from_vector(out[:ARM_STATE_SIZE])  # the service's graph reads that vector whole
+        self._twist = state.twist
+        return state
 
     def state_sx(self, terms: SX, dq: SX, wrench_sensor: SX, motion: SX) -> tuple:
-        """The state's arithmetic as a graph: (twist J dq, the claw's wrench on the object, J row by row,
-        torque_low, torque_high)."""
+        """The state's arithmetic as a graph, in ArmState.vector()'s layout: (pose row by row, twist J dq, the
+        claw's wrench on the object, J row by row, torque_low, torque_high)."""
         pose = pose_sx(terms[TERMS["pose"]])
         jacobian = rows_matrix(terms[TERMS["jacobian"]], 6, 6)
         wrench = self.model.grasp_wrench_sx(rows_flat(pose[:3, :3]), wrench_sensor)
-        return jacobian @ dq, wrench, terms[TERMS["jacobian"]], ca.DM(self._low) - motion, ca.DM(self._high) - motion
+        return (terms[TERMS["pose"]], jacobian @ dq, wrench, terms[TERMS["jacobian"]], ca.DM(self._low) - motion,
+                ca.DM(self._high) - motion)
 
     def _compile_state(self) -> Compiled:
         packed = SX.sym("packed", TERMS_SIZE + 18)
