@@ -288,17 +288,17 @@ class CoordinationService:
         out = self.graph.evaluate(states, scalars, self._hold_pose if self._hold_pose is not None else _NO_HOLD,
                                   self.planner.origin, self.planner.rotation, self.hic.pose_s, self.hic.twist_s,
                                   self.estimator.state, self.internal.integral)
-        env_command = out["env_command"]
-        pose = out["pose"].reshape(4, 4)
-        twist, env_estimate, hic_wrench = out["twist"], out["env_estimate"], out["wrench_command"]
-        internal_target = out["internal_target"]
-        self.hic.commit(out["pose_s"].reshape(4, 4), out["twist_s"], out["error"])
-        self.estimator.state = out["estimator_state"]
-        self.internal.integral = out["integral"]
-        fits, r_hic, r_int, pos_err, rot_err, internal_err, squeeze_measured = out["scalars"].tolist()  # SCALAR_OUTPUTS
-        fast = (out["x"], fits >= 1.0, r_hic, r_int)
-        object_wrench = out["object_wrench"]
-        motion = out["setpoints"].reshape(self.n, 28)
+        env_command = out.env_command
+        pose = out.pose.reshape(4, 4)
+        twist, env_estimate, hic_wrench = out.twist, out.env_estimate, out.wrench_command
+        internal_target = out.internal_target
+        self.hic.commit(out.pose_s.reshape(4, 4), out.twist_s, out.error)
+        self.estimator.state = out.estimator_state
+        self.internal.integral = out.integral
+        fits, r_hic, r_int, pos_err, rot_err, internal_err, squeeze_measured = out.scalars.tolist()  # SCALAR_OUTPUTS
+        fast = (out.x, fits >= 1.0, r_hic, r_int)
+        object_wrench = out.object_wrench
+        motion = out.setpoints.reshape(self.n, 28)
 
         mode = self._choose_mode(states, squeeze_desired, elapsed)
         weights = (self.task.weight_hic, self.task.weight_internal)
@@ -317,7 +317,7 @@ class CoordinationService:
         self.last_errors = (pos_err, rot_err, internal_err)
         sup.watch(elapsed, pos_err, rot_err, internal_err)
         record = CycleRecord(
-            phase=phase, mode=mode, ref_position=out["ref_position"], ref_rotation=out["ref_rotation"].reshape(3, 3),
+            phase=phase, mode=mode, ref_position=out.ref_position, ref_rotation=out.ref_rotation.reshape(3, 3),
             object_position=pose[:3, 3], object_rotation=pose[:3, :3],
             object_twist=twist, object_wrench=object_wrench,
             env_estimate=env_estimate, env_command=env_command, wrench_command=hic_wrench,

@@ -12,6 +12,9 @@ One call instead of a few hundred numpy calls: docs/performance.md.
 
 from __future__ import annotations
 
+import operator
+from typing import NamedTuple
+
 import casadi as ca
 import numpy as np
 
@@ -34,10 +37,29 @@ SCALAR_INPUTS = ("path_time", "rate", "rate_dot", "ramp", "stopped", "squeeze_de
 phase's ramp [1], stopped (0 or 1), the desired squeeze [N], hold the PI's integral (0 or 1), the PI's gains
 [1, 1/s], the decomposer's relative damping [1]."""
 
-OUTPUTS = ("pose", "twist", "object_wrench", "env_estimate", "pose_s", "twist_s", "wrench_command", "error",
-           "internal_target", "integral", "estimator_state", "setpoints", "x", "scalars", "ref_position",
-           "ref_rotation", "env_command")
-"""The fused function's outputs, in order (see CycleGraph.evaluate)."""
+class CycleOutputs(NamedTuple):
+    """One cycle's outputs, in the fused function's order: views of one vector (matrices row by row)."""
+
+    pose: np.ndarray  # the object's synthesized pose (16)
+    twist: np.ndarray
+    object_wrench: np.ndarray
+    env_estimate: np.ndarray
+    pose_s: np.ndarray  # the HIC's expected motion: pose (16), twist
+    twist_s: np.ndarray
+    wrench_command: np.ndarray  # F_o^d
+    error: np.ndarray
+    internal_target: np.ndarray
+    integral: np.ndarray  # the internal-force PI's
+    estimator_state: np.ndarray
+    setpoints: np.ndarray  # per arm: pose (16), twist, acceleration
+    x: np.ndarray  # the fast path's grasp wrenches
+    scalars: np.ndarray  # SCALAR_OUTPUTS
+    ref_position: np.ndarray
+    ref_rotation: np.ndarray  # (9)
+    env_command: np.ndarray
+
+
+OUTPUTS = CycleOutputs._fields
 
 SCALAR_OUTPUTS = ("fits", "hic_residual", "internal_residual", "position_error", "orientation_error",
                   "internal_error", "squeeze")
@@ -113,17 +135,15 @@ class CycleGraph:
                 internal_target, integral, estimator_state,
                 ca.vertcat(*[ca.vertcat(rows_flat(p), t, a) for p, t, a in setpoints]), x, scalars,
                 ref_position, rows_flat(ref_rotation), env_command]
-        # one output vector: one copy per cycle, each output a view of it
-        self._slices, at = {}, 0
-        for name, expression in zip(OUTPUTS, outs):
-            self._slices[name] = slice(at, at + expression.numel())
-            at += expression.numel()
+        # one output vector: one copy per cycle, each output a view of it (taken in one call)
+        bounds = np.cumsum([0, *(expression.numel() for expression in outs)])
+        self._views = operator.itemgetter(*(slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])))
         self.compiled = Compiled(native(ca.Function("coordination_cycle", [packed], [ca.vertcat(*outs)])))
 
     def evaluate(self, states: list[ArmState], scalars: list[float], hold_pose: np.ndarray, plan_origin: np.ndarray,
                  plan_rotation: np.ndarray, pose_s: np.ndarray, twist_s: np.ndarray, estimator_state: np.ndarray,
-                 integral: np.ndarray) -> dict[str, np.ndarray]:
-        """One cycle's outputs by name (OUTPUTS): views of one fresh vector, the caller's to keep.
+                 integral: np.ndarray) -> CycleOutputs:
+        """One cycle's outputs: views of one fresh vector, the caller's to keep.
 
         scalars: the SCALAR_INPUTS' values; hold_pose: the stopped task's (4x4).
         """
@@ -131,4 +151,4 @@ class CycleGraph:
         flat = self.compiled.evaluate_parts([*[s.vector() for s in states], np.array(scalars), hold_pose.ravel(), plan_origin,
                                              plan_rotation.ravel(), pose_s.ravel(), twist_s, estimator_state,
                                              integral])[0].copy()
-        return {name: flat[part] for name, part in self._slices.items()}
+        return CycleOutputs._make(self._views(flat))

@@ -222,6 +222,8 @@ class LoadDistributor:
         )
 
     def _good(self, x: np.ndarray) -> np.ndarray:
-        self.last_good = x.copy()
+        """x becomes the last good answer and is returned as n x 6 wrenches: one array, shared (with the
+        result's x too), not copied; every reader only reads it."""
+        self.last_good = x
         self._since_good = 0
-        return x.reshape(self.n, 6).copy()
+        return x.reshape(self.n, 6)

@@ -8,8 +8,10 @@ CasADi's buffer interface it is one C call: the same arithmetic as two dozen num
 costs several times as much (docs/performance.md).
 
 The packed input, per cycle: the object's centre [m] (3), F_o^d [N; N m] (6), the internal target t (4
-per pair), then arm by arm its grasp point p_i [m] (3), torque map J_i^T (36, column by column),
-torque_low (6) and torque_high (6) [N m], then the diagonal of Q (6N) and the capacity box (6N) [N, N m].
+per pair), then arm by arm its state as one vector (ArmState.vector(): the grasp point p_i [m] is in its
+pose, the torque map J_i^T column by column, torque_low and torque_high [N m]; its twist and wrench go
+unused), then the diagonal of Q (6N) and the capacity box (6N) [N, N m], which stay bound from one call
+to the next.
 The output is one vector: x (6N), ok, |W x - F_o^d|, |A_int x - t|.
 """
 
@@ -20,7 +22,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from service.messages import ArmState
+from service.messages import ARM_STATE_SIZE, ArmState
 from service.symbolic import Compiled, native, skew
 
 
@@ -94,7 +96,7 @@ def fast_distribution_sx(points: list, center, wrench_target, internal_target, t
 def fast_distribution_function(n: int, margin: float) -> ca.Function:
     """fast_distribution_sx of one packed input vector (the module's layout), Q and the capacities last: the
     function depends on N alone, so one compiled copy serves every distributor of N arms."""
-    size = 3 * n + 3 + 6 + 4 * (n - 1) + 36 * n + 12 * n + 12 * n
+    size = 3 + 6 + 4 * (n - 1) + ARM_STATE_SIZE * n + 12 * n
     packed = ca.SX.sym("packed", size)
     at = 0
 
@@ -107,10 +109,11 @@ def fast_distribution_function(n: int, margin: float) -> ca.Function:
     center, wrench_target, internal_target = take(3), take(6), take(4 * (n - 1))
     points, torque_maps, low, high = [], [], [], []
     for _ in range(n):
-        points.append(take(3))
-        torque_maps.append(ca.reshape(take(36), 6, 6))  # it arrives column by column
-        low.append(take(6))
-        high.append(take(6))
+        arm = take(ARM_STATE_SIZE)
+        points.append(arm[[3, 7, 11]])  # the pose's last column, row by row
+        torque_maps.append(ca.reshape(arm[28:64], 6, 6))  # it arrives column by column
+        low.append(arm[64:70])
+        high.append(arm[70:76])
     q_diag, capacity = take(6 * n), take(6 * n)
     outs = fast_distribution_sx(points, center, wrench_target, internal_target, torque_maps, low, high, q_diag,
                                 capacity, margin)
@@ -129,18 +132,13 @@ class FastDistribution:
     def __init__(self, n: int, q_diag: np.ndarray, capacity: np.ndarray, margin: float):
         self.n = n
         self.function = _function(n, float(margin))
-        self._limits = np.concatenate([np.asarray(q_diag, dtype=float), np.asarray(capacity, dtype=float)])
-        self._compiled = Compiled(self.function)
+        self._compiled = Compiled(self.function, tail=np.concatenate([np.asarray(q_diag, dtype=float),
+                                                                      np.asarray(capacity, dtype=float)]))
         self._x_size = 6 * n
 
     def __call__(self, states: list[ArmState], center: np.ndarray, wrench_target: np.ndarray,
                  internal_target: np.ndarray) -> tuple[np.ndarray, bool, float, float]:
         """(x (6N, a fresh array), within every limit, |W x - F_o^d| [N, N m], |A_int x - t| [N, N m])."""
-        parts = [center, wrench_target, internal_target]
-        for s in states:
-            # torque_map.T.ravel(): column by column, and no copy for J^T held as a view of J
-            parts += (s.pose[:3, 3], s.torque_map.T.ravel(), s.torque_low, s.torque_high)
-        parts.append(self._limits)
-        out = self._compiled.evaluate_parts(parts)[0]
+        out = self._compiled.evaluate_parts([center, wrench_target, internal_target, *[s.vector() for s in states]])[0]
         ok, r_hic, r_int = out[self._x_size :].tolist()
         return out[: self._x_size].copy(), ok >= 1.0, r_hic, r_int

@@ -44,10 +44,11 @@ class Compiled:
     """A CasADi function evaluated through its buffer interface: numpy vectors in, numpy vectors out.
 
     A one-input function keeps its input vector bound to the buffer: `evaluate_parts` writes the parts into
-    it and evaluates, with no binding per call (2.5 us each, measured).
+    it and evaluates, with no binding per call (2.5 us each, measured). `tail`: the input's last numbers,
+    written once and kept (constants of the caller's); `evaluate_parts` then fills the rest.
     """
 
-    def __init__(self, function: ca.Function):
+    def __init__(self, function: ca.Function, tail: np.ndarray | None = None):
         self.function = function
         self._buffer, self._evaluate = function.buffer()
         self._sizes = [function.nnz_in(i) for i in range(function.n_in())]
@@ -55,6 +56,12 @@ class Compiled:
         for i, out in enumerate(self.outputs):
             self._buffer.set_res(i, memoryview(out))
         self._input = np.zeros(self._sizes[0]) if len(self._sizes) == 1 else None
+        self._head = self._input
+        if tail is not None:
+            if self._input is None or not 0 < len(tail) <= self._input.size:
+                raise ValueError(f"{function.name()}: a tail of {len(tail)} numbers needs one input at least as long")
+            self._input[self._input.size - len(tail) :] = tail
+            self._head = self._input[: self._input.size - len(tail)]
         self._bind_input()
 
     def _bind_input(self) -> None:
@@ -87,7 +94,7 @@ class Compiled:
         if self._input is None:
             raise ValueError(f"{self.function.name()}: evaluate_parts needs a one-input function, this one has "
                              f"{len(self._sizes)}")
-        np.concatenate(parts, out=self._input)
+        np.concatenate(parts, out=self._head)
         self._evaluate()
         return self.outputs
 

@@ -66,5 +66,5 @@ def test_a_degenerate_geometry_is_never_fast():
 
 def test_the_packed_layout_is_checked_by_size():
     fast = FastDistribution(2, np.ones(12), np.ones(12), FAST_PATH_MARGIN)
-    assert fast.function.size1_in(0) == 3 + 6 + 4 + (3 + 36 + 12) * 2 + 12 * 2
+    assert fast.function.size1_in(0) == 3 + 6 + 4 + 76 * 2 + 12 * 2
     assert fast.function.size1_out(0) == 12 + 3
