@@ -83,12 +83,17 @@ def generated_problems(n_arms: int, count: int, seed: int = 0) -> list[Distribut
 
 
 def default_path_times(calls: list[tuple]) -> dict:
-    """The loop's own path per call: a fresh distributor like the recorded one (ProxSuite), its compiled fast
-    path, and the QP when a limit binds; wall time per call [us], and the share that took the fast path."""
+    """The loop's own path per call: its compiled fast path, and ProxSuite's QP when a limit binds, on a
+    distributor like the recorded one, fresh per recorded distributor and called in sequence as in the loop
+    (as every backend is); wall time per call [us], and the share that took the fast path."""
     times, fast = [], 0
+    fresh_for: dict[int, LoadDistributor] = {}
     for dist, args in calls:
-        fresh = LoadDistributor(list(dist.capacity_force / GRAVITY), make_backend("proxsuite"), dist.friction)
-        fresh.distribute(*args)  # a first call warms the backend, as the loop's previous cycles do
+        if id(dist) not in fresh_for:
+            fresh_for[id(dist)] = LoadDistributor(list(dist.capacity_force / GRAVITY), make_backend("proxsuite"),
+                                                  dist.friction)
+            fresh_for[id(dist)].distribute(*args)  # a first call warms the backend up
+        fresh = fresh_for[id(dist)]
         t0 = time.perf_counter()
         _, result, _ = fresh.distribute(*args)
         times.append((time.perf_counter() - t0) * 1e6)

@@ -27,16 +27,21 @@ TOLERANCES = {
 
 
 class ProxSuiteBackend:
-    """ProxSuite's dense ProxQP, warm-started with the previous result (retried cold if that fails).
+    """ProxSuite's dense ProxQP, warm-started with the previous result on a short budget, retried cold.
 
+    A warm start from a different active set can stall: on the recorded frictional problems it ran the
+    whole budget (200 x 200 iterations, up to 0.77 s) where a cold start takes 19-46 iterations. So the
+    warm attempt gets `warm_max_iter` outer and inner iterations and the cold retry the whole budget (then,
+    where even that fails, the warm start with the whole budget: the loop's frictional run needs it twice).
     The preconditioner is recomputed at every update: the limits' rows change with the arms' poses.
     """
 
     name = "proxsuite"
 
-    def __init__(self, tolerance: str = "mid", max_iter: int = 200):
+    def __init__(self, tolerance: str = "mid", max_iter: int = 200, warm_max_iter: int = 20):
         self.settings = TOLERANCES[tolerance]
         self.max_iter = max_iter
+        self.warm_max_iter = warm_max_iter
         self._qps: dict[tuple, proxsuite.proxqp.dense.QP] = {}
 
     def solve(self, problem: QPProblem) -> Solution:
@@ -55,15 +60,25 @@ class ProxSuiteBackend:
                 qp.init(problem.H, problem.g, _or_none(problem.A), _or_none(problem.b), _or_none(problem.C),
                         _or_none(problem.l), _or_none(problem.u))
                 self._qps[key] = qp
+                qp.solve()
+                warm = False
             else:
                 qp.update(problem.H, problem.g, _or_none(problem.A), _or_none(problem.b), _or_none(problem.C),
                           _or_none(problem.l), _or_none(problem.u), update_preconditioner=True)
-            qp.solve()
+                previous = (qp.results.x.copy(), qp.results.y.copy(), qp.results.z.copy())
+                qp.settings.max_iter = qp.settings.max_iter_in = self.warm_max_iter
+                qp.solve()
+                warm = True
             retried = False
-            if qp.results.info.status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
-                # a warm start from a different active set can stall or be declared infeasible: retry cold
+            if warm and qp.results.info.status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
+                # the warm start stalled or was declared infeasible: cold, with the whole budget; where that
+                # fails too, the warm start again with the whole budget (the old answer, kept above)
+                qp.settings.max_iter = qp.settings.max_iter_in = self.max_iter
                 qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
                 qp.solve()
+                if qp.results.info.status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
+                    qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START
+                    qp.solve(*previous)
                 qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
                 retried = True
         except Exception as err:  # a backend's own exception type is not ours to leak
