@@ -60,7 +60,8 @@ def _cached_build(name: str, source: str, source_suffix: str, before: list[str],
         CACHE_DIR.mkdir(parents=True, exist_ok=True)
         # one build at a time per target (processes started together wait for the first one's result); built
         # beside its final place (one filesystem), then renamed: nobody ever sees half a file
-        with open(CACHE_DIR / f".{target.name}.lock", "w") as lock:
+        lock_path = CACHE_DIR / f".{target.name}.lock"
+        with open(lock_path, "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
             if target.exists():
                 return target
@@ -74,6 +75,7 @@ def _cached_build(name: str, source: str, source_suffix: str, before: list[str],
                 if done.returncode != 0:
                     return None
                 os.replace(partial, target)
+            lock_path.unlink(missing_ok=True)  # whoever still waits on it finds the target built
     except OSError:  # a cache that cannot be written: the caller's own path instead
         return None
     return target

@@ -1,5 +1,7 @@
 """The symbolic SO(3) maps against models.so3, and the compiled evaluation's interface."""
 
+from pathlib import Path
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -57,3 +59,47 @@ def test_native_code_gives_casadis_numbers_and_can_be_turned_off(monkeypatch):
             np.testing.assert_array_equal(a, b)  # bit for bit: no fused multiply-adds
     monkeypatch.setenv("TANDEM_NATIVE", "0")
     assert native(function) is function
+
+
+def test_a_tail_stays_bound_and_evaluate_parts_fills_the_rest():
+    x = ca.SX.sym("x", 5)
+    compiled = Compiled(ca.Function("weighted", [x], [x[0] * x[3] + x[1] * x[4] + x[2]]), tail=np.array([2.0, 3.0]))
+    assert compiled.evaluate_parts([np.array([1.0, 1.0, 0.5])])[0][0] == 5.5
+    assert compiled.evaluate_parts([np.array([2.0, 0.0, 0.0])])[0][0] == 4.0  # the tail is still there
+    with pytest.raises(ValueError, match="tail"):
+        Compiled(ca.Function("weighted", [x], [x[0]]), tail=np.zeros(6))
+
+
+def _build_in(monkeypatch, tmp_path, source: str):
+    import service.native_code as native_code
+
+    monkeypatch.setattr(native_code, "CACHE_DIR", tmp_path)
+    return native_code.shared_library("probe", source)
+
+
+needs_cc = pytest.mark.skipif(__import__("shutil").which("cc") is None, reason="no C compiler here")
+
+
+@needs_cc
+def test_a_library_is_built_once_into_the_cache_and_leaves_no_lock(monkeypatch, tmp_path):
+    source = "double probe(double x) { return 2.0 * x; }\n"
+    first = _build_in(monkeypatch, tmp_path, source)
+    assert first is not None and first.parent == tmp_path and first.name.startswith("probe-")
+    built_at = first.stat().st_mtime_ns
+    assert _build_in(monkeypatch, tmp_path, source) == first and first.stat().st_mtime_ns == built_at
+    assert sorted(p.name for p in tmp_path.iterdir()) == [first.name]  # no lock, no temporary folder left
+    assert _build_in(monkeypatch, tmp_path, "this is not C\n") is None  # the caller keeps its own path
+
+
+@needs_cc
+def test_builders_started_together_all_get_the_one_library(tmp_path):
+    import subprocess
+    import sys
+
+    script = ("import sys, service.native_code as n; from pathlib import Path; n.CACHE_DIR = Path(sys.argv[1]); "
+              "print(n.shared_library('together', 'int together(void) { return 7; }\\n'))")
+    runs = [subprocess.Popen([sys.executable, "-c", script, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+            for _ in range(3)]
+    paths = {run.communicate(timeout=60)[0].strip() for run in runs}
+    assert len(paths) == 1 and paths != {"None"}
+    assert [p.name for p in tmp_path.iterdir()] == [Path(paths.pop()).name]
