@@ -84,8 +84,10 @@ def generated_problems(n_arms: int, count: int, seed: int = 0) -> list[Distribut
 
 def default_path_times(calls: list[tuple]) -> dict:
     """The loop's own path per call: its compiled fast path, and ProxSuite's QP when a limit binds, on a
-    distributor like the recorded one, fresh per recorded distributor and called in sequence as in the loop
-    (as every backend is); wall time per call [us], and the share that took the fast path."""
+    distributor like the call's own, made fresh once per distributor and warmed with its first call; wall
+    time per call [us], and the share that took the fast path. The recorded sets share one distributor, so
+    their calls run in sequence as in the loop (as every backend's do); a generated call has a distributor
+    of its own (its own capacities), so it is timed right after its warm-up on the same arguments."""
     times, fast = [], 0
     fresh_for: dict[int, LoadDistributor] = {}
     for dist, args in calls:

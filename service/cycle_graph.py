@@ -22,14 +22,11 @@ from service.decomposer import decompose_sx
 from service.fast_distribution import fast_distribution_sx
 from service.internal_force import measured_internal_sx
 from service.planner import path_sx, time_scaled_sx
-from service.messages import ArmState
+from service.messages import ARM_STATE_SIZE, ArmState
 from service.symbolic import Compiled, native, pose_sx, rotation_sx, rows_flat, so3_log
 from service.synthesizers import forces_sx, motion_sx
 from solvers.distribution import FAST_PATH_MARGIN
 
-ARM_SIZE = 16 + 6 + 6 + 36 + 6 + 6
-"""One arm's state in the packed input: grasp pose (row by row), twist, wrench, torque map J^T (column by
-column), torque_low, torque_high."""
 
 SCALAR_INPUTS = ("path_time", "rate", "rate_dot", "ramp", "stopped", "squeeze_desired", "hold_integral", "internal_kp",
                  "internal_ki", "relative_damping")
@@ -75,7 +72,7 @@ class CycleGraph:
         self.n = n
         self.estimator_size = service.estimator.state_size
         k = 4 * (n - 1)
-        layout = [("arms", ARM_SIZE * n), ("scalars", len(SCALAR_INPUTS)), ("hold_pose", 16), ("plan_origin", 3),
+        layout = [("arms", ARM_STATE_SIZE * n), ("scalars", len(SCALAR_INPUTS)), ("hold_pose", 16), ("plan_origin", 3),
                   ("plan_rotation", 9), ("pose_s", 16), ("twist_s", 6), ("estimator_state", self.estimator_size),
                   ("integral", k)]
         self.size = sum(size for _, size in layout)
@@ -84,7 +81,7 @@ class CycleGraph:
         for name, size in layout:
             parts[name] = packed[at : at + size]
             at += size
-        arms = [parts["arms"][ARM_SIZE * i : ARM_SIZE * (i + 1)] for i in range(n)]
+        arms = [parts["arms"][ARM_STATE_SIZE * i : ARM_STATE_SIZE * (i + 1)] for i in range(n)]
         grasp_poses = [pose_sx(a[0:16]) for a in arms]
         grasp_twists = [a[16:22] for a in arms]
         wrenches = [a[22:28] for a in arms]
@@ -148,7 +145,7 @@ class CycleGraph:
         scalars: the SCALAR_INPUTS' values; hold_pose: the stopped task's (4x4).
         """
         # each arm one part: a controller's state is already one vector (ArmState.packed)
-        flat = self.compiled.evaluate_parts([*[s.vector() for s in states], np.array(scalars), hold_pose.ravel(), plan_origin,
-                                             plan_rotation.ravel(), pose_s.ravel(), twist_s, estimator_state,
-                                             integral])[0].copy()
+        flat = self.compiled.evaluate_parts([*[s.vector() for s in states], np.array(scalars), hold_pose.ravel(),
+                                             plan_origin, plan_rotation.ravel(), pose_s.ravel(), twist_s,
+                                             estimator_state, integral])[0].copy()
         return CycleOutputs._make(self._views(flat))

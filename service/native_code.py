@@ -48,34 +48,54 @@ def cxx_program(name: str, source: str, flags: Sequence[str] = (), libraries: Se
     return _cached_build(name, source, ".cpp", [compiler, *flags], list(libraries), announce)
 
 
+BUILD_TIMEOUT_S = 600.0
+"""A build that takes longer is given up (and recorded as failed, like one that does not compile)."""
+
+
 def _cached_build(name: str, source: str, source_suffix: str, before: list[str], after: list[str],
                   announce: str | None = None) -> Path | None:
-    """`before` source -o target `after`, into the cache under `name` with the hash of all of it."""
+    """`before` source -o target `after`, into the cache under `name` with the hash of all of it.
+
+    A build that fails leaves `<target>.failed` with the compiler's message: later calls return None at
+    once instead of compiling again (remove the file, or the cache, to try again).
+    """
     digest = hashlib.sha256(source.encode() + " ".join([*before[1:], *after]).encode()).hexdigest()[:16]
     stem, dot, suffix = name.partition(".")
     target = CACHE_DIR / f"{stem}-{digest}{dot}{suffix}"
+    failed = target.with_name(target.name + ".failed")
     if target.exists():
         return target
+    if failed.exists():
+        return None
+    lock_path = CACHE_DIR / f".{target.name}.lock"
     try:
         CACHE_DIR.mkdir(parents=True, exist_ok=True)
         # one build at a time per target (processes started together wait for the first one's result); built
         # beside its final place (one filesystem), then renamed: nobody ever sees half a file
-        lock_path = CACHE_DIR / f".{target.name}.lock"
         with open(lock_path, "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
-            if target.exists():
-                return target
-            if announce:
-                print(announce, file=sys.stderr, flush=True)
-            with tempfile.TemporaryDirectory(prefix=f".{stem}-", dir=CACHE_DIR) as tmp:
-                path = Path(tmp) / f"{stem}{source_suffix}"
-                path.write_text(source)
-                partial = Path(tmp) / target.name
-                done = subprocess.run([*before, str(path), "-o", str(partial), *after], capture_output=True, text=True)
-                if done.returncode != 0:
-                    return None
-                os.replace(partial, target)
-            lock_path.unlink(missing_ok=True)  # whoever still waits on it finds the target built
+            try:
+                if target.exists() or failed.exists():
+                    return target if target.exists() else None
+                if announce:
+                    print(announce, file=sys.stderr, flush=True)
+                with tempfile.TemporaryDirectory(prefix=f".{stem}-", dir=CACHE_DIR) as tmp:
+                    path = Path(tmp) / f"{stem}{source_suffix}"
+                    path.write_text(source)
+                    partial = Path(tmp) / target.name
+                    try:
+                        done = subprocess.run([*before, str(path), "-o", str(partial), *after], capture_output=True,
+                                              text=True, timeout=BUILD_TIMEOUT_S)
+                        message = done.stderr if done.returncode != 0 else None
+                    except subprocess.TimeoutExpired:
+                        message = f"gave up after {BUILD_TIMEOUT_S:g} s"
+                    if message is not None:
+                        failed.write_text(f"{' '.join(before)} {path.name} {' '.join(after)}\n{message}")
+                        return None
+                    os.replace(partial, target)
+            finally:
+                # every process that held the lock removes it: whoever still waits on it finds the outcome
+                lock_path.unlink(missing_ok=True)
     except OSError:  # a cache that cannot be written: the caller's own path instead
         return None
     return target

@@ -86,8 +86,8 @@ class Supervisor:
     stop_reason: str | None = None
     stopped_at: float | None = None
     boundaries: dict = field(default_factory=dict)
-    _phase_at: float = field(default=math.nan, repr=False)  # the instant of the last phase() answer, and it
-    _phase: str = field(default="", repr=False)
+    _phase_at: float = field(default=math.nan, repr=False)  # the instant of the last phase() answer
+    _phase: str = field(default="", repr=False)  # and that answer
 
     def __post_init__(self):
         p = self.task.phases

@@ -69,18 +69,23 @@ class ProxSuiteBackend:
                 qp.settings.max_iter = qp.settings.max_iter_in = self.warm_max_iter
                 qp.solve()
                 warm = True
+            iterations = int(qp.results.info.iter)
             retried = False
             if warm and qp.results.info.status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
                 # the warm start stalled or was declared infeasible: cold, with the whole budget; where that
                 # fails too, the warm start again with the whole budget (the old answer, kept above)
-                qp.settings.max_iter = qp.settings.max_iter_in = self.max_iter
-                qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
-                qp.solve()
-                if qp.results.info.status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
-                    qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START
-                    qp.solve(*previous)
-                qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
                 retried = True
+                try:
+                    qp.settings.max_iter = qp.settings.max_iter_in = self.max_iter
+                    qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
+                    qp.solve()
+                    iterations += int(qp.results.info.iter)
+                    if qp.results.info.status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
+                        qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START
+                        qp.solve(*previous)
+                        iterations += int(qp.results.info.iter)
+                finally:
+                    qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
         except Exception as err:  # a backend's own exception type is not ours to leak
             raise BackendError(f"proxsuite failed on {problem.name}: {err}") from err
         elapsed = (time.perf_counter() - t0) * 1e6
@@ -96,7 +101,7 @@ class ProxSuiteBackend:
             y=qp.results.y.copy(),
             z=qp.results.z.copy(),
             status=status,
-            iterations=int(info.iter),
+            iterations=iterations,  # every attempt's
             solve_time_us=elapsed,
             backend=self.name,
             extra={"cold_retry": retried},

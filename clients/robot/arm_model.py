@@ -79,6 +79,7 @@ class ArmModel:
         if (self.model.frames[self.flange_frame].parentJoint != self.model.frames[self.grasp_frame].parentJoint
                 or not np.allclose(flange_T_grasp.rotation, np.eye(3), atol=1e-12)):
             raise ModelError(f"{spec.name}: the grasp frame must be the flange frame translated, not rotated")
+        self._grasp_T_flange = flange_T_grasp.inverse().homogeneous
 
     def update(self, q: np.ndarray, dq: np.ndarray) -> None:
         """Compute everything for joint angles q [rad] and rates dq [rad/s] (arrays of nq and nv entries).
@@ -135,8 +136,9 @@ class ArmModel:
 
     @property
     def flange_pose(self) -> np.ndarray:
-        """Flange frame (DH frame 6) in the world (4x4), as of the last update (computed on demand)."""
-        return pin.updateFramePlacement(self.model, self.data, self.flange_frame).homogeneous
+        """Flange frame (DH frame 6) in the world (4x4), as of the last update or take_terms (from the grasp pose:
+        the two frames differ by a fixed offset)."""
+        return self.pose @ self._grasp_T_flange
 
     def update_kinematics(self, q: np.ndarray) -> None:
         """Only the poses (pose, flange_pose) for joint angles q [rad]: for evaluating logs, not for control."""

@@ -77,7 +77,8 @@ class RobotController:
             self._dq = out[ARM_STATE_SIZE : ARM_STATE_SIZE + 6]
             arm.take_terms(q, self._dq, out[ARM_STATE_SIZE + 6 :])
         else:
-            self._dq = np.array(dq, dtype=float) if self._dq is None else self._dq + self._velocity_gain * (dq - self._dq)
+            self._dq = (np.array(dq, dtype=float) if self._dq is None
+                        else self._dq + self._velocity_gain * (dq - self._dq))
             arm.update(q, self._dq)
             out = self._state.evaluate_parts([arm.terms, self._dq, wrench_sensor, self._motion_torque])[0].copy()
         # out is a fresh vector each cycle, so the state may hold views of it

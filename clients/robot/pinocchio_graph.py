@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -32,16 +34,22 @@ GENERATE_TIMEOUT_S = 120.0
 def _build_flags() -> tuple[list[str], list[str]] | None:
     """Compiler flags and libraries for the generator, from the installed wheels; None if a part is missing."""
     casadi_dir = Path(ca.__file__).parent
-    pinocchio_include = next((p / "include" for p in Path(pin.__file__).parents if (p / "include" / "pinocchio").is_dir()),
-                             None)
+    pinocchio_include = next((p / "include" for p in Path(pin.__file__).parents
+                              if (p / "include" / "pinocchio").is_dir()), None)
     eigen = casadi_dir / "include" / "eigen3"
     if pinocchio_include is None or not (eigen / "Eigen").is_dir() or not (casadi_dir / "include" / "casadi").is_dir():
         return None
     # the definitions Pinocchio's CMake package exports: boost's variant of more than 20 joint types
     definitions = ["-DBOOST_MPL_LIMIT_LIST_SIZE=30", "-DBOOST_MPL_LIMIT_VECTOR_SIZE=30",
                    "-DBOOST_MPL_CFG_NO_PREPROCESSED_HEADERS", "-DBOOST_FUSION_INVOKE_MAX_ARITY=12"]
-    flags = ["-O0", "-std=c++17", *definitions, f"-I{pinocchio_include}", f"-I{casadi_dir / 'include'}", f"-I{eigen}"]
+    # the versions, though unused by the source, key the cached program to the wheels it was built against
+    versions = [f"-DTANDEM_CASADI_VERSION={ca.__version__}", f"-DTANDEM_PINOCCHIO_VERSION={pin.__version__}"]
+    flags = ["-O0", "-std=c++17", *definitions, *versions, f"-I{pinocchio_include}", f"-I{casadi_dir / 'include'}",
+             f"-I{eigen}"]
     return flags, [f"-L{casadi_dir}", "-lcasadi", f"-Wl,-rpath,{casadi_dir}"]
+
+
+_reported = False  # that the generator did not build, once per process
 
 
 def generator() -> Path | None:
@@ -49,8 +57,16 @@ def generator() -> Path | None:
     flags = _build_flags()
     if flags is None:
         return None
-    return cxx_program("pinocchio_terms", SOURCE.read_text(), *flags,
-                       announce="tandem: building the generator of the arms' Pinocchio graphs (about 35 s, once)")
+    built = cxx_program("pinocchio_terms", SOURCE.read_text(), *flags,
+                        announce="tandem: building the generator of the arms' Pinocchio graphs (about 35 s, once)")
+    global _reported
+    if built is None and not _reported and shutil.which(os.environ.get("CXX", "c++")) is not None \
+            and os.environ.get("TANDEM_NATIVE", "1") != "0":
+        _reported = True
+        print("tandem: the Pinocchio graph generator did not build (the compiler's message is in "
+              f"{CACHE_DIR}/pinocchio_terms-*.failed): the robot controllers call Pinocchio from Python",
+              file=sys.stderr)
+    return built
 
 
 def arm_description(model: pin.Model, frame: int) -> str | None:
@@ -79,7 +95,8 @@ def terms_function(model: pin.Model, frame: int) -> ca.Function | None:
         return None
     digest = hashlib.sha256(program.name.encode() + description.encode()).hexdigest()[:16]
     cached = CACHE_DIR / f"pinocchio_terms-{digest}.casadi"
-    if not cached.exists():
+    text = cached.read_text() if cached.exists() else None
+    if text is None:
         try:
             done = subprocess.run([str(program)], input=description, capture_output=True, text=True,
                                   timeout=GENERATE_TIMEOUT_S)
@@ -87,16 +104,15 @@ def terms_function(model: pin.Model, frame: int) -> ca.Function | None:
             return None
         if done.returncode != 0:
             return None
-        with tempfile.NamedTemporaryFile("w", dir=CACHE_DIR, delete=False, prefix=".pinocchio_terms-") as f:
-            f.write(done.stdout.strip())
-        os.replace(f.name, cached)
-    return ca.Function.deserialize(cached.read_text())
-
-
-if __name__ == "__main__":  # `make` builds it with the environment, so that no run waits for it
-    import time
-
-    start = time.perf_counter()
-    built = generator()
-    print(f"pinocchio graph generator: {built or 'not built (no C++ compiler?): Pinocchio is called from Python'} "
-          f"({time.perf_counter() - start:.1f} s)")
+        text = done.stdout.strip()
+        try:
+            with tempfile.NamedTemporaryFile("w", dir=CACHE_DIR, delete=False, prefix=".pinocchio_terms-") as f:
+                f.write(text)
+            os.chmod(f.name, 0o644)
+            os.replace(f.name, cached)
+        except OSError:
+            pass  # not cached: generated again next time
+    try:
+        return ca.Function.deserialize(text)
+    except RuntimeError:  # a cached file CasADi cannot read: Pinocchio from Python instead
+        return None

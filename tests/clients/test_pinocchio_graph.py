@@ -1,17 +1,16 @@
 """Pinocchio's terms as a CasADi graph: the same numbers as Pinocchio's Python calls, and the controller on it."""
 
-import shutil
-
 import numpy as np
 import pytest
 
 from clients.robot.arm_model import ArmModel
 from clients.robot.controller import RobotController
-from clients.robot.pinocchio_graph import arm_description, terms_function
+from clients.robot.pinocchio_graph import arm_description, generator, terms_function
 from models.arms import ARMS
 from service.messages import ArmSetpoint
 
-needs_cxx = pytest.mark.skipif(shutil.which("c++") is None, reason="no C++ compiler: the controller calls Pinocchio")
+needs_cxx = pytest.mark.skipif(generator() is None, reason="no generator here (no C++ compiler, TANDEM_NATIVE=0, or "
+                                                          "it does not build): the controller calls Pinocchio")
 MOUNT = np.array([[0.0, -1.0, 0.0, 0.3], [1.0, 0.0, 0.0, -0.2], [0.0, 0.0, 1.0, 0.1], [0.0, 0.0, 0.0, 1.0]])
 
 
@@ -62,3 +61,14 @@ def test_controller_with_pinocchio_in_its_graph_equals_the_python_calls():
         np.testing.assert_allclose(fused.command(setpoint), called.command(setpoint), rtol=1e-11, atol=1e-11)
     np.testing.assert_allclose(fused.integral, called.integral, rtol=1e-12, atol=1e-15)
     assert fused.saturated == called.saturated
+
+
+def test_the_flange_pose_follows_either_path():
+    import pinocchio as pin
+
+    controller = _controller(in_graph=True)
+    arm = controller.model
+    q = np.array([0.3, 0.6, 0.2, -0.4, 0.7, 0.1])
+    controller.state_from(q, np.zeros(6), np.zeros(6))
+    pin.framesForwardKinematics(arm.model, arm.data, q)
+    np.testing.assert_allclose(arm.flange_pose, arm.data.oMf[arm.flange_frame].homogeneous, atol=1e-14)

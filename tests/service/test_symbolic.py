@@ -89,6 +89,15 @@ def test_a_library_is_built_once_into_the_cache_and_leaves_no_lock(monkeypatch, 
     assert _build_in(monkeypatch, tmp_path, source) == first and first.stat().st_mtime_ns == built_at
     assert sorted(p.name for p in tmp_path.iterdir()) == [first.name]  # no lock, no temporary folder left
     assert _build_in(monkeypatch, tmp_path, "this is not C\n") is None  # the caller keeps its own path
+    [failed] = tmp_path.glob("*.failed")
+    assert "error" in failed.read_text()  # the compiler's message, kept
+
+    def no_compiling(*args, **kwargs):
+        raise AssertionError("a build that failed once is not tried again")
+
+    monkeypatch.setattr("service.native_code.subprocess.run", no_compiling)
+    assert _build_in(monkeypatch, tmp_path, "this is not C\n") is None
+    assert not list(tmp_path.glob(".*.lock"))
 
 
 @needs_cc
