@@ -1,28 +1,22 @@
 """What crosses the service's boundary each cycle: arm states in, arm setpoints out (world frame, SI units).
 
-Each has `wire()` (the protocol's named fields, see service/protocol.py) and `from_wire()`; poses travel
-as position and a unit quaternion [w, x, y, z]. Named tuples, not frozen dataclasses: as immutable, and
-built in a quarter of the time (0.5 against 1.9 us, several times per cycle).
+Each is also one vector (`vector()`, `from_vector()`): the layout the compiled graphs read. On the wire
+(service/protocol.py) poses travel as position and a unit quaternion [w, x, y, z]: `wire_body()` and
+`from_wire_body()` convert between the vector and the message's body in one compiled call each (the
+quaternion both ways, J^T's order), 2-3 us where the numpy conversion cost 27-29 us a message. Named
+tuples, not frozen dataclasses: as immutable, and built in a quarter of the time (0.5 against 1.9 us).
 """
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import NamedTuple
 
+import casadi as ca
 import numpy as np
 
-from models.so3 import pose_from_position_quaternion, quaternion_from_matrix
-
-
-def pose_to_wire(pose: np.ndarray) -> np.ndarray:
-    """4x4 pose -> [x, y, z, qw, qx, qy, qz]."""
-    return np.concatenate([pose[:3, 3], quaternion_from_matrix(pose[:3, :3])])
-
-
-def pose_from_wire(values: np.ndarray) -> np.ndarray:
-    """[x, y, z, qw, qx, qy, qz] -> 4x4 pose."""
-    return pose_from_position_quaternion(values)
-
+from service.symbolic import (SX, Compiled, native, pose_sx, quaternion_sx, rotation_from_quaternion_sx, rows_flat,
+                              rows_matrix)
 
 ARM_STATE_SIZE = 76
 """Numbers in `ArmState.vector()`."""
@@ -60,28 +54,89 @@ class ArmState(NamedTuple):
         return np.concatenate((self.pose.ravel(), self.twist, self.wrench, self.torque_map.T.ravel(),
                                self.torque_low, self.torque_high))
 
-    def wire(self) -> dict:
-        return {"pose": pose_to_wire(self.pose), "twist": self.twist, "wrench": self.wrench,
-                "torque_map": self.torque_map, "torque_low": self.torque_low, "torque_high": self.torque_high}
+    def wire_body(self) -> np.ndarray:
+        """The ARM_STATE message's body (protocol FIELDS order: pose as position and quaternion, J^T row by row)."""
+        return _codec("state_to_wire")(self.vector())
 
     @classmethod
-    def from_wire(cls, values: dict) -> "ArmState":
-        return cls(pose_from_wire(values["pose"]), values["twist"], values["wrench"],
-                   values["torque_map"].reshape(6, 6), values["torque_low"], values["torque_high"])
+    def from_wire_body(cls, body: np.ndarray) -> "ArmState":
+        """The state of an ARM_STATE message's body (Message.body)."""
+        return cls.from_vector(_codec("state_from_wire")(body))
 
 
 class ArmSetpoint(NamedTuple):
-    """The service's command to one arm: grasp-frame pose (4x4), twist, acceleration, and grasp wrench F_Ci^d."""
+    """The service's command to one arm: grasp-frame pose (4x4), twist, acceleration, and grasp wrench F_Ci^d.
+
+    packed: the same as one vector (ARM_SETPOINT_SIZE, `vector()`'s layout) when the fields are views of it.
+    """
 
     pose: np.ndarray
     twist: np.ndarray
     acceleration: np.ndarray
     wrench: np.ndarray
-
-    def wire(self) -> dict:
-        return {"pose": pose_to_wire(self.pose), "twist": self.twist, "acceleration": self.acceleration,
-                "wrench": self.wrench}
+    packed: np.ndarray | None = None
 
     @classmethod
-    def from_wire(cls, values: dict) -> "ArmSetpoint":
-        return cls(pose_from_wire(values["pose"]), values["twist"], values["acceleration"], values["wrench"])
+    def from_vector(cls, packed: np.ndarray) -> "ArmSetpoint":
+        """The setpoint whose fields are views of `packed` (ARM_SETPOINT_SIZE numbers in `vector()`'s layout)."""
+        return cls(packed[:16].reshape(4, 4), packed[16:22], packed[22:28], packed[28:34], packed)
+
+    def vector(self) -> np.ndarray:
+        """The setpoint as one vector, as the robot controller's graph reads it: the pose row by row (16),
+        twist, acceleration, wrench."""
+        if self.packed is not None:
+            return self.packed
+        return np.concatenate((self.pose.ravel(), self.twist, self.acceleration, self.wrench))
+
+    def wire_body(self) -> np.ndarray:
+        """The ARM_SETPOINT message's body (protocol FIELDS order: pose as position and quaternion)."""
+        return _codec("setpoint_to_wire")(self.vector())
+
+    @classmethod
+    def from_wire_body(cls, body: np.ndarray) -> "ArmSetpoint":
+        """The setpoint of an ARM_SETPOINT message's body (Message.body)."""
+        return cls.from_vector(_codec("setpoint_from_wire")(body))
+
+
+ARM_SETPOINT_SIZE = 34
+"""Numbers in `ArmSetpoint.vector()`."""
+
+
+def _pose_wire_sx(pose: SX) -> SX:
+    return ca.vertcat(pose[:3, 3], quaternion_sx(pose[:3, :3]))
+
+
+def _pose_rows_sx(wire: SX) -> SX:
+    rotation = rotation_from_quaternion_sx(wire[3:7])
+    return rows_flat(ca.vertcat(ca.horzcat(rotation, wire[:3]), ca.DM([[0.0, 0.0, 0.0, 1.0]])))
+
+
+def _codec_function(name: str) -> ca.Function:
+    if name == "state_to_wire":
+        v = SX.sym("state", ARM_STATE_SIZE)
+        jt_rows = rows_flat(rows_matrix(v[28:64], 6, 6).T)  # J row by row in, J^T row by row out
+        out = ca.vertcat(_pose_wire_sx(pose_sx(v[:16])), v[16:28], jt_rows, v[64:76])
+    elif name == "state_from_wire":
+        v = SX.sym("body", 67)
+        out = ca.vertcat(_pose_rows_sx(v[:7]), v[7:19], rows_flat(rows_matrix(v[19:55], 6, 6).T), v[55:67])
+    elif name == "setpoint_to_wire":
+        v = SX.sym("setpoint", ARM_SETPOINT_SIZE)
+        out = ca.vertcat(_pose_wire_sx(pose_sx(v[:16])), v[16:34])
+    else:
+        v = SX.sym("body", 25)
+        out = ca.vertcat(_pose_rows_sx(v[:7]), v[7:25])
+    return ca.Function(f"wire_{name}", [v], [out])
+
+
+@lru_cache(maxsize=None)
+def _codec(name: str):
+    """One of the four conversions, compiled once per process: a vector in, a fresh vector out."""
+    compiled = Compiled(native(_codec_function(name)))
+    size = compiled.function.nnz_in(0)
+
+    def convert(values: np.ndarray) -> np.ndarray:
+        if values.shape != (size,):
+            raise ValueError(f"{name}: expected {size} numbers, got shape {values.shape}")
+        return compiled.evaluate_parts([values])[0].copy()
+
+    return convert

@@ -22,7 +22,7 @@ from models.cell import Cell, CellConfig
 from models.errors import ConfigError
 from service.coordinator import CoordinationService
 from service.messages import ArmState
-from service.protocol import Decoder, Kind, encode, key, query_key
+from service.protocol import Decoder, Kind, encode, encode_body, key, query_key
 from service.run_log import RunLog
 from service.task import TaskConfig
 from service.transport import (
@@ -80,7 +80,7 @@ class ServiceProcess:
         if sent_ns is not None:
             self.latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
         if msg.arm not in self.latest or msg.sequence > self.latest[msg.arm][0]:
-            self.latest[msg.arm] = (msg.sequence, msg.sim_time, ArmState.from_wire(msg.values))
+            self.latest[msg.arm] = (msg.sequence, msg.sim_time, ArmState.from_wire_body(msg.body))
 
     def ready(self) -> bool:
         """Every arm has reported, and every live arm since the last cycle (in lockstep: all of one tick)."""
@@ -102,7 +102,8 @@ class ServiceProcess:
         self.meter.tick()
         setpoints, record = service.cycle(states)
         for k in live:
-            publishers[k].put(encode(Kind.ARM_SETPOINT, tick, t, k, **setpoints[k].wire()), attachment=send_time())
+            publishers[k].put(encode_body(Kind.ARM_SETPOINT, tick, t, k, setpoints[k].wire_body()),
+                              attachment=send_time())
         self.cycles += 1
         self.last_record = record
         if self.config.record is not None:

@@ -19,8 +19,8 @@ from __future__ import annotations
 import math
 import struct
 from collections import Counter
-from dataclasses import dataclass
 from enum import IntEnum
+from typing import NamedTuple
 
 import numpy as np
 
@@ -82,6 +82,7 @@ for _kind, _fields in FIELDS.items():
         _at += _n
     _LAYOUT[_kind] = tuple(_rows)
 _BODY_AT = HEADER.size + ARM_PREFIX.size
+_FLOATS = {kind: sum(n for _, n in fields) for kind, fields in FIELDS.items()}
 
 
 def key(cell: str, kind: Kind, arm: str | None = None) -> str:
@@ -113,15 +114,16 @@ class ProtocolError(TandemError):
     """A message that cannot be encoded (bad shape or a non-finite value)."""
 
 
-@dataclass(frozen=True)
-class Message:
-    """A decoded message: header fields, the arm index (arm kinds) and the body's named values."""
+class Message(NamedTuple):
+    """A decoded message: header fields, the arm index (arm kinds), the body's named values and, for the arm
+    kinds, the body's floats whole (`values` are views of it)."""
 
     kind: Kind
     sequence: int
     sim_time: float
     arm: int
     values: dict
+    body: np.ndarray | None = None
 
 
 def encode(kind: Kind, sequence: int, sim_time: float, arm: int = 0, **values) -> bytes:
@@ -143,7 +145,17 @@ def encode(kind: Kind, sequence: int, sim_time: float, arm: int = 0, **values) -
         if v.size != n:
             raise ProtocolError(f"{kind.name}.{name} must have {n} numbers, got {v.size}")
         parts.append(v)
-    body = np.concatenate(parts) if len(parts) > 1 else parts[0]
+    return encode_body(kind, sequence, sim_time, arm, np.concatenate(parts) if len(parts) > 1 else parts[0])
+
+
+def encode_body(kind: Kind, sequence: int, sim_time: float, arm: int, body: np.ndarray) -> bytes:
+    """Bytes of one message of an arm kind from its body's floats whole, in FIELDS order (as Message.body)."""
+    kind = _KINDS[int(kind)]
+    if kind == Kind.STATUS:
+        raise ProtocolError("status has no float body: encode it with encode()")
+    body = np.asarray(body, dtype="<f8")
+    if body.shape != (_FLOATS[kind],):
+        raise ProtocolError(f"{kind.name}: the body must be {_FLOATS[kind]} numbers, got shape {body.shape}")
     if not (_all_finite(body) and math.isfinite(sim_time)):
         raise ProtocolError(f"{kind.name}: every number must be finite")
     return HEADER.pack(MAGIC, VERSION, kind, sequence, sim_time) + ARM_PREFIX.pack(arm) + body.tobytes()
@@ -200,4 +212,4 @@ class Decoder:
             return self._refuse("nonfinite")
         values = {name: (body[at : at + n] if n > 1 else float(body[at])) for name, at, n in _LAYOUT[kind]}
         self.accepted += 1
-        return Message(kind, sequence, sim_time, arm, values)
+        return Message(kind, sequence, sim_time, arm, values, body)

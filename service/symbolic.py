@@ -160,3 +160,35 @@ def inverse_pose(pose: SX) -> SX:
 
 def make_pose(rotation: SX, position: SX) -> SX:
     return ca.vertcat(ca.horzcat(rotation, position), ca.DM([[0.0, 0.0, 0.0, 1.0]]))
+
+
+def quaternion_sx(r: SX) -> SX:
+    """Unit quaternion [w, x, y, z], w >= 0, of a rotation matrix (as models.so3.quaternion_from_matrix: Shepperd,
+    the largest diagonal term first, the same operations in the same order)."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = (r[i, j] for i in range(3) for j in range(3))
+    trace = r00 + r11 + r22
+    s0 = 2.0 * ca.sqrt(1.0 + trace)
+    s1 = 2.0 * ca.sqrt(1.0 + r00 - r11 - r22)
+    s2 = 2.0 * ca.sqrt(1.0 + r11 - r00 - r22)
+    s3 = 2.0 * ca.sqrt(1.0 + r22 - r00 - r11)
+    branches = [ca.vertcat(0.25 * s0, (r21 - r12) / s0, (r02 - r20) / s0, (r10 - r01) / s0),
+                ca.vertcat((r21 - r12) / s1, 0.25 * s1, (r01 + r10) / s1, (r02 + r20) / s1),
+                ca.vertcat((r02 - r20) / s2, (r01 + r10) / s2, 0.25 * s2, (r12 + r21) / s2),
+                ca.vertcat((r10 - r01) / s3, (r02 + r20) / s3, (r12 + r21) / s3, 0.25 * s3)]
+    # the branches not taken may hold NaN (a root of a negative number): if_else selects, it does not mix
+    q = ca.if_else(trace > 0.0, branches[0], ca.if_else(ca.logic_and(r00 > r11, r00 > r22), branches[1],
+                                                        ca.if_else(r11 > r22, branches[2], branches[3])))
+    scale = ca.if_else(q[0] < 0.0, -1.0, 1.0) / ca.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return scale * q
+
+
+def rotation_from_quaternion_sx(quaternion: SX) -> SX:
+    """Rotation matrix of a quaternion [w, x, y, z], normalised first (as models.so3.matrix_from_quaternion)."""
+    w, x, y, z = (quaternion[i] for i in range(4))
+    n = 1.0 / ca.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w * n, x * n, y * n, z * n
+    return ca.vertcat(
+        ca.horzcat(1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)),
+        ca.horzcat(2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)),
+        ca.horzcat(2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)),
+    )

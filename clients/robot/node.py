@@ -27,7 +27,7 @@ import numpy as np
 from clients.runner import build_robot
 from models.cell import Cell, CellConfig
 from service.messages import ArmSetpoint
-from service.protocol import Decoder, Kind, encode, key, query_key
+from service.protocol import Decoder, Kind, encode, encode_body, key, query_key
 from service.task import TaskConfig
 from service.transport import Endpoints, Inbox, LoopMeter, alive_key, latency_stats, open_session, reply_json, send_time, stop_on_signals
 
@@ -106,7 +106,7 @@ class RobotProcess:
             self.setpoint_latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
         if msg.sequence != self.tick:
             self.late += 1  # real time: the setpoint of an older tick, applied to the newest state
-        setpoint = ArmSetpoint.from_wire(msg.values)
+        setpoint = ArmSetpoint.from_wire_body(msg.body)
         self.last_wrench = setpoint.wrench
         if self.config.mode == "realtime":
             self.setpoint, self.setpoint_tick = setpoint, msg.sequence
@@ -203,7 +203,7 @@ def main(config: RobotNodeConfig, ready=None) -> int:
                 if tag == "sensors":
                     state, torques = proc.on_sensors(payload, sent)
                     if state is not None:
-                        state_pub.put(encode(Kind.ARM_STATE, proc.tick, proc.time, k, **state.wire()),
+                        state_pub.put(encode_body(Kind.ARM_STATE, proc.tick, proc.time, k, state.wire_body()),
                                       attachment=send_time())
                     if torques is not None:
                         send_torques(torques)

@@ -146,9 +146,10 @@ def test_protocol_benchmark_reports_every_kind():
 @settings(max_examples=200, deadline=None)
 @given(st.lists(st.floats(-4.0, 4.0), min_size=3, max_size=3))
 def test_poses_survive_the_wire(rotvec):
-    """Quaternion on the wire: every rotation (near pi too) comes back to 1e-15, w >= 0."""
+    """Quaternion on the wire: every rotation (near pi too) comes back to 1e-15, w >= 0, and the compiled
+    conversion gives models.so3's quaternion bit for bit."""
     from models.so3 import exp, matrix_from_quaternion, quaternion_from_matrix
-    from service.messages import pose_from_wire, pose_to_wire
+    from service.messages import ArmSetpoint
 
     rotation = exp(np.array(rotvec))
     q = quaternion_from_matrix(rotation)
@@ -156,20 +157,42 @@ def test_poses_survive_the_wire(rotvec):
     np.testing.assert_allclose(matrix_from_quaternion(q), rotation, atol=2e-15)
     pose = np.eye(4)
     pose[:3, :3], pose[:3, 3] = rotation, [0.1, -0.2, 0.3]
-    np.testing.assert_allclose(pose_from_wire(pose_to_wire(pose)), pose, atol=2e-15)
+    setpoint = ArmSetpoint(pose, np.zeros(6), np.zeros(6), np.zeros(6))
+    body = setpoint.wire_body()
+    np.testing.assert_array_equal(body[3:7], q)
+    np.testing.assert_allclose(ArmSetpoint.from_wire_body(body).pose, pose, atol=2e-15)
 
 
 def test_arm_messages_round_trip_through_the_decoder():
     from service.messages import ArmSetpoint, ArmState
+    from service.protocol import encode_body
 
     rng = np.random.default_rng(3)
     pose = np.eye(4)
     pose[:3, 3] = rng.normal(size=3)
     state = ArmState(pose, rng.normal(size=6), rng.normal(size=6), rng.normal(size=(6, 6)), -np.ones(6), np.ones(6))
-    back = ArmState.from_wire(Decoder(Kind.ARM_STATE).decode(encode(Kind.ARM_STATE, 1, 0.0, 1, **state.wire())).values)
-    for a, b in zip((state.pose, state.twist, state.wrench, state.torque_map), (back.pose, back.twist, back.wrench,
-                                                                                back.torque_map)):
-        np.testing.assert_array_equal(a, b)
+    msg = Decoder(Kind.ARM_STATE).decode(encode_body(Kind.ARM_STATE, 1, 0.0, 1, state.wire_body()))
+    np.testing.assert_array_equal(msg.values["torque_map"], state.torque_map.ravel())  # J^T row by row
+    back = ArmState.from_wire_body(msg.body)
+    for name in ("pose", "twist", "wrench", "torque_map", "torque_low", "torque_high"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(state, name), err_msg=name)
+    np.testing.assert_array_equal(back.vector(), state.vector())
     setpoint = ArmSetpoint(pose, rng.normal(size=6), rng.normal(size=6), rng.normal(size=6))
-    msg = Decoder(Kind.ARM_SETPOINT).decode(encode(Kind.ARM_SETPOINT, 1, 0.0, 0, **setpoint.wire()))
-    np.testing.assert_array_equal(ArmSetpoint.from_wire(msg.values).wrench, setpoint.wrench)
+    msg = Decoder(Kind.ARM_SETPOINT).decode(encode_body(Kind.ARM_SETPOINT, 1, 0.0, 0, setpoint.wire_body()))
+    np.testing.assert_array_equal(msg.values["acceleration"], setpoint.acceleration)
+    back = ArmSetpoint.from_wire_body(msg.body)
+    for name in ("pose", "twist", "acceleration", "wrench"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(setpoint, name), err_msg=name)
+
+
+def test_encode_body_refuses_a_wrong_size_or_a_non_finite_number():
+    from service.protocol import encode_body
+
+    with pytest.raises(ProtocolError, match="67 numbers"):
+        encode_body(Kind.ARM_STATE, 1, 0.0, 0, np.zeros(66))
+    body = np.zeros(67)
+    body[40] = np.nan
+    with pytest.raises(ProtocolError, match="finite"):
+        encode_body(Kind.ARM_STATE, 1, 0.0, 0, body)
+    with pytest.raises(ProtocolError, match="status"):
+        encode_body(Kind.STATUS, 1, 0.0, 0, np.zeros(3))
