@@ -71,6 +71,11 @@ def message_size(kind: Kind) -> int:
     return _SIZE[kind]
 
 
+def message_floats(kind: Kind) -> int:
+    """Floats in the body of an arm kind (what encode_body takes)."""
+    return _FLOATS[kind]
+
+
 _SIZE = {kind: HEADER.size + body_size(kind) for kind in Kind}
 _KINDS = {kind.value: kind for kind in Kind}
 _LAYOUT: dict[Kind, tuple[tuple[str, int, int], ...]] = {}

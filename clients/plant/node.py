@@ -22,7 +22,7 @@ import numpy as np
 
 from clients.plant.plant import Plant
 from clients.runner import plant_config_for
-from service.protocol import Decoder, Kind, encode, key, query_key
+from service.protocol import Decoder, Kind, encode_body, key, message_floats, query_key
 from service.run_log import RunLog
 from service.task import TaskConfig
 from service.transport import (
@@ -67,15 +67,17 @@ class PlantProcess:
         self.log = RunLog()
         self.frame = self.plant.reset()
         self.meter = LoopMeter()
+        self._frame_body = np.zeros(message_floats(Kind.SENSOR_FRAME))
         # whole ticks: simulated time summed in floats would give one tick too many or too few
         self.max_ticks = int(round(config.max_seconds / self.plant.config.control_period))
 
     def publish_frame(self, publishers: list) -> None:
         f = self.frame
+        body = self._frame_body
         for k, pub in enumerate(publishers):
-            pub.put(encode(Kind.SENSOR_FRAME, f.tick, f.time, k, q=f.q[k], dq=f.dq[k],
-                           wrench_sensor=f.wrench_sensor[k], contact_force=f.contact_force),
-                    attachment=send_time())
+            # the body is the arm's row of readings (q, dq, wrench_sensor) and the contact force
+            body[:-1], body[-1] = f.readings[k], f.contact_force
+            pub.put(encode_body(Kind.SENSOR_FRAME, f.tick, f.time, k, body), attachment=send_time())
 
     def on_torques(self, payload: bytes, sent_ns: int | None) -> None:
         msg = self.decoder.decode(payload)

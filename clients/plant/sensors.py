@@ -45,6 +45,7 @@ class SensorFrame(NamedTuple):
     [N; N m] that the claw exerts on the flange, in the sensor frame (DH frame 6),
     at its origin. contact_force [N]: the wall's normal push on the box, as a
     load cell reads it (noise around 0 off the wall; exactly 0 without a wall).
+    readings: (n_arms, 2 dof + 6), each arm's q, dq and wrench_sensor in one row (the others are views of it).
     A NamedTuple: immutable and cheap to make once per millisecond.
     """
 
@@ -54,6 +55,7 @@ class SensorFrame(NamedTuple):
     dq: np.ndarray
     wrench_sensor: np.ndarray
     contact_force: float
+    readings: np.ndarray | None = None
 
 
 NOISE_BATCH = 256
@@ -164,4 +166,4 @@ class SensorModel:
     def frame(self, tick: int, time: float, y: np.ndarray, contact: float) -> SensorFrame:
         """The SensorFrame over readings `y` (n_arms, 2*dof + 6), which it then owns."""
         dof = self.dof
-        return SensorFrame(tick, time, y[:, :dof], y[:, dof : 2 * dof], y[:, 2 * dof :], contact)
+        return SensorFrame(tick, time, y[:, :dof], y[:, dof : 2 * dof], y[:, 2 * dof :], contact, y)
