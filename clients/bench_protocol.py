@@ -1,4 +1,8 @@
-"""Benchmark of the wire protocol: encoding and decoding cost per message, for every kind."""
+"""Benchmark of the wire protocol: encoding and decoding cost per message, for every kind.
+
+encode: from named values (any client); encode_body (arm kinds): from the body's floats whole, as the
+cell's processes send their messages.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +10,7 @@ import time
 
 import numpy as np
 
-from service.protocol import FIELDS, Decoder, Kind, encode
+from service.protocol import FIELDS, Decoder, Kind, encode, encode_body
 
 
 def _values(kind: Kind, rng: np.random.Generator) -> dict:
@@ -37,4 +41,12 @@ def bench_protocol(repeats: int = 20000) -> dict:
             "encode_median_us": float(np.median(enc) / 1e3), "encode_p99_us": float(np.percentile(enc, 99) / 1e3),
             "decode_median_us": float(np.median(dec) / 1e3), "decode_p99_us": float(np.percentile(dec, 99) / 1e3),
         }
+        if kind != Kind.STATUS:
+            body = decoder.decode(data).body
+            for i in range(repeats):
+                t0 = clock()
+                same = encode_body(kind, repeats - 1, (repeats - 1) * 1e-3, 0, body)
+                enc[i] = clock() - t0
+            assert same == data  # the body path writes the very same message
+            out[kind.name.lower()]["encode_body_median_us"] = float(np.median(enc) / 1e3)
     return {"benchmark": "protocol", "repeats": repeats, "kinds": out}

@@ -20,7 +20,6 @@ import math
 import struct
 from collections import Counter
 from enum import IntEnum
-from typing import NamedTuple
 
 import numpy as np
 
@@ -119,16 +118,25 @@ class ProtocolError(TandemError):
     """A message that cannot be encoded (bad shape or a non-finite value)."""
 
 
-class Message(NamedTuple):
+class Message:
     """A decoded message: header fields, the arm index (arm kinds), the body's named values and, for the arm
-    kinds, the body's floats whole (`values` are views of it)."""
+    kinds, the body's floats whole (`values`, views of it, are made when first asked for)."""
 
-    kind: Kind
-    sequence: int
-    sim_time: float
-    arm: int
-    values: dict
-    body: np.ndarray | None = None
+    __slots__ = ("kind", "sequence", "sim_time", "arm", "body", "_values")
+
+    def __init__(self, kind: Kind, sequence: int, sim_time: float, arm: int, values: dict | None = None,
+                 body: np.ndarray | None = None):
+        self.kind, self.sequence, self.sim_time, self.arm = kind, sequence, sim_time, arm
+        self.body, self._values = body, values
+
+    @property
+    def values(self) -> dict:
+        """Field name -> value: a view of the body for an array field, a float for a one-number field."""
+        if self._values is None:
+            body = self.body
+            self._values = {name: (body[at : at + n] if n > 1 else float(body[at])) for name, at, n in
+                            _LAYOUT[self.kind]}
+        return self._values
 
 
 def encode(kind: Kind, sequence: int, sim_time: float, arm: int = 0, **values) -> bytes:
@@ -215,6 +223,5 @@ class Decoder:
         body = np.frombuffer(data, dtype="<f8", offset=_BODY_AT).copy()  # one copy; the fields are views of it
         if not _all_finite(body):
             return self._refuse("nonfinite")
-        values = {name: (body[at : at + n] if n > 1 else float(body[at])) for name, at, n in _LAYOUT[kind]}
         self.accepted += 1
-        return Message(kind, sequence, sim_time, arm, values, body)
+        return Message(kind, sequence, sim_time, arm, body=body)

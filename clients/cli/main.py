@@ -384,10 +384,12 @@ def bench_protocol_cmd(
         print(json.dumps(report))
         return
     table = Table(title=f"wire protocol, {report['repeats']} messages a kind")
-    for col in ("kind", "bytes", "encode median [us]", "encode p99 [us]", "decode median [us]", "decode p99 [us]"):
+    for col in ("kind", "bytes", "encode median [us]", "encode p99 [us]", "encode_body median [us]",
+                "decode median [us]", "decode p99 [us]"):
         table.add_column(escape(col))
     for kind, r in report["kinds"].items():
-        table.add_row(kind, str(r["bytes"]), f"{r['encode_median_us']:.1f}", f"{r['encode_p99_us']:.1f}",
+        body = f"{r['encode_body_median_us']:.1f}" if "encode_body_median_us" in r else "-"
+        table.add_row(kind, str(r["bytes"]), f"{r['encode_median_us']:.1f}", f"{r['encode_p99_us']:.1f}", body,
                       f"{r['decode_median_us']:.1f}", f"{r['decode_p99_us']:.1f}")
     console.print(table)
 

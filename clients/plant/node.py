@@ -86,7 +86,7 @@ class PlantProcess:
         if sent_ns is not None:
             self.latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
         if msg.sequence >= self.torque_tick[msg.arm]:
-            self.torques[msg.arm] = msg.values["torques"]
+            self.torques[msg.arm] = msg.body  # the six torques [N m]
             self.torque_tick[msg.arm] = msg.sequence
 
     def complete(self) -> bool:

@@ -27,7 +27,7 @@ import numpy as np
 from clients.runner import build_robot
 from models.cell import Cell, CellConfig
 from service.messages import ArmSetpoint
-from service.protocol import Decoder, Kind, encode, encode_body, key, query_key
+from service.protocol import Decoder, Kind, encode_body, key, query_key
 from service.task import TaskConfig
 from service.transport import Endpoints, Inbox, LoopMeter, alive_key, latency_stats, open_session, reply_json, send_time, stop_on_signals
 
@@ -85,9 +85,9 @@ class RobotProcess:
             return None, None
         if sent_ns is not None:
             self.sensor_latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
-        v = msg.values
+        body = msg.body  # q, dq, wrench_sensor, contact_force (protocol FIELDS)
         self.tick, self.time = msg.sequence, msg.sim_time
-        state = self.controller.state_from(v["q"], v["dq"], v["wrench_sensor"])
+        state = self.controller.state_from(body[0:6], body[6:12], body[12:18])
         if self.hold is not None:
             return state, self._answer(self.hold)
         if self.config.mode == "realtime" and self.setpoint is not None:
@@ -175,8 +175,7 @@ def main(config: RobotNodeConfig, ready=None) -> int:
         token = session.liveliness().declare_token(alive_key(cell, f"robot/{arm}"))
 
         def send_torques(torques: np.ndarray) -> None:
-            torque_pub.put(encode(Kind.TORQUE_COMMAND, proc.tick, proc.time, k, torques=torques),
-                           attachment=send_time())
+            torque_pub.put(encode_body(Kind.TORQUE_COMMAND, proc.tick, proc.time, k, torques), attachment=send_time())
 
         if ready is not None:
             ready()
