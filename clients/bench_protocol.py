@@ -47,6 +47,7 @@ def bench_protocol(repeats: int = 20000) -> dict:
                 t0 = clock()
                 same = encode_body(kind, repeats - 1, (repeats - 1) * 1e-3, 0, body)
                 enc[i] = clock() - t0
-            assert same == data  # the body path writes the very same message
+            if same != data:
+                raise RuntimeError(f"{kind.name}: encode_body and encode wrote different messages")
             out[kind.name.lower()]["encode_body_median_us"] = float(np.median(enc) / 1e3)
     return {"benchmark": "protocol", "repeats": repeats, "kinds": out}

@@ -3,7 +3,8 @@
 Each is also one vector (`vector()`, `from_vector()`): the layout the compiled graphs read. On the wire
 (service/protocol.py) poses travel as position and a unit quaternion [w, x, y, z]: `wire_body()` and
 `from_wire_body()` convert between the vector and the message's body in one compiled call each (the
-quaternion both ways, J^T's order), 2-3 us where the numpy conversion cost 27-29 us a message. Named
+quaternion both ways, J^T's order), 2-3 us where the numpy conversion cost 27-29 us a message; the
+values equal models.so3's conversions (a -0.0 may come out as 0.0; the rotation to 4.4e-16). Named
 tuples, not frozen dataclasses: as immutable, and built in a quarter of the time (0.5 against 1.9 us).
 """
 
@@ -126,6 +127,13 @@ def _codec_function(name: str) -> ca.Function:
         v = SX.sym("body", 25)
         out = ca.vertcat(_pose_rows_sx(v[:7]), v[7:25])
     return ca.Function(f"wire_{name}", [v], [out])
+
+
+def prepare_wire_codecs() -> None:
+    """Build the four conversions now (compiled once per machine, loaded once per process): a process calls it
+    before it joins a cell, so that its first message does not wait for a compiler."""
+    for name in ("state_to_wire", "state_from_wire", "setpoint_to_wire", "setpoint_from_wire"):
+        _codec(name)
 
 
 @lru_cache(maxsize=None)

@@ -21,7 +21,7 @@ import numpy as np
 from models.cell import Cell, CellConfig
 from models.errors import ConfigError
 from service.coordinator import CoordinationService
-from service.messages import ArmState
+from service.messages import ArmState, prepare_wire_codecs
 from service.protocol import Decoder, Kind, encode, encode_body, key, query_key
 from service.run_log import RunLog
 from service.task import TaskConfig
@@ -59,6 +59,7 @@ class ServiceProcess:
         self.arms = [s.name for s in cell.specs]
         self.service = CoordinationService.for_cell(config.task, cell, config.period)
         self.decoder = Decoder(Kind.ARM_STATE)
+        prepare_wire_codecs()  # before the cell can see this process: the first cycle must not wait for a compiler
         self.latest: dict[int, tuple[int, float, ArmState]] = {}
         self.lost: set[int] = set()
         self.last_tick = -1

@@ -164,7 +164,8 @@ def make_pose(rotation: SX, position: SX) -> SX:
 
 def quaternion_sx(r: SX) -> SX:
     """Unit quaternion [w, x, y, z], w >= 0, of a rotation matrix (as models.so3.quaternion_from_matrix: Shepperd,
-    the largest diagonal term first, the same operations in the same order)."""
+    the largest diagonal term first, the same operations in the same order; the same values, though a -0.0
+    comes out as 0.0: if_else adds the selected branch to a zero)."""
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = (r[i, j] for i in range(3) for j in range(3))
     trace = r00 + r11 + r22
     s0 = 2.0 * ca.sqrt(1.0 + trace)
@@ -183,7 +184,8 @@ def quaternion_sx(r: SX) -> SX:
 
 
 def rotation_from_quaternion_sx(quaternion: SX) -> SX:
-    """Rotation matrix of a quaternion [w, x, y, z], normalised first (as models.so3.matrix_from_quaternion)."""
+    """Rotation matrix of a quaternion [w, x, y, z], normalised first (as models.so3.matrix_from_quaternion, to
+    4.4e-16: CasADi folds w * (1 / n) into w / n)."""
     w, x, y, z = (quaternion[i] for i in range(4))
     n = 1.0 / ca.sqrt(w * w + x * x + y * y + z * z)
     w, x, y, z = w * n, x * n, y * n, z * n

@@ -55,7 +55,7 @@ class SensorFrame(NamedTuple):
     dq: np.ndarray
     wrench_sensor: np.ndarray
     contact_force: float
-    readings: np.ndarray | None = None
+    readings: np.ndarray
 
 
 NOISE_BATCH = 256

@@ -26,7 +26,7 @@ import numpy as np
 
 from clients.runner import build_robot
 from models.cell import Cell, CellConfig
-from service.messages import ArmSetpoint
+from service.messages import ArmSetpoint, prepare_wire_codecs
 from service.protocol import Decoder, Kind, encode_body, key, query_key
 from service.task import TaskConfig
 from service.transport import Endpoints, Inbox, LoopMeter, alive_key, latency_stats, open_session, reply_json, send_time, stop_on_signals
@@ -62,6 +62,7 @@ class RobotProcess:
         self.controller = build_robot(config.task, cell, self.index, config.period)
         self.sensors = Decoder(Kind.SENSOR_FRAME)
         self.setpoints = Decoder(Kind.ARM_SETPOINT)
+        prepare_wire_codecs()  # before the cell can see this process: the first cycle must not wait for a compiler
         self.tick = -1  # of the last sensor frame
         self.time = 0.0
         self.answered = -1  # the tick of the last torques sent

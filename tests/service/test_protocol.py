@@ -138,16 +138,17 @@ def test_protocol_benchmark_reports_every_kind():
 
     report = bench_protocol(repeats=200)
     assert set(report["kinds"]) == {k.name.lower() for k in Kind}
-    for r in report["kinds"].values():
+    for name, r in report["kinds"].items():
         assert 0 < r["encode_median_us"] <= r["encode_p99_us"] and 0 < r["decode_median_us"] <= r["decode_p99_us"]
         assert r["bytes"] in {message_size(k) for k in Kind}
+        assert (r.get("encode_body_median_us", 0.0) > 0.0) == (name != "status")  # every arm kind's body path
 
 
 @settings(max_examples=200, deadline=None)
 @given(st.lists(st.floats(-4.0, 4.0), min_size=3, max_size=3))
 def test_poses_survive_the_wire(rotvec):
     """Quaternion on the wire: every rotation (near pi too) comes back to 1e-15, w >= 0, and the compiled
-    conversion gives models.so3's quaternion bit for bit."""
+    conversion gives models.so3's quaternion (equal values; a -0.0 may come out as 0.0)."""
     from models.so3 import exp, matrix_from_quaternion, quaternion_from_matrix
     from service.messages import ArmSetpoint
 
