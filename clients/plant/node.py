@@ -58,7 +58,7 @@ class PlantProcess:
         self.decoder = Decoder(Kind.TORQUE_COMMAND)
         n, dof = self.plant.n_arms, self.plant.dof
         self.torques = np.zeros((n, dof))  # the newest received, per arm
-        self.torque_tick = np.full(n, -1)  # the tick each of those answered
+        self.torque_tick = [-1] * n  # the tick each of those answered (a list: read twice a message)
         self.misses = np.zeros(n, dtype=int)
         self.late = np.zeros(n, dtype=int)
         self.overruns = 0  # realtime: ticks the plant itself started late
@@ -91,7 +91,11 @@ class PlantProcess:
 
     def complete(self) -> bool:
         """Every arm's torques for the current tick are in."""
-        return bool(np.all(self.torque_tick >= self.frame.tick))
+        return min(self.torque_tick) >= self.frame.tick  # (np.all here was 16 % of the process's Python time)
+
+    def unanswered(self) -> np.ndarray:
+        """Which arms have not sent torques for the current tick (a mask)."""
+        return np.array(self.torque_tick) < self.frame.tick
 
     def step(self) -> None:
         """Record the row of this tick (true state, torques applied) and step one period."""
@@ -170,8 +174,7 @@ def _lockstep(proc: PlantProcess, inbox: Inbox, stop, publishers: list, cell: st
         while not proc.complete() and not stop.is_set():
             left = deadline - time.monotonic()
             if left <= 0.0:
-                missing = proc.torque_tick < proc.frame.tick
-                proc.misses[missing] += 1
+                proc.misses[proc.unanswered()] += 1
                 break
             item = inbox.get(timeout=left)
             if item is not None:
@@ -210,7 +213,8 @@ def _realtime(proc: PlantProcess, inbox: Inbox, stop, publishers: list, cell: st
                     answered = True
         while (item := inbox.get(timeout=0.0)) is not None:  # what arrived in the same instant
             _handle(proc, item, cell)
-        proc.late[proc.torque_tick < proc.frame.tick] += 1
+        if not proc.complete():
+            proc.late[proc.unanswered()] += 1
         proc.step()
         if time.monotonic() > next_tick + period:  # the plant itself fell a whole period behind: do not burst
             proc.overruns += 1
