@@ -87,6 +87,7 @@ for _kind, _fields in FIELDS.items():
     _LAYOUT[_kind] = tuple(_rows)
 _BODY_AT = HEADER.size + ARM_PREFIX.size
 _FLOATS = {kind: sum(n for _, n in fields) for kind, fields in FIELDS.items()}
+_F8 = np.dtype("<f8")  # made once: a dtype given as a string is parsed at every call
 
 
 def key(cell: str, kind: Kind, arm: str | None = None) -> str:
@@ -220,7 +221,7 @@ class Decoder:
             self.accepted += 1
             return Message(kind, sequence, sim_time, 0, values)
         (arm,) = ARM_PREFIX.unpack_from(data, HEADER.size)
-        body = np.frombuffer(data, dtype="<f8", offset=_BODY_AT).copy()  # one copy; the fields are views of it
+        body = np.frombuffer(data, dtype=_F8, offset=_BODY_AT).copy()  # one copy; the fields are views of it
         if not _all_finite(body):
             return self._refuse("nonfinite")
         self.accepted += 1
