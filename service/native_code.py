@@ -25,16 +25,29 @@ CC_FLAGS = ["-O1", "-fPIC", "-shared", "-ffp-contract=off"]
 """No contraction into fused multiply-adds: the machine code gives the same numbers as the numpy or CasADi path."""
 
 
+def _compiler(variable: str, default: str) -> str | None:
+    """The compiler named by `variable` (else `default`) on the PATH, or None (also when TANDEM_NATIVE is 0)."""
+    if os.environ.get("TANDEM_NATIVE", "1") == "0":
+        return None
+    return shutil.which(os.environ.get(variable, default))
+
+
 def native_enabled() -> bool:
     """A C compiler is on the PATH and TANDEM_NATIVE is not 0."""
-    return os.environ.get("TANDEM_NATIVE", "1") != "0" and shutil.which(os.environ.get("CC", "cc")) is not None
+    return _compiler("CC", "cc") is not None
+
+
+def cxx_compiler() -> str | None:
+    """The C++ compiler (CXX, else c++) on the PATH, or None (also when TANDEM_NATIVE is 0)."""
+    return _compiler("CXX", "c++")
 
 
 def shared_library(name: str, source: str, flags: Sequence[str] = ()) -> Path | None:
     """The library built from C `source` with CC_FLAGS + `flags` (compiled once, about 0.5 s), or None."""
-    if not native_enabled():
+    compiler = _compiler("CC", "cc")
+    if compiler is None:
         return None
-    return _cached_build(f"{name}.so", source, ".c", [shutil.which(os.environ.get("CC", "cc")), *CC_FLAGS], list(flags))
+    return _cached_build(f"{name}.so", source, ".c", [compiler, *CC_FLAGS], list(flags))
 
 
 def cxx_program(name: str, source: str, flags: Sequence[str] = (), libraries: Sequence[str] = (),
@@ -42,8 +55,8 @@ def cxx_program(name: str, source: str, flags: Sequence[str] = (), libraries: Se
     """The program built from C++ `source` with `flags` and linked with `libraries` (once per machine), or None
     when there is no C++ compiler, TANDEM_NATIVE is 0, or the source does not build. `announce` goes to stderr
     when the build starts (for a long one)."""
-    compiler = shutil.which(os.environ.get("CXX", "c++"))
-    if os.environ.get("TANDEM_NATIVE", "1") == "0" or compiler is None:
+    compiler = cxx_compiler()
+    if compiler is None:
         return None
     return _cached_build(name, source, ".cpp", [compiler, *flags], list(libraries), announce)
 

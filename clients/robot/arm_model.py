@@ -91,16 +91,14 @@ class ArmModel:
             q, dq = np.asarray(q, dtype=float), np.asarray(dq, dtype=float)
         if q.shape != self._q_shape or dq.shape != self._v_shape:
             raise ModelError(f"q and dq must have {self.model.nq} entries each")
-        self.q, self.dq = q, dq
         m, d, frame = self.model, self.data, self.grasp_frame
         # kinematics with dq (and zero joint acceleration, for Jdot dq), joint Jacobians, M and b in one pass
         pin.computeAllTerms(m, d, q, dq)
         # M whole (the model check compares it with MuJoCo's); the Jacobian's ravel is row by row
-        self.terms = np.concatenate((pin.updateFramePlacement(m, d, frame).homogeneous.ravel(),
-                                     pin.getFrameJacobian(m, d, frame, _LWA).ravel(),
-                                     pin.getFrameClassicalAcceleration(m, d, frame, _LWA).vector, d.M.ravel(), d.nle))
-        self.pose = self.terms[TERMS["pose"]].reshape(4, 4)
-        self._op = None
+        self.take_terms(q, dq, np.concatenate((pin.updateFramePlacement(m, d, frame).homogeneous.ravel(),
+                                               pin.getFrameJacobian(m, d, frame, _LWA).ravel(),
+                                               pin.getFrameClassicalAcceleration(m, d, frame, _LWA).vector,
+                                               d.M.ravel(), d.nle)))
 
     def take_terms(self, q: np.ndarray, dq: np.ndarray, terms: np.ndarray) -> None:
         """The state of `update(q, dq)` from its TERMS vector computed elsewhere (the robot controller's graph

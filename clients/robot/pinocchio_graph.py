@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -23,7 +22,7 @@ import casadi as ca
 import numpy as np
 import pinocchio as pin
 
-from service.native_code import CACHE_DIR, cxx_program
+from service.native_code import CACHE_DIR, cxx_compiler, cxx_program
 
 SOURCE = Path(__file__).with_name("pinocchio_terms.cpp")
 JOINT_TYPES = {"JointModelRX": 0, "JointModelRY": 1, "JointModelRZ": 2, "JointModelRevoluteUnaligned": 3}
@@ -60,8 +59,7 @@ def generator() -> Path | None:
     built = cxx_program("pinocchio_terms", SOURCE.read_text(), *flags,
                         announce="tandem: building the generator of the arms' Pinocchio graphs (about 35 s, once)")
     global _reported
-    if built is None and not _reported and shutil.which(os.environ.get("CXX", "c++")) is not None \
-            and os.environ.get("TANDEM_NATIVE", "1") != "0":
+    if built is None and not _reported and cxx_compiler() is not None:
         _reported = True
         print("tandem: the Pinocchio graph generator did not build (the compiler's message is in "
               f"{CACHE_DIR}/pinocchio_terms-*.failed): the robot controllers call Pinocchio from Python",
