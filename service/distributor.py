@@ -166,13 +166,13 @@ class LoadDistributor:
         result = None
         if self.allow_fast_path and self.friction is None:
             # the fast path, compiled, checked without building the limits' matrix: most cycles end here
-            x, fits, r_hic, r_int = fast if fast is not None else self._fast(states, center, wrench_target,
-                                                                             internal_target)
+            x, fits, r_hic, r_int = fast or self._fast(states, center, wrench_target, internal_target)
             if fits:
                 result = DistributionResult(x, "fast", True, (), (), r_hic, r_int)  # positional: the cheapest call
                 if not secondary:  # most cycles: finite and within every limit, nothing else to decide
-                    self.counters.solves += 1
-                    self.counters.fast += 1
+                    counters = self.counters
+                    counters.solves += 1
+                    counters.fast += 1
                     self.last_result = result
                     return self._good(x), result, False
         if result is None:

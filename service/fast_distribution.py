@@ -135,10 +135,41 @@ class FastDistribution:
         self._compiled = Compiled(self.function, tail=np.concatenate([np.asarray(q_diag, dtype=float),
                                                                       np.asarray(capacity, dtype=float)]))
         self._x_size = 6 * n
+        self._run, self._out = self._compiled.run, self._compiled.outputs[0]
+        # the parts are copied into the bound input through a memoryview of it: a slice assignment is a
+        # memcpy (0.25 us a part, measured), where np.concatenate(out=) costs 2 us whatever the parts
+        self._input = memoryview(self._compiled.head)
+        ends = np.cumsum([3, 6, 4 * (n - 1)] + [ARM_STATE_SIZE] * n)
+        self._slots = [slice(int(a), int(b)) for a, b in zip(np.r_[0, ends[:-1]], ends)]
 
     def __call__(self, states: list[ArmState], center: np.ndarray, wrench_target: np.ndarray,
                  internal_target: np.ndarray) -> tuple[np.ndarray, bool, float, float]:
-        """(x (6N, a fresh array), within every limit, |W x - F_o^d| [N, N m], |A_int x - t| [N, N m])."""
-        out = self._compiled.evaluate_parts([center, wrench_target, internal_target, *[s.vector() for s in states]])[0]
-        ok, r_hic, r_int = out[self._x_size :].tolist()
-        return out[: self._x_size].copy(), ok >= 1.0, r_hic, r_int
+        """(x (6N, a fresh array), within every limit, |W x - F_o^d| [N, N m], |A_int x - t| [N, N m]).
+
+        The vectors are float64 of the module's sizes; ValueError names the first that is not."""
+        if len(states) != self.n:
+            raise ValueError(f"fast distribution for {self.n} arms: got {len(states)} states")
+        put, slots = self._input, self._slots
+        try:
+            put[slots[0]], put[slots[1]], put[slots[2]] = center, wrench_target, internal_target
+            for slot, state in zip(slots[3:], states):
+                put[slot] = state.vector()
+        except (ValueError, TypeError) as err:
+            raise ValueError(f"fast distribution for {self.n} arms: {_misfit(states, center, wrench_target, internal_target)}"
+                             ) from err
+        self._run()
+        out, n6 = self._out, self._x_size
+        values = out.tolist()  # the three scalars in one conversion; x copied out of the reused buffer
+        return out[:n6].copy(), values[n6] >= 1.0, values[n6 + 1], values[n6 + 2]
+
+
+def _misfit(states, center, wrench_target, internal_target) -> str:
+    """Which input is not a float64 vector of its size (for the error message)."""
+    n = len(states)
+    named = [("center", center, 3), ("wrench_target", wrench_target, 6), ("internal_target", internal_target, 4 * (n - 1))]
+    named += [(f"states[{k}].vector()", s.vector(), ARM_STATE_SIZE) for k, s in enumerate(states)]
+    for name, value, size in named:
+        a = np.asarray(value)
+        if a.dtype != np.float64 or a.shape != (size,):
+            return f"{name} must be {size} float64 numbers, got shape {a.shape} of {a.dtype}"
+    return "the inputs do not fit"

@@ -56,12 +56,15 @@ class Compiled:
         for i, out in enumerate(self.outputs):
             self._buffer.set_res(i, memoryview(out))
         self._input = np.zeros(self._sizes[0]) if len(self._sizes) == 1 else None
-        self._head = self._input
+        self.head = self._input
+        """The bound input's numbers the caller fills (all but the tail); `run()` then evaluates on them."""
         if tail is not None:
             if self._input is None or not 0 < len(tail) <= self._input.size:
                 raise ValueError(f"{function.name()}: a tail of {len(tail)} numbers needs one input at least as long")
             self._input[self._input.size - len(tail) :] = tail
-            self._head = self._input[: self._input.size - len(tail)]
+            self.head = self._input[: self._input.size - len(tail)]
+        self.run = self._evaluate
+        """Evaluate on the bound input as it is now, into `outputs` (for a caller that fills `head` itself)."""
         self._bind_input()
 
     def _bind_input(self) -> None:
@@ -94,7 +97,7 @@ class Compiled:
         if self._input is None:
             raise ValueError(f"{self.function.name()}: evaluate_parts needs a one-input function, this one has "
                              f"{len(self._sizes)}")
-        np.concatenate(parts, out=self._head)
+        np.concatenate(parts, out=self.head)
         self._evaluate()
         return self.outputs
 
