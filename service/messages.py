@@ -142,9 +142,13 @@ def _codec(name: str):
     compiled = Compiled(native(_codec_function(name)))
     size = compiled.function.nnz_in(0)
 
+    head, out = compiled.head, compiled.outputs[0]
+
     def convert(values: np.ndarray) -> np.ndarray:
         if values.shape != (size,):
             raise ValueError(f"{name}: expected {size} numbers, got shape {values.shape}")
-        return compiled.evaluate_parts([values])[0].copy()
+        head[...] = values  # one input: a copy into it, where concatenate costs 1.3 us
+        compiled.run()  # (compiled, not its run alone: the closure keeps the buffer it evaluates in alive)
+        return out.copy()
 
     return convert

@@ -64,7 +64,8 @@ class Compiled:
             self._input[self._input.size - len(tail) :] = tail
             self.head = self._input[: self._input.size - len(tail)]
         self.run = self._evaluate
-        """Evaluate on the bound input as it is now, into `outputs` (for a caller that fills `head` itself)."""
+        """Evaluate on the bound input as it is now, into `outputs` (for a caller that fills `head` itself);
+        hold this Compiled while calling it: the buffer it evaluates in dies with it (a crash, not an error)."""
         self._bind_input()
 
     def _bind_input(self) -> None:

@@ -68,6 +68,7 @@ class PlantProcess:
         self.frame = self.plant.reset()
         self.meter = LoopMeter()
         self._frame_body = np.zeros(message_floats(Kind.SENSOR_FRAME))
+        self._truth = self.plant.truth_state_row()  # the true state when the current frame went out (record)
         # whole ticks: simulated time summed in floats would give one tick too many or too few
         self.max_ticks = int(round(config.max_seconds / self.plant.config.control_period))
 
@@ -78,6 +79,8 @@ class PlantProcess:
             # the body is the arm's row of readings (q, dq, wrench_sensor) and the contact force
             body[:-1], body[-1] = f.readings[k], f.contact_force
             pub.put(encode_body(Kind.SENSOR_FRAME, f.tick, f.time, k, body), attachment=send_time())
+        if self.config.record is not None:  # the true state now, while the arms compute (12 us off the loop)
+            self._truth = self.plant.truth_state_row()
 
     def on_torques(self, payload: bytes, sent_ns: int | None) -> None:
         msg = self.decoder.decode(payload)
@@ -99,8 +102,8 @@ class PlantProcess:
 
     def step(self) -> None:
         """Record the row of this tick (true state, torques applied) and step one period."""
-        if self.config.record is not None:
-            self.log.add(tick=self.frame.tick, truth=self.plant.truth_row(self.torques))
+        if self.config.record is not None:  # the state taken when this tick's frame went out, and its torques
+            self.log.add(tick=self.frame.tick, truth=np.concatenate((self._truth, self.torques.ravel())))
         self.meter.tick()
         self.frame = self.plant.step(self.torques)
 

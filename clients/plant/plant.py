@@ -225,9 +225,13 @@ class Plant:
     def truth_row(self, torques: np.ndarray) -> np.ndarray:
         """The true state now and the torques about to be applied, as one vector, for a run's log (one numpy
         call a tick, where a TrueState and its columns cost some 45 us); `truth_columns` expands the rows."""
+        return np.concatenate((self.truth_state_row(), np.ravel(torques)))
+
+    def truth_state_row(self) -> np.ndarray:
+        """`truth_row` without its torques: for a caller that takes the state while it waits for them."""
         d, box, dof = self.data, self._box_body, self._box_dof
         return np.concatenate((d.xpos[box], d.xmat[box], d.qvel[dof : dof + 6], d.qpos[self._q_flat],
-                               self._raw[:, 2 * self.dof :].ravel(), (self._wall_force,), np.ravel(torques)))
+                               self._raw[:, 2 * self.dof :].ravel(), (self._wall_force,)))
 
     def truth_columns(self, rows: np.ndarray) -> dict[str, np.ndarray]:
         """Rows of `truth_row` (ticks x width) as the log's columns: true_position [m], true_rotation (3x3),
