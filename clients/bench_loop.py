@@ -8,7 +8,8 @@
 - distributed (lockstep): the real cell on four processes, cycles per second
   at the plant and each process's CPU time per cycle, beside the bare ring
   (clients/bench_ring.py: the same processes, keys and message sizes, no
-  computation) run in the same benchmark;
+  computation) run in the same benchmark, and the processes' own work
+  (node_work: their message handling in one process, no Zenoh);
 - real time: the cell stepping at 1 kHz of wall time for a given time: the
   share of late cycles, latency per hop, safe-hold trips.
 """
@@ -55,6 +56,69 @@ def in_process_rate(task: TaskConfig = SHORT) -> dict:
         cycles += 1
     wall = time.perf_counter() - start
     return {"cycles": cycles, "wall_s": wall, "cycles_per_s": cycles / wall}
+
+
+class _Captured:
+    """A publisher that keeps what is put on it (node_work's stand-in for Zenoh)."""
+
+    def __init__(self):
+        self.sent: list[bytes] = []
+
+    def put(self, payload: bytes, attachment=None) -> None:
+        self.sent.append(payload)
+
+
+def node_work(task: TaskConfig = SHORT) -> dict:
+    """The four processes' own work per lockstep cycle [us of wall time], all in this one process with no
+    Zenoh: every message encoded, decoded and handled by the nodes' own code (the plant recording, as in the
+    distributed run). Beside the distributed run's CPU per cycle, what is left over is the transport and
+    what four processes on two cores cost each other (caches evicted between messages)."""
+    from clients.plant.node import PlantNodeConfig, PlantProcess
+    from clients.robot.node import RobotNodeConfig, RobotProcess
+    from service.node import ServeConfig, ServiceProcess
+    from service.protocol import Kind, encode_body
+
+    with tempfile.TemporaryDirectory() as folder:
+        plant = PlantProcess(PlantNodeConfig(task=task, record=Path(folder)))
+        robots = [RobotProcess(RobotNodeConfig(task=task, arm=a)) for a in plant.arms]
+        service = ServiceProcess(ServeConfig(task=task, autostart=True, record=Path(folder)))
+        frames, setpoints = [_Captured() for _ in robots], [_Captured() for _ in robots]
+        clock = time.perf_counter_ns
+        spent = {"plant": [], **{f"robot/{a}": [] for a in plant.arms}, "service": []}
+        while not service.service.done:
+            a = clock()
+            plant.publish_frame(frames)
+            t_plant = clock() - a
+            states, torques, t_robot = [], [], []
+            for k, robot in enumerate(robots):
+                a = clock()
+                state, _ = robot.on_sensors(frames[k].sent.pop(), None)
+                states.append(encode_body(Kind.ARM_STATE, robot.tick, robot.time, k, state.wire_body()))
+                t_robot.append(clock() - a)
+            a = clock()
+            for message in states:
+                service.on_state(message, None)
+            service.cycle(setpoints)
+            t_service = clock() - a
+            if service.service.done:
+                break
+            for k, robot in enumerate(robots):
+                a = clock()
+                tau = robot.on_setpoint(setpoints[k].sent.pop(), None)
+                torques.append(encode_body(Kind.TORQUE_COMMAND, robot.tick, robot.time, k, tau))
+                t_robot[k] += clock() - a
+            a = clock()
+            for message in torques:
+                plant.on_torques(message, None)
+            if not plant.complete():
+                raise RuntimeError(f"node work: the plant lacks torques at tick {plant.frame.tick}")
+            plant.step()
+            spent["plant"].append(t_plant + clock() - a)
+            for arm, t in zip(plant.arms, t_robot):
+                spent[f"robot/{arm}"].append(t)
+            spent["service"].append(t_service)
+    return {"cycles": len(spent["plant"]),
+            "median_us_per_cycle": {role: float(np.median(ns)) / 1e3 for role, ns in spent.items()}}
 
 
 def _ring_grasps(n: int, box: BoxSpec) -> list[np.ndarray]:
@@ -224,6 +288,8 @@ def bench_loop(distributed: bool = False, realtime_seconds: float = 0.0, ring_cy
     if distributed:
         say("bare Zenoh ring")
         report["ring"] = bare_ring(ring_cycles)
+        say("the processes' own work in one process")
+        report["node_work"] = node_work()
         say("lockstep on four processes")
         report["distributed"] = distributed_rate(progress=lambda t, phase: say(f"lockstep: t = {t:.2f} s, {phase}"))
         ratio = report["ring"]["cycles_per_s"] / report["distributed"]["cycles_per_s"]

@@ -361,8 +361,9 @@ def bench_loop_cmd(
         table.add_row("bare ring [cycles/s]", f"{report['ring']['cycles_per_s']:.0f}",
                       f"ring / loop <= {goals['ring_ratio_max']:g} (is {report['ring_over_distributed']:.2f})",
                       str(met["ring_ratio_max"]))
+        own = report["node_work"]["median_us_per_cycle"]
         for role, cpu in d["cpu_us_per_cycle"].items():
-            table.add_row(f"CPU per cycle, {role} [us]", f"{cpu:.0f}", "", "")
+            table.add_row(f"CPU per cycle, {role} [us]", f"{cpu:.0f} (own work alone: {own[role]:.0f})", "", "")
     if realtime:
         r = report["realtime"]
         table.add_row(f"real time {realtime:g} s: late share", f"{100 * r['late_share']:.2f} %",

@@ -2,9 +2,10 @@
 
 import pytest
 
-from clients.bench_loop import _ring_grasps, bare_ring, service_scaling
+from clients.bench_loop import _ring_grasps, bare_ring, in_process_rate, node_work, service_scaling
 from models.box import BoxSpec
 from models.grasp import grasp_matrix
+from service.task import Phases, RectanglePath, TaskConfig
 
 
 def test_generated_grasps_ring_the_box_and_push_inward():
@@ -24,6 +25,16 @@ def test_service_scaling_runs_every_arm_count_on_the_real_cycle():
     for r in report:
         assert 0.0 < r["median_us"] <= r["p99_us"]
         assert r["qp_fast_path_share"] > 0.0
+
+
+def test_node_work_runs_the_whole_task_through_the_nodes_messages():
+    task = TaskConfig(name="tiny", path=RectanglePath(width=0.01, height=0.01),
+                      phases=Phases(hold=0.02, squeeze=0.05, settle=0.02, final_hold=0.02))
+    report = node_work(task)
+    # as many cycles as the in-process loop (within the one whose setpoints the finished task withholds)
+    assert abs(report["cycles"] - in_process_rate(task)["cycles"]) <= 1
+    assert set(report["median_us_per_cycle"]) == {"plant", "robot/sv3x", "robot/up6", "service"}
+    assert all(t > 0.0 for t in report["median_us_per_cycle"].values())
 
 
 @pytest.mark.multiprocess
