@@ -9,9 +9,9 @@ Presence is a liveliness token per process under tandem/<cell>/alive/.
 
 from __future__ import annotations
 
+import collections
 import json
 import os
-import queue
 import struct
 import threading
 import time
@@ -91,14 +91,30 @@ def open_session(endpoints: Endpoints) -> zenoh.Session:
 
 
 class Inbox:
-    """What a process receives, in arrival order: (tag, payload bytes, send time [ns] or None) or (tag, query)."""
+    """What a process receives, in arrival order: (tag, payload bytes, send time [ns] or None) or (tag, query).
+
+    A deque and a lock that stands for "there may be something": queue.SimpleQueue is not used because in
+    CPython 3.11 its get(timeout=...) can wait for the next put instead of its timeout, when the lock was
+    already free and the deadline passes within the call (measured: a real-time plant stalled in it for
+    seconds); a threading.Lock's timed acquire checks its deadline.
+    """
 
     def __init__(self):
-        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._items: collections.deque = collections.deque()
+        self._maybe = threading.Lock()  # free when an item may be waiting
+        self._maybe.acquire()
+
+    def _put(self, item: tuple) -> None:
+        self._items.append(item)
+        if self._maybe.locked():
+            try:
+                self._maybe.release()
+            except RuntimeError:  # another thread freed it in between
+                pass
 
     def samples(self, tag: str) -> zenoh.handlers.Callback:
         """A subscriber handler putting (tag, payload, send_ns) into the inbox, from Zenoh's thread."""
-        put = self._queue.put
+        put = self._put
 
         def on_sample(sample: zenoh.Sample) -> None:
             attachment = sample.attachment
@@ -111,19 +127,28 @@ class Inbox:
 
     def queries(self, tag: str) -> zenoh.handlers.Callback:
         """A queryable handler putting (tag, query, None) into the inbox; the main thread replies."""
-        put = self._queue.put
+        put = self._put
         return zenoh.handlers.Callback(lambda query: put((tag, query, None)), indirect=False)
 
     def put(self, tag: str, item=None) -> None:
         """Wake the main thread with a message of our own (a signal, say)."""
-        self._queue.put((tag, item, None))
+        self._put((tag, item, None))
 
     def get(self, timeout: float | None) -> tuple | None:
-        """The next item, or None after `timeout` [s]."""
-        try:
-            return self._queue.get(timeout=timeout)
-        except queue.Empty:
-            return None
+        """The next item, or None after `timeout` [s] (None: wait as long as it takes)."""
+        items = self._items
+        if items:
+            return items.popleft()
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            if deadline is None:
+                self._maybe.acquire()
+            else:
+                left = deadline - time.monotonic()
+                if left <= 0.0 or not self._maybe.acquire(timeout=left):
+                    return items.popleft() if items else None
+            if items:  # else the lock was freed for an item taken already: wait again
+                return items.popleft()
 
 
 def send_time() -> bytes:

@@ -1,0 +1,58 @@
+"""The process inbox: arrival order, wake-ups from other threads, and timeouts that hold whatever came before."""
+
+import threading
+import time
+
+from service.transport import Inbox
+
+
+def test_items_come_out_in_arrival_order_and_an_empty_inbox_answers_none():
+    inbox = Inbox()
+    for k in range(5):
+        inbox.put("m", k)
+    assert [inbox.get(timeout=0.0)[1] for _ in range(5)] == list(range(5))
+    assert inbox.get(timeout=0.0) is None
+
+
+def test_a_put_from_another_thread_wakes_a_waiting_get():
+    inbox = Inbox()
+    timer = threading.Timer(0.05, inbox.put, args=("late", 1))
+    start = time.monotonic()
+    timer.start()
+    item = inbox.get(timeout=5.0)
+    waited = time.monotonic() - start
+    timer.join()
+    assert item == ("late", 1, None)
+    assert 0.04 < waited < 1.0
+
+
+def test_a_timeout_holds_after_an_item_was_taken_while_the_inbox_was_signalled():
+    """A put frees the inbox's lock; the item may be taken without it, which leaves the lock free on an empty
+    inbox. The next get must then wait its whole timeout, neither return at once nor wait for the next put
+    (here 0.5 s later). queue.SimpleQueue on CPython 3.11 can wait for that put when the deadline passes
+    inside its call: with the two cores kept busy, 1 in 14611 rounds of a 1 us wait (never in 14451 rounds
+    of this inbox)."""
+    inbox = Inbox()
+    for _ in range(3):
+        waker = threading.Timer(0.01, inbox.put, args=("first",))
+        waker.start()
+        assert inbox.get(timeout=2.0)[0] == "first"  # the put freed the lock and this get took it back
+        inbox.put("second")  # frees the lock again ...
+        assert inbox.get(timeout=0.0)[0] == "second"  # ... and the item is taken without it
+        rescue = threading.Timer(0.5, inbox.put, args=("rescue",))
+        rescue.start()
+        start = time.monotonic()
+        item = inbox.get(timeout=0.05)
+        waited = time.monotonic() - start
+        rescue.cancel()
+        waker.join()
+        rescue.join()
+        assert item is None
+        assert 0.04 < waited < 0.3
+
+
+def test_a_timeout_is_kept_when_nothing_comes():
+    inbox = Inbox()
+    start = time.monotonic()
+    assert inbox.get(timeout=0.05) is None
+    assert 0.04 < time.monotonic() - start < 1.0
