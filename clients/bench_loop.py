@@ -30,7 +30,7 @@ from clients.runner import InProcessCell, plant_config_for
 from models.box import BoxSpec
 from service.coordinator import CoordinationService
 from service.messages import ArmState
-from service.task import Phases, RectanglePath, TaskConfig, WaypointPath
+from service.task import Phases, RectanglePath, TaskConfig, WaypointPath, for_realtime
 
 GOALS = {"in_process_cycles_per_s": 5000.0, "distributed_cycles_per_s": 1000.0, "ring_ratio_max": 2.0,
          "late_share_max": 0.001}
@@ -236,6 +236,7 @@ def realtime_run(seconds: float, progress=None) -> dict:
     while _duration(task) < seconds + 1.0 and laps < 20:
         laps += 1
         task = TaskConfig(name="realtime", path=RectanglePath(laps=laps))
+    task, _ = for_realtime(task)  # the gain that tolerates the setpoints' delay
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
         cell = DistributedCell(task, folder, mode="realtime", extra={"plant": ["--max-seconds", str(seconds)]})
@@ -251,7 +252,9 @@ def realtime_run(seconds: float, progress=None) -> dict:
     plant = reports["plant"]
     ticks = max(1, plant["tick"])
     late = sum(plant["late"].values())
-    holds = [role for role, r in reports.items() if role.startswith("robot/") and r.get("safe_hold")]
+    # a trip is a hold that began while frames kept coming; every robot holds once the plant has stopped
+    holds = [role for role, r in reports.items() if role.startswith("robot/") and r.get("hold_tick") is not None
+             and r["hold_tick"] < r["tick"]]
     return {
         "seconds": seconds, "ticks": plant["tick"], "late": plant["late"], "overruns": plant["overruns"],
         "late_share": late / (ticks * len(plant["late"])), "safe_hold_trips": holds,

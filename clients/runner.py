@@ -85,7 +85,12 @@ def build_robot(task: TaskConfig, cell: Cell, index: int, period: float) -> Robo
 class InProcessCell:
     """The whole system in one process: build it, then `run()`."""
 
-    def __init__(self, task: TaskConfig, plant_config: PlantConfig):
+    def __init__(self, task: TaskConfig, plant_config: PlantConfig, setpoint_delay: int = 0):
+        """setpoint_delay: ticks between a setpoint and the torques that apply it (real time over Zenoh has
+        one or more: each robot answers a frame at once with the newest setpoint), to study it in process."""
+        if not 0 <= setpoint_delay <= 100:
+            raise ValueError(f"setpoint_delay must be 0-100 ticks, got {setpoint_delay}")
+        self.setpoint_delay = setpoint_delay
         self.task = task
         self.plant = Plant(plant_config)
         cell = self.plant.cell
@@ -105,9 +110,12 @@ class InProcessCell:
         log = RunLog()
         total = service.supervisor.total
         cycles = 0
+        pending: list = []  # the setpoints of the last setpoint_delay + 1 cycles, oldest first
         while not service.done and frame.time < max_seconds:
             setpoints, rec = service.cycle(states)
-            torques = np.array([r.command(sp) for r, sp in zip(robots, setpoints)])
+            pending.append(setpoints)
+            applied = pending.pop(0) if len(pending) > self.setpoint_delay else pending[0]
+            torques = np.array([r.command(sp) for r, sp in zip(robots, applied)])
             log.add(t=frame.time, **rec.columns(), truth=plant.truth_row(torques))
             frame = plant.step(torques)
             states = [r.state(frame) for r in robots]

@@ -119,6 +119,24 @@ class Gains(_Strict):
     velocity_cutoff: float = Field(default=35.0, ge=0.0, le=500.0)
 
 
+REALTIME_INTERNAL_KI = 400.0
+"""[1/s] the internal-force integral gain for a cell whose setpoints are applied one tick late or more (real
+time over Zenoh: each robot answers a frame at once with the newest setpoint). Measured in process with the
+setpoints delayed (tests/clients/test_closed_loop.py, docs/performance.md): the default 1300 /s passes the
+internal-force limit with one tick of delay; 400 /s stays stable with a steady delay of up to 3 ticks."""
+
+
+def for_realtime(task: "TaskConfig") -> tuple["TaskConfig", str | None]:
+    """The task with its internal-force integral gain at most REALTIME_INTERNAL_KI, and a line saying so
+    (None when the task's gain was already within it)."""
+    ki = task.gains.internal_ki
+    if ki <= REALTIME_INTERNAL_KI:
+        return task, None
+    gains = task.gains.model_copy(update={"internal_ki": REALTIME_INTERNAL_KI})
+    return (task.model_copy(update={"gains": gains}),
+            f"real time: internal_ki {ki:g} -> {REALTIME_INTERNAL_KI:g} /s (setpoints apply a tick late or more)")
+
+
 class TaskConfig(_Strict):
     """A task of the cooperation layer."""
 

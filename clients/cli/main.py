@@ -451,6 +451,12 @@ def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: 
     if mode not in ("lockstep", "realtime"):
         fail(f"mode must be lockstep or realtime, got {mode!r}")
     config = _task(task)
+    if mode == "realtime":
+        from service.task import for_realtime
+
+        config, note = for_realtime(config)
+        if note is not None and not as_json:
+            console.print(note)
     name = f"{config.name}-distributed-{time.strftime('%Y%m%d-%H%M%S')}"
     folder = Path(out) / name
     try:

@@ -69,6 +69,7 @@ class RobotProcess:
         self.silent_since: float | None = None  # wall time since which a setpoint is awaited
         self.hold: ArmSetpoint | None = None
         self.hold_reason: str | None = None
+        self.hold_tick: int | None = None  # the frame on which the hold began
         self.last_wrench = np.zeros(6)
         self.late = 0
         self.commands = 0
@@ -128,7 +129,7 @@ class RobotProcess:
         if self.hold is None:
             arm = self.controller.model
             self.hold = ArmSetpoint(arm.pose.copy(), np.zeros(6), np.zeros(6), self.last_wrench.copy())
-            self.hold_reason = reason
+            self.hold_reason, self.hold_tick = reason, self.tick
         self.silent_since = None
         if 0 <= self.tick and self.answered < self.tick:
             return self._answer(self.hold)
@@ -143,7 +144,7 @@ class RobotProcess:
         return {
             "role": f"robot/{self.config.arm}", "pid": os.getpid(), "cpu_s": time.process_time(), "arm": self.config.arm, "tick": self.tick,
             "commands": self.commands, "late_setpoints": self.late, "safe_hold": self.hold is not None,
-            "hold_reason": self.hold_reason, "torque_saturated_cycles": self.controller.saturated,
+            "hold_reason": self.hold_reason, "hold_tick": self.hold_tick, "torque_saturated_cycles": self.controller.saturated,
             "refused": dict(self.sensors.refused + self.setpoints.refused),
             "loop": self.meter.report(),
             "mode": self.config.mode,
@@ -202,11 +203,11 @@ def main(config: RobotNodeConfig, ready=None) -> int:
                 tag, payload, sent = item
                 if tag == "sensors":
                     state, torques = proc.on_sensors(payload, sent)
+                    if torques is not None:  # first: the plant's tick waits for them, the service does not
+                        send_torques(torques)
                     if state is not None:
                         state_pub.put(encode_body(Kind.ARM_STATE, proc.tick, proc.time, k, state.wire_body()),
                                       attachment=send_time())
-                    if torques is not None:
-                        send_torques(torques)
                 elif tag == "setpoint":
                     torques = proc.on_setpoint(payload, sent)
                     if torques is not None:

@@ -73,3 +73,21 @@ def test_supervisor_stops_safely_and_holds_the_box():
     np.testing.assert_allclose(log["squeeze_desired"][stopped], at_stop)
     np.testing.assert_allclose(log["squeeze_true"][stopped][100:], at_stop, atol=0.5)
     assert np.all(np.isfinite(log["torques"]))
+
+
+def test_setpoints_applied_late_need_the_real_time_gain():
+    """Real time applies each setpoint a tick late or more: the default internal-force gain does not survive
+    one tick, REALTIME_INTERNAL_KI survives three, and for_realtime lowers a task's gain to it."""
+    from service.task import REALTIME_INTERNAL_KI, for_realtime
+
+    task = TaskConfig(path=RectanglePath(width=0.06, height=0.04))
+    late = InProcessCell(task, plant_config_for(task), setpoint_delay=1).run()
+    assert late.stop_reason is not None and "internal force" in late.stop_reason
+    tolerant, note = for_realtime(task)
+    assert tolerant.gains.internal_ki == REALTIME_INTERNAL_KI and "1300 -> 400" in note
+    assert for_realtime(tolerant) == (tolerant, None)
+    result = InProcessCell(tolerant, plant_config_for(tolerant), setpoint_delay=3).run()
+    assert result.stop_reason is None
+    assert summarize(result, None)["internal_force_error_N"]["max"] <= 2.5
+    with pytest.raises(ValueError, match="setpoint_delay"):
+        InProcessCell(task, plant_config_for(task), setpoint_delay=-1)
