@@ -25,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from clients.distributed import DistributedCell, follow, free_ports
+from clients.distributed import DistributedCell, follow, free_ports, merge_records
+from clients.report import summarize
 from clients.runner import InProcessCell, plant_config_for
 from models.box import BoxSpec
 from service.coordinator import CoordinationService
@@ -229,8 +230,9 @@ def _hops(reports: dict) -> dict:
     return {k: v for k, v in hops.items() if v is not None}
 
 
-def realtime_run(seconds: float, progress=None) -> dict:
-    """The cell at 1 kHz of wall time for `seconds`: late share, latency per hop, safe-hold trips."""
+def realtime_run(seconds: float, progress=None, rt_priority: int | None = None) -> dict:
+    """The cell at 1 kHz of wall time for `seconds`: late share, latency per hop, safe-hold trips.
+    rt_priority: the plant and robot controllers under SCHED_FIFO at this priority (None: ordinary)."""
     laps = 1
     task = TaskConfig(name="realtime", path=RectanglePath(laps=laps))
     while _duration(task) < seconds + 1.0 and laps < 20:
@@ -239,7 +241,8 @@ def realtime_run(seconds: float, progress=None) -> dict:
     task, _ = for_realtime(task)  # the gain that tolerates the setpoints' delay
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
-        cell = DistributedCell(task, folder, mode="realtime", extra={"plant": ["--max-seconds", str(seconds)]})
+        cell = DistributedCell(task, folder, mode="realtime", extra={"plant": ["--max-seconds", str(seconds)]},
+                               rt_priority=rt_priority)
         with cell:
             plant = cell.children["plant"].process
             deadline = time.monotonic() + seconds + 120.0
@@ -249,6 +252,7 @@ def realtime_run(seconds: float, progress=None) -> dict:
                     progress(f"real time, {seconds:g} s")
             cell.stop()
         reports = _process_reports(folder)
+        summary = summarize(merge_records(folder, task), None)  # the true errors at the ticks the service cycled
     plant = reports["plant"]
     ticks = max(1, plant["tick"])
     late = sum(plant["late"].values())
@@ -256,10 +260,14 @@ def realtime_run(seconds: float, progress=None) -> dict:
     holds = [role for role, r in reports.items() if role.startswith("robot/") and r.get("hold_tick") is not None
              and r["hold_tick"] < r["tick"]]
     return {
-        "seconds": seconds, "ticks": plant["tick"], "late": plant["late"], "overruns": plant["overruns"],
+        "seconds": seconds, "rt_priority": rt_priority, "ticks": plant["tick"], "late": plant["late"], "overruns": plant["overruns"],
         "late_share": late / (ticks * len(plant["late"])), "safe_hold_trips": holds,
         "loop_latency_us": plant.get("loop_latency_us"), "hop_latency_us": _hops(reports),
         "stop_reason": reports["service"].get("stop_reason"),
+        "service_cycles": reports["service"]["cycles"],
+        "setpoint_age_ticks": {role: r.get("setpoint_age_ticks") for role, r in reports.items() if role.startswith("robot/")},
+        "internal_force_error_N": summary["internal_force_error_N"],
+        "position_error_mm": summary["position_error_mm"],
     }
 
 
@@ -275,7 +283,7 @@ def _duration(task: TaskConfig) -> float:
 
 
 def bench_loop(distributed: bool = False, realtime_seconds: float = 0.0, ring_cycles: int = 5000,
-               progress=None) -> dict:
+               progress=None, rt_priority: int | None = None) -> dict:
     """The loop benchmark's report (see the module's docstring); every figure measured in this one call."""
     say = progress or (lambda _msg: None)
     say("in-process loop")
@@ -301,7 +309,7 @@ def bench_loop(distributed: bool = False, realtime_seconds: float = 0.0, ring_cy
         met["ring_ratio_max"] = ratio <= GOALS["ring_ratio_max"]
     if realtime_seconds > 0:
         say(f"real time for {realtime_seconds:g} s")
-        report["realtime"] = realtime_run(realtime_seconds, progress=say)
+        report["realtime"] = realtime_run(realtime_seconds, progress=say, rt_priority=rt_priority)
         met["late_share_max"] = report["realtime"]["late_share"] <= GOALS["late_share_max"]
     report["goals_met"] = met
     return report

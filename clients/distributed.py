@@ -81,8 +81,10 @@ class DistributedCell:
 
     def __init__(self, task: TaskConfig, folder: Path, cell: str = "cell", mode: str = "lockstep",
                  noise: bool = True, mismatch: bool = True, seed: int = 0, autostart: bool = True,
-                 extra: dict[str, list[str]] | None = None, router: str | None = None):
-        """router: a Zenoh router's endpoint that every process connects to instead of the loopback mesh."""
+                 extra: dict[str, list[str]] | None = None, router: str | None = None, rt_priority: int | None = None):
+        """router: a Zenoh router's endpoint that every process connects to instead of the loopback mesh;
+        rt_priority: SCHED_FIFO priority of the plant and the robot controllers (the service stays ordinary:
+        in real time its rate may give, the arms' may not)."""
         self.task = task
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -102,6 +104,9 @@ class DistributedCell:
             **{f"robot/{a}": ["robot", a, *common, "--mode", mode,
                               "--hold-after", "1.0" if mode == "lockstep" else "0.1"] for a in self.arms},
         }
+        if rt_priority is not None:
+            for role in ("plant", *(f"robot/{a}" for a in self.arms)):
+                args[role] += ["--rt-priority", str(rt_priority)]
         for role, more in (extra or {}).items():
             args[role] = args[role] + more
         def wiring(role: str) -> list[str]:
@@ -227,9 +232,10 @@ def merge_records(folder: Path, task: TaskConfig) -> RunResult:
 
 def run_distributed(task: TaskConfig, folder: Path, mode: str = "lockstep", noise: bool = True,
                     mismatch: bool = True, seed: int = 0, timeout: float = 1800.0,
-                    progress: Callable[[float, str], None] | None = None) -> tuple[RunResult, dict]:
+                    progress: Callable[[float, str], None] | None = None,
+                    rt_priority: int | None = None) -> tuple[RunResult, dict]:
     """Run `task` on four processes; the merged result and the processes' own reports (exit codes, counters)."""
-    cell = DistributedCell(task, folder, mode=mode, noise=noise, mismatch=mismatch, seed=seed)
+    cell = DistributedCell(task, folder, mode=mode, noise=noise, mismatch=mismatch, seed=seed, rt_priority=rt_priority)
     started = time.monotonic()
     with cell:
         with cell.session() as session:

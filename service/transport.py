@@ -151,6 +151,24 @@ class Inbox:
                 return items.popleft()
 
 
+def realtime_priority(priority: int | None) -> None:
+    """Run this thread, and every thread it starts from now on (Zenoh's among them), under SCHED_FIFO at
+    `priority` (1-99): the arm loops run before any ordinary process on the machine. None: as it is.
+
+    Call it after the process's native code is built (a compiler would inherit it) and before its Zenoh
+    session opens. ConfigError when the priority is out of range or the process may not raise it.
+    """
+    if priority is None:
+        return
+    if not 1 <= priority <= 99:
+        raise ConfigError(f"rt_priority must be 1-99, got {priority}")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except PermissionError as err:
+        raise ConfigError("--rt-priority needs CAP_SYS_NICE: run as root, give the interpreter the capability "
+                          "(setcap cap_sys_nice+ep), or raise the rtprio limit (/etc/security/limits.conf)") from err
+
+
 def send_time() -> bytes:
     """The attachment stamping a message with now (CLOCK_MONOTONIC [ns])."""
     return SEND_TIME.pack(time.monotonic_ns())

@@ -329,6 +329,9 @@ def bench_loop_cmd(
     = False,
     realtime: Annotated[float, typer.Option(help="also real time at 1 kHz for this long [s] (0: not)", min=0.0,
                                             max=600.0)] = 0.0,
+    rt_priority: Annotated[int | None, typer.Option(
+        help="real time: SCHED_FIFO priority 1-99 of the plant and robot controllers (needs CAP_SYS_NICE)",
+        min=1, max=99)] = None,
 ) -> None:
     """The closed loop's rate: in process, the service for N arms, and over Zenoh (lockstep, real time)."""
     from pathlib import Path
@@ -338,7 +341,7 @@ def bench_loop_cmd(
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
     with console.status("in-process loop...") as status:
-        report = bench_loop(distributed, realtime, progress=status.update)
+        report = bench_loop(distributed, realtime, progress=status.update, rt_priority=rt_priority)
     (folder / "loop.json").write_text(json.dumps(report, indent=2))
     plot_loop(report, str(folder / "loop.png"))
     if as_json:
@@ -366,7 +369,8 @@ def bench_loop_cmd(
             table.add_row(f"CPU per cycle, {role} [us]", f"{cpu:.0f} (own work alone: {own[role]:.0f})", "", "")
     if realtime:
         r = report["realtime"]
-        table.add_row(f"real time {realtime:g} s: late share", f"{100 * r['late_share']:.2f} %",
+        table.add_row(f"real time {realtime:g} s" + (f" (SCHED_FIFO {rt_priority})" if rt_priority else "")
+                      + ": late share", f"{100 * r['late_share']:.2f} %",
                       f"<= {100 * goals['late_share_max']:.1f} %", str(met["late_share_max"]))
         table.add_row("real time: safe-hold trips", ", ".join(r["safe_hold_trips"]) or "none", "none", "")
     console.print(table)
@@ -407,13 +411,16 @@ def run_cmd(
     distributed: Annotated[bool, typer.Option(help="plant, robot controllers and service as separate processes "
                                                    "over Zenoh (loopback, no router)")] = False,
     mode: Annotated[str, typer.Option(help="distributed only: lockstep or realtime")] = "lockstep",
+    rt_priority: Annotated[int | None, typer.Option(
+        help="distributed only: SCHED_FIFO priority 1-99 of the plant and robot controllers (needs CAP_SYS_NICE)",
+        min=1, max=99)] = None,
 ) -> None:
     """Run a task on the simulated cell, in one process or as four over Zenoh; write the run folder."""
     if task == "hold":
         _run_hold(seconds, noise, as_json)
         return
     if distributed:
-        _run_distributed(task, as_json, out, noise, mismatch, seed, mode)
+        _run_distributed(task, as_json, out, noise, mismatch, seed, mode, rt_priority)
         return
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -441,7 +448,8 @@ def run_cmd(
         print_summary(summary)
 
 
-def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: bool, seed: int, mode: str) -> None:
+def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: bool, seed: int, mode: str,
+                     rt_priority: int | None = None) -> None:
     import time
     from pathlib import Path
 
@@ -461,12 +469,14 @@ def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: 
     folder = Path(out) / name
     try:
         if as_json:
-            result, processes = run_distributed(config, folder / "processes", mode, noise, mismatch, seed)
+            result, processes = run_distributed(config, folder / "processes", mode, noise, mismatch, seed,
+                                                rt_priority=rt_priority)
         else:
             with console.status(f"task {config.name} on four processes ({mode})...") as status:
                 result, processes = run_distributed(
                     config, folder / "processes", mode, noise, mismatch, seed,
-                    progress=lambda t, phase: status.update(f"task {config.name}, {mode}: t = {t:.2f} s, {phase}"))
+                    progress=lambda t, phase: status.update(f"task {config.name}, {mode}: t = {t:.2f} s, {phase}"),
+                    rt_priority=rt_priority)
     except LaunchError as err:
         fail(str(err))
     except KeyboardInterrupt:

@@ -63,6 +63,11 @@ def _task(name: str):
         _fail(str(err))
 
 
+RtPriority = Annotated[int | None, typer.Option(
+    help="SCHED_FIFO priority 1-99 of the process and its threads (needs CAP_SYS_NICE); default: ordinary",
+    min=1, max=99)]
+
+
 def _run_process(main, config) -> None:
     from models.errors import TandemError
 
@@ -89,7 +94,7 @@ def register(app: typer.Typer) -> None:
                                                 min=0.001, max=60.0)] = 2.0,
         startup_timeout: Annotated[float, typer.Option(help="[s] to wait for the other processes", min=0.1)] = 60.0,
         max_seconds: Annotated[float, typer.Option(help="[s] of simulated time, then exit", min=0.001)] = 600.0,
-        record: Record = None,
+        record: Record = None, rt_priority: RtPriority = None,
     ) -> None:
         """The simulated cell (MuJoCo): sensor frames out, torques in."""
         from clients.plant.node import PlantNodeConfig, main
@@ -100,7 +105,7 @@ def register(app: typer.Typer) -> None:
             task=_task(task), cell=cell, endpoints=endpoints(listen, connect, multicast, lowlatency=lowlatency),
             mode=mode, noise=noise,
             mismatch=mismatch, seed=seed, deadline=deadline, startup_timeout=startup_timeout, record=record,
-            max_seconds=max_seconds))
+            max_seconds=max_seconds, rt_priority=rt_priority))
 
     @app.command("robot")
     def robot_cmd(
@@ -111,7 +116,7 @@ def register(app: typer.Typer) -> None:
                                                   min=0.002, max=60.0)] = 1.0,
         mode: Annotated[str, typer.Option(help="lockstep (answer each setpoint) or realtime (answer each sensor "
                                                "frame with the newest setpoint)")] = "lockstep",
-        record: Record = None,
+        record: Record = None, rt_priority: RtPriority = None,
     ) -> None:
         """One arm's controller (eqs. 14-15): sensor frames and setpoints in, arm state and torques out."""
         from clients.robot.node import RobotNodeConfig, main
@@ -125,7 +130,7 @@ def register(app: typer.Typer) -> None:
         _run_process(main, RobotNodeConfig(task=config, arm=arm, cell=cell,
                                            endpoints=endpoints(listen, connect, multicast, lowlatency=lowlatency),
                                            hold_after=hold_after,
-                                           record=record, mode=mode))
+                                           record=record, mode=mode, rt_priority=rt_priority))
 
     @app.command("serve")
     def serve_cmd(

@@ -26,7 +26,8 @@ from service.protocol import Decoder, Kind, encode_body, key, message_floats, qu
 from service.run_log import RunLog
 from service.task import TaskConfig
 from service.transport import (
-    Endpoints, Inbox, LoopMeter, Presence, alive_key, latency_stats, open_session, reply_json, send_time, stop_on_signals, wait_for_subscribers,
+    Endpoints, Inbox, LoopMeter, Presence, alive_key, latency_stats, open_session, realtime_priority, reply_json, send_time,
+    stop_on_signals, wait_for_subscribers,
 )
 
 
@@ -45,6 +46,7 @@ class PlantNodeConfig:
     startup_timeout: float = 60.0
     record: Path | None = None
     max_seconds: float = 600.0
+    rt_priority: int | None = None  # SCHED_FIFO priority of the process (realtime_priority), None: ordinary
 
 
 class PlantProcess:
@@ -131,6 +133,7 @@ class PlantProcess:
 def main(config: PlantNodeConfig, ready=None) -> int:
     """Run the plant until SIGTERM/SIGINT or max_seconds of simulated time; 0 on a clean stop."""
     proc = PlantProcess(config)
+    realtime_priority(config.rt_priority)
     inbox = Inbox()
     stop = stop_on_signals(inbox)
     cell = config.cell

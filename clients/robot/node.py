@@ -29,7 +29,9 @@ from models.cell import Cell, CellConfig
 from service.messages import ArmSetpoint, prepare_wire_codecs
 from service.protocol import Decoder, Kind, encode_body, key, query_key
 from service.task import TaskConfig
-from service.transport import Endpoints, Inbox, LoopMeter, alive_key, latency_stats, open_session, reply_json, send_time, stop_on_signals
+from service.transport import (
+    Endpoints, Inbox, LoopMeter, alive_key, latency_stats, open_session, realtime_priority, reply_json, send_time, stop_on_signals,
+)
 
 HOLD_ON_EXIT = 0.2
 """[s] a stopping controller keeps answering sensor frames with safe-hold torques before it exits."""
@@ -47,6 +49,7 @@ class RobotNodeConfig:
     record: Path | None = None
     period: float = 0.001
     mode: Literal["lockstep", "realtime"] = "lockstep"
+    rt_priority: int | None = None  # SCHED_FIFO priority of the process (realtime_priority), None: ordinary
 
 
 class RobotProcess:
@@ -163,6 +166,7 @@ class RobotProcess:
 def main(config: RobotNodeConfig, ready=None) -> int:
     """Run one robot controller until SIGTERM/SIGINT (then a short safe hold); 0 on a clean stop."""
     proc = RobotProcess(config)
+    realtime_priority(config.rt_priority)
     inbox = Inbox()
     stop = stop_on_signals(inbox)
     cell, arm, k = config.cell, config.arm, proc.index

@@ -1,4 +1,4 @@
-"""The process inbox: arrival order, wake-ups from other threads, and timeouts that hold whatever came before."""
+"""The process transport's local parts: the inbox (arrival order, wake-ups, timeouts that hold) and the real-time priority."""
 
 import threading
 import time
@@ -56,3 +56,35 @@ def test_a_timeout_is_kept_when_nothing_comes():
     start = time.monotonic()
     assert inbox.get(timeout=0.05) is None
     assert 0.04 < time.monotonic() - start < 1.0
+
+
+def test_realtime_priority_applies_to_the_thread_and_the_threads_it_starts_or_says_what_it_needs(tmp_path):
+    """In a child process (the test runner's own scheduling is left alone)."""
+    import subprocess
+    import sys
+
+    import pytest
+
+    from models.errors import ConfigError
+    from service.transport import realtime_priority
+
+    realtime_priority(None)  # nothing to do
+    with pytest.raises(ConfigError, match="1-99"):
+        realtime_priority(0)
+    probe = (
+        "import os, threading\n"
+        "from service.transport import realtime_priority\n"
+        "from models.errors import ConfigError\n"
+        "try:\n"
+        "    realtime_priority(3)\n"
+        "except ConfigError as err:\n"
+        "    print('refused', err); raise SystemExit\n"
+        "seen = []\n"
+        "t = threading.Thread(target=lambda: seen.append(os.sched_getscheduler(0))); t.start(); t.join()\n"
+        "print(os.sched_getscheduler(0) == os.SCHED_FIFO, seen == [os.SCHED_FIFO], os.sched_getparam(0).sched_priority)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60).stdout.split()
+    if out[0] == "refused":
+        assert "CAP_SYS_NICE" in " ".join(out)
+    else:
+        assert out == ["True", "True", "3"]
