@@ -29,9 +29,10 @@ from clients.distributed import DistributedCell, follow, free_ports, merge_recor
 from clients.report import summarize
 from clients.runner import InProcessCell, plant_config_for
 from models.box import BoxSpec
+from models.errors import TandemError
 from service.coordinator import CoordinationService
 from service.messages import ArmState
-from service.task import Phases, RectanglePath, TaskConfig, WaypointPath, for_realtime
+from service.task import Phases, RectanglePath, TaskConfig, WaypointPath
 
 GOALS = {"in_process_cycles_per_s": 5000.0, "distributed_cycles_per_s": 1000.0, "ring_ratio_max": 2.0,
          "late_share_max": 0.001}
@@ -238,7 +239,6 @@ def realtime_run(seconds: float, progress=None, rt_priority: int | None = None) 
     while _duration(task) < seconds + 1.0 and laps < 20:
         laps += 1
         task = TaskConfig(name="realtime", path=RectanglePath(laps=laps))
-    task, _ = for_realtime(task)  # the gain that tolerates the setpoints' delay
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
         cell = DistributedCell(task, folder, mode="realtime", extra={"plant": ["--max-seconds", str(seconds)]},
@@ -252,7 +252,10 @@ def realtime_run(seconds: float, progress=None, rt_priority: int | None = None) 
                     progress(f"real time, {seconds:g} s")
             cell.stop()
         reports = _process_reports(folder)
-        summary = summarize(merge_records(folder, task), None)  # the true errors at the ticks the service cycled
+        try:  # the true errors at the ticks the service cycled
+            summary = summarize(merge_records(folder, task), None)
+        except (TandemError, OSError, KeyError, ValueError) as err:
+            summary = {"internal_force_error_N": None, "position_error_mm": None, "error": str(err)}
     plant = reports["plant"]
     ticks = max(1, plant["tick"])
     late = sum(plant["late"].values())
@@ -264,10 +267,12 @@ def realtime_run(seconds: float, progress=None, rt_priority: int | None = None) 
         "late_share": late / (ticks * len(plant["late"])), "safe_hold_trips": holds,
         "loop_latency_us": plant.get("loop_latency_us"), "hop_latency_us": _hops(reports),
         "stop_reason": reports["service"].get("stop_reason"),
+        "hold_reasons": {role: r.get("hold_reason") for role, r in reports.items() if role.startswith("robot/")},
         "service_cycles": reports["service"]["cycles"],
         "setpoint_age_ticks": {role: r.get("setpoint_age_ticks") for role, r in reports.items() if role.startswith("robot/")},
         "internal_force_error_N": summary["internal_force_error_N"],
         "position_error_mm": summary["position_error_mm"],
+        "summary_error": summary.get("error"),
     }
 
 

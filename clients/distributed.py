@@ -100,7 +100,7 @@ class DistributedCell:
         args = {
             "plant": ["plant", *common, "--mode", mode, "--seed", str(seed),
                       *([] if noise else ["--no-noise"]), *([] if mismatch else ["--no-mismatch"])],
-            "service": ["serve", *common, *(["--autostart"] if autostart else [])],
+            "service": ["serve", *common, "--mode", mode, *(["--autostart"] if autostart else [])],
             **{f"robot/{a}": ["robot", a, *common, "--mode", mode,
                               "--hold-after", "1.0" if mode == "lockstep" else "0.1"] for a in self.arms},
         }

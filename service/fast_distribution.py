@@ -96,28 +96,30 @@ def fast_distribution_sx(points: list, center, wrench_target, internal_target, t
 def fast_distribution_function(n: int, margin: float) -> ca.Function:
     """fast_distribution_sx of one packed input vector (the module's layout), Q and the capacities last: the
     function depends on N alone, so one compiled copy serves every distributor of N arms."""
-    size = 3 + 6 + 4 * (n - 1) + ARM_STATE_SIZE * n + 12 * n
-    packed = ca.SX.sym("packed", size)
-    at = 0
-
-    def take(k: int) -> ca.SX:
-        nonlocal at
-        out = packed[at : at + k]
-        at += k
-        return out
-
-    center, wrench_target, internal_target = take(3), take(6), take(4 * (n - 1))
+    layout = _layout(n)
+    head = sum(size for _, size in layout)
+    packed = ca.SX.sym("packed", head + 12 * n)
+    parts, at = {}, 0
+    for name, size in layout:
+        parts[name], at = packed[at : at + size], at + size
+    center, wrench_target, internal_target = parts["center"], parts["wrench_target"], parts["internal_target"]
     points, torque_maps, low, high = [], [], [], []
-    for _ in range(n):
-        arm = take(ARM_STATE_SIZE)
+    for k in range(n):
+        arm = parts[f"states[{k}]"]
         points.append(arm[[3, 7, 11]])  # the pose's last column, row by row
         torque_maps.append(ca.reshape(arm[28:64], 6, 6))  # it arrives column by column
         low.append(arm[64:70])
         high.append(arm[70:76])
-    q_diag, capacity = take(6 * n), take(6 * n)
+    q_diag, capacity = packed[head : head + 6 * n], packed[head + 6 * n :]
     outs = fast_distribution_sx(points, center, wrench_target, internal_target, torque_maps, low, high, q_diag,
                                 capacity, margin)
     return ca.Function("fast_distribution", [packed], [ca.vertcat(*outs)])
+
+
+def _layout(n: int) -> list[tuple[str, int]]:
+    """The packed input's parts ahead of Q and the capacities, in order: (name, how many numbers)."""
+    return [("center", 3), ("wrench_target", 6), ("internal_target", 4 * (n - 1))] + [
+        (f"states[{k}]", ARM_STATE_SIZE) for k in range(n)]
 
 
 @lru_cache(maxsize=16)
@@ -139,14 +141,15 @@ class FastDistribution:
         # the parts are copied into the bound input through a memoryview of it: a slice assignment is a
         # memcpy (0.25 us a part, measured), where np.concatenate(out=) costs 2 us whatever the parts
         self._input = memoryview(self._compiled.head)
-        ends = np.cumsum([3, 6, 4 * (n - 1)] + [ARM_STATE_SIZE] * n)
-        self._slots = [slice(int(a), int(b)) for a, b in zip(np.r_[0, ends[:-1]], ends)]
+        ends = np.cumsum([size for _, size in _layout(n)]).tolist()
+        self._slots = [slice(a, b) for a, b in zip([0, *ends[:-1]], ends)]
 
     def __call__(self, states: list[ArmState], center: np.ndarray, wrench_target: np.ndarray,
                  internal_target: np.ndarray) -> tuple[np.ndarray, bool, float, float]:
         """(x (6N, a fresh array), within every limit, |W x - F_o^d| [N, N m], |A_int x - t| [N, N m]).
 
-        The vectors are float64 of the module's sizes; ValueError names the first that is not."""
+        float64 vectors take the fast copy; anything numpy can cast is accepted too; ValueError names the
+        first input of the wrong size."""
         if len(states) != self.n:
             raise ValueError(f"fast distribution for {self.n} arms: got {len(states)} states")
         put, slots = self._input, self._slots
@@ -154,22 +157,22 @@ class FastDistribution:
             put[slots[0]], put[slots[1]], put[slots[2]] = center, wrench_target, internal_target
             for slot, state in zip(slots[3:], states):
                 put[slot] = state.vector()
-        except (ValueError, TypeError) as err:
-            raise ValueError(f"fast distribution for {self.n} arms: {_misfit(states, center, wrench_target, internal_target)}"
-                             ) from err
+        except (ValueError, TypeError):  # another dtype, a list, or a wrong size: numpy's way, or the error
+            parts = [center, wrench_target, internal_target, *[s.vector() for s in states]]
+            try:
+                np.concatenate([np.ravel(p) for p in parts], out=self._compiled.head)
+            except ValueError as err:
+                raise ValueError(f"fast distribution for {self.n} arms: {_misfit(self.n, parts)}") from err
         self._run()
         out, n6 = self._out, self._x_size
         values = out.tolist()  # the three scalars in one conversion; x copied out of the reused buffer
         return out[:n6].copy(), values[n6] >= 1.0, values[n6 + 1], values[n6 + 2]
 
 
-def _misfit(states, center, wrench_target, internal_target) -> str:
-    """Which input is not a float64 vector of its size (for the error message)."""
-    n = len(states)
-    named = [("center", center, 3), ("wrench_target", wrench_target, 6), ("internal_target", internal_target, 4 * (n - 1))]
-    named += [(f"states[{k}].vector()", s.vector(), ARM_STATE_SIZE) for k, s in enumerate(states)]
-    for name, value, size in named:
-        a = np.asarray(value)
-        if a.dtype != np.float64 or a.shape != (size,):
-            return f"{name} must be {size} float64 numbers, got shape {a.shape} of {a.dtype}"
+def _misfit(n: int, parts: list) -> str:
+    """Which input has the wrong number of numbers (for the error message)."""
+    for (name, size), value in zip(_layout(n), parts):
+        shape = np.shape(value)
+        if shape != (size,):
+            return f"{name} must be {size} numbers, got shape {shape}"
     return "the inputs do not fit"

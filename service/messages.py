@@ -148,7 +148,7 @@ def _codec(name: str):
         if values.shape != (size,):
             raise ValueError(f"{name}: expected {size} numbers, got shape {values.shape}")
         head[...] = values  # one input: a copy into it, where concatenate costs 1.3 us
-        compiled.run()  # (compiled, not its run alone: the closure keeps the buffer it evaluates in alive)
+        compiled.run()
         return out.copy()
 
     return convert

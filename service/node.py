@@ -15,6 +15,7 @@ import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -24,7 +25,7 @@ from service.coordinator import CoordinationService
 from service.messages import ArmState, prepare_wire_codecs
 from service.protocol import Decoder, Kind, encode, encode_body, key, query_key
 from service.run_log import RunLog
-from service.task import TaskConfig
+from service.task import TaskConfig, for_realtime
 from service.transport import (
     Endpoints, Inbox, LoopMeter, Presence, TransportError, latency_stats, alive_key, open_session, reply_json, send_time, stop_on_signals,
 )
@@ -48,6 +49,7 @@ class ServeConfig:
     record: Path | None = None
     period: float = 0.001
     owner_timeout: float = 1.0  # [s] asking the network whether the cell already has a service
+    mode: Literal["lockstep", "realtime"] = "lockstep"  # realtime: the gain for late setpoints (for_realtime)
 
 
 class ServiceProcess:
@@ -57,7 +59,10 @@ class ServiceProcess:
         self.config = config
         cell = Cell(CellConfig(grasp=config.task.grasp, wall=config.task.wall))
         self.arms = [s.name for s in cell.specs]
-        self.service = CoordinationService.for_cell(config.task, cell, config.period)
+        task, note = for_realtime(config.task) if config.mode == "realtime" else (config.task, None)
+        if note is not None:
+            print(note, flush=True)
+        self.service = CoordinationService.for_cell(task, cell, config.period)
         self.decoder = Decoder(Kind.ARM_STATE)
         prepare_wire_codecs()  # before the cell can see this process: the first cycle must not wait for a compiler
         self.latest: dict[int, tuple[int, float, ArmState]] = {}
@@ -66,7 +71,7 @@ class ServiceProcess:
         self.cycles = 0
         self.meter = LoopMeter()
         self.log = RunLog()
-        self.events: list[str] = []
+        self.events: list[str] = [] if note is None else [note]
         self.latency_us: list[float] = []
         self.status_sequence = 0
         self.last_record = None

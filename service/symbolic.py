@@ -63,10 +63,13 @@ class Compiled:
                 raise ValueError(f"{function.name()}: a tail of {len(tail)} numbers needs one input at least as long")
             self._input[self._input.size - len(tail) :] = tail
             self.head = self._input[: self._input.size - len(tail)]
-        self.run = self._evaluate
-        """Evaluate on the bound input as it is now, into `outputs` (for a caller that fills `head` itself);
-        hold this Compiled while calling it: the buffer it evaluates in dies with it (a crash, not an error)."""
         self._bind_input()
+
+    def run(self) -> None:
+        """Evaluate on the bound input as it is now, into `outputs` (for a caller that fills `head` itself).
+        A method, not the buffer's evaluator handed out: that holds a bare pointer to a buffer that dies with
+        this object."""
+        self._evaluate()
 
     def _bind_input(self) -> None:
         if self._input is not None:

@@ -96,7 +96,8 @@ class Inbox:
     A deque and a lock that stands for "there may be something": queue.SimpleQueue is not used because in
     CPython 3.11 its get(timeout=...) can wait for the next put instead of its timeout, when the lock was
     already free and the deadline passes within the call (measured: a real-time plant stalled in it for
-    seconds); a threading.Lock's timed acquire checks its deadline.
+    seconds); a threading.Lock's timed acquire checks its deadline. Many threads put, one (the process's main
+    thread) gets.
     """
 
     def __init__(self):
@@ -162,11 +163,15 @@ def realtime_priority(priority: int | None) -> None:
         return
     if not 1 <= priority <= 99:
         raise ConfigError(f"rt_priority must be 1-99, got {priority}")
+    if not hasattr(os, "sched_setscheduler"):
+        raise ConfigError("--rt-priority needs Linux (SCHED_FIFO through sched_setscheduler)")
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except PermissionError as err:
-        raise ConfigError("--rt-priority needs CAP_SYS_NICE: run as root, give the interpreter the capability "
-                          "(setcap cap_sys_nice+ep), or raise the rtprio limit (/etc/security/limits.conf)") from err
+    except OSError as err:
+        raise ConfigError(f"--rt-priority {priority} refused ({err.strerror}): it needs CAP_SYS_NICE (root, "
+                          "setcap cap_sys_nice+ep on the interpreter, or an rtprio limit in "
+                          "/etc/security/limits.conf) and, in a container, a real-time CPU budget "
+                          "(docker run --cpu-rt-runtime=950000 --ulimit rtprio=99)") from err
 
 
 def send_time() -> bytes:

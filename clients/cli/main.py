@@ -19,6 +19,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from clients.cli.network import register as register_network
+from clients.cli.network import rt_priority_option
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help="tandem: two arms carrying one object.")
 models_app = typer.Typer(no_args_is_help=True, help="The arm and cell models.")
@@ -329,14 +330,15 @@ def bench_loop_cmd(
     = False,
     realtime: Annotated[float, typer.Option(help="also real time at 1 kHz for this long [s] (0: not)", min=0.0,
                                             max=600.0)] = 0.0,
-    rt_priority: Annotated[int | None, typer.Option(
-        help="real time: SCHED_FIFO priority 1-99 of the plant and robot controllers (needs CAP_SYS_NICE)",
-        min=1, max=99)] = None,
+    rt_priority: rt_priority_option("the plant and robot controllers in the real-time run") = None,
 ) -> None:
     """The closed loop's rate: in process, the service for N arms, and over Zenoh (lockstep, real time)."""
     from pathlib import Path
 
     from clients.bench_loop import bench_loop, plot_loop
+
+    if rt_priority is not None and not realtime:
+        fail("--rt-priority applies to the real-time run: give --realtime SECONDS too")
 
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
@@ -411,11 +413,11 @@ def run_cmd(
     distributed: Annotated[bool, typer.Option(help="plant, robot controllers and service as separate processes "
                                                    "over Zenoh (loopback, no router)")] = False,
     mode: Annotated[str, typer.Option(help="distributed only: lockstep or realtime")] = "lockstep",
-    rt_priority: Annotated[int | None, typer.Option(
-        help="distributed only: SCHED_FIFO priority 1-99 of the plant and robot controllers (needs CAP_SYS_NICE)",
-        min=1, max=99)] = None,
+    rt_priority: rt_priority_option("the plant and robot controllers (distributed only)") = None,
 ) -> None:
     """Run a task on the simulated cell, in one process or as four over Zenoh; write the run folder."""
+    if rt_priority is not None and not distributed:
+        fail("--rt-priority applies to the processes of a distributed run: give --distributed too")
     if task == "hold":
         _run_hold(seconds, noise, as_json)
         return
@@ -459,12 +461,12 @@ def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: 
     if mode not in ("lockstep", "realtime"):
         fail(f"mode must be lockstep or realtime, got {mode!r}")
     config = _task(task)
-    if mode == "realtime":
+    if mode == "realtime" and not as_json:
         from service.task import for_realtime
 
-        config, note = for_realtime(config)
-        if note is not None and not as_json:
-            console.print(note)
+        note = for_realtime(config)[1]
+        if note is not None:
+            console.print(f"{note}: the service lowers it")
     name = f"{config.name}-distributed-{time.strftime('%Y%m%d-%H%M%S')}"
     folder = Path(out) / name
     try:

@@ -63,9 +63,14 @@ def _task(name: str):
         _fail(str(err))
 
 
-RtPriority = Annotated[int | None, typer.Option(
-    help="SCHED_FIFO priority 1-99 of the process and its threads (needs CAP_SYS_NICE); default: ordinary",
-    min=1, max=99)]
+def rt_priority_option(what: str):
+    """The --rt-priority option's type, its help naming what runs under SCHED_FIFO."""
+    return Annotated[int | None, typer.Option(
+        "--rt-priority", help=f"SCHED_FIFO priority 1-99 of {what} (needs CAP_SYS_NICE); default: ordinary",
+        min=1, max=99)]
+
+
+RtPriority = rt_priority_option("the process and its threads")
 
 
 def _run_process(main, config) -> None:
@@ -138,13 +143,18 @@ def register(app: typer.Typer) -> None:
         multicast: Multicast = None, lowlatency: LowLatency = False,
         autostart: Annotated[bool, typer.Option(help="start the task at once (else: tandem task start)")] = False,
         record: Record = None,
+        mode: Annotated[str, typer.Option(help="lockstep, or realtime (the robots apply setpoints a tick late or "
+                                               "more: the internal-force gain is lowered to tolerate it)")]
+        = "lockstep",
     ) -> None:
         """The coordination service: arm states in, setpoints out; status, config and command queries."""
         from service.node import ServeConfig, main
 
+        if mode not in ("lockstep", "realtime"):
+            _fail(f"mode must be lockstep or realtime, got {mode!r}")
         _run_process(main, ServeConfig(task=_task(task), cell=cell,
                                        endpoints=endpoints(listen, connect, multicast, lowlatency=lowlatency),
-                                       autostart=autostart, record=record))
+                                       autostart=autostart, record=record, mode=mode))
 
     @app.command("router")
     def router_cmd(

@@ -105,7 +105,7 @@ class PlantProcess:
     def step(self) -> None:
         """Record the row of this tick (true state, torques applied) and step one period."""
         if self.config.record is not None:  # the state taken when this tick's frame went out, and its torques
-            self.log.add(tick=self.frame.tick, truth=np.concatenate((self._truth, self.torques.ravel())))
+            self.log.add(tick=self.frame.tick, truth=self.plant.truth_row(self.torques, self._truth))
         self.meter.tick()
         self.frame = self.plant.step(self.torques)
 

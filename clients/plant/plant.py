@@ -222,10 +222,11 @@ class Plant:
         d.xfrc_applied[self._box_body] = force
         self._wall_force = normal_force
 
-    def truth_row(self, torques: np.ndarray) -> np.ndarray:
+    def truth_row(self, torques: np.ndarray, state_row: np.ndarray | None = None) -> np.ndarray:
         """The true state now and the torques about to be applied, as one vector, for a run's log (one numpy
-        call a tick, where a TrueState and its columns cost some 45 us); `truth_columns` expands the rows."""
-        return np.concatenate((self.truth_state_row(), np.ravel(torques)))
+        call a tick, where a TrueState and its columns cost some 45 us); `truth_columns` expands the rows.
+        state_row: `truth_state_row()` taken earlier in the same tick, by a caller that had time then."""
+        return np.concatenate((self.truth_state_row() if state_row is None else state_row, np.ravel(torques)))
 
     def truth_state_row(self) -> np.ndarray:
         """`truth_row` without its torques: for a caller that takes the state while it waits for them."""

@@ -212,6 +212,8 @@ def test_real_time_mode_keeps_the_wall_clock(tmp_path):
         for arm in ("sv3x", "up6"):
             robot = json.loads((tmp_path / f"robot-{arm}.json").read_text())
             assert robot["mode"] == "realtime" and robot["commands"] > 0
+        service = json.loads((tmp_path / "service.json").read_text())  # the gain for late setpoints
+        assert any("internal_ki 1300 -> 400" in event for event in service["events"]), service["events"]
     finally:
         cell.stop()
         _assert_all_exited(cell)

@@ -74,12 +74,14 @@ def test_an_input_that_does_not_fit_is_named_and_nothing_is_evaluated():
     fast = FastDistribution(2, np.ones(12), np.ones(12), FAST_PATH_MARGIN)
     states = _random_states(np.random.default_rng(3), 2, headroom=500.0)
     good = fast(states, np.zeros(3), np.ones(6), np.ones(4))
-    with pytest.raises(ValueError, match=r"internal_target must be 4 float64 numbers, got shape \(3,\)"):
-        fast(states, np.zeros(3), np.ones(6), np.ones(3))
-    with pytest.raises(ValueError, match=r"center must be 3 float64 numbers, got shape \(3,\) of int64"):
-        fast(states, np.zeros(3, dtype=np.int64), np.ones(6), np.ones(4))
+    after_good = fast._out.copy()
+    with pytest.raises(ValueError, match=r"internal_target must be 4 numbers, got shape \(3,\)"):
+        fast(states, np.full(3, 0.01), np.full(6, 2.0), np.ones(3))
+    np.testing.assert_array_equal(fast._out, after_good)  # not evaluated on what was half copied in
     with pytest.raises(ValueError, match="got 1 states"):
         fast(states[:1], np.zeros(3), np.ones(6), np.ones(4))
-    again = fast(states, np.zeros(3), np.ones(6), np.ones(4))
-    np.testing.assert_array_equal(again[0], good[0])
-    assert again[1:] == good[1:]
+    # numbers numpy can cast take the slower copy and give the same answer
+    for center in (np.zeros(3, dtype=np.int64), [0.0, 0.0, 0.0], np.zeros(3, dtype=">f8")):
+        again = fast(states, center, np.ones(6), np.ones(4))
+        np.testing.assert_array_equal(again[0], good[0])
+        assert again[1:] == good[1:]

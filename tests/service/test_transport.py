@@ -86,5 +86,5 @@ def test_realtime_priority_applies_to_the_thread_and_the_threads_it_starts_or_sa
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60).stdout.split()
     if out[0] == "refused":
         assert "CAP_SYS_NICE" in " ".join(out)
-    else:
-        assert out == ["True", "True", "3"]
+        pytest.skip("this machine may not raise a priority: the refusal's message was checked")
+    assert out == ["True", "True", "3"]
