@@ -6,7 +6,7 @@ steps when every arm's torques for tick k have arrived, or when `deadline`
 torques are applied).
 realtime: the plant steps on the wall clock every period with the newest
 torques it has; an arm whose torques for the previous tick had not arrived
-by then is counted late.
+by then is counted late (while its controller is alive).
 """
 
 from __future__ import annotations
@@ -154,7 +154,7 @@ def main(config: PlantNodeConfig, ready=None) -> int:
             if config.mode == "lockstep":
                 _lockstep(proc, inbox, stop, sensor_pubs, cell)
             else:
-                _realtime(proc, inbox, stop, sensor_pubs, cell, period)
+                _realtime(proc, inbox, stop, sensor_pubs, cell, period, presence)
         finally:
             proc.write_record()
             token.undeclare()
@@ -190,7 +190,8 @@ def _lockstep(proc: PlantProcess, inbox: Inbox, stop, publishers: list, cell: st
         proc.step()
 
 
-def _realtime(proc: PlantProcess, inbox: Inbox, stop, publishers: list, cell: str, period: float) -> None:
+def _realtime(proc: PlantProcess, inbox: Inbox, stop, publishers: list, cell: str, period: float,
+              presence: Presence) -> None:
     # the first tick in lockstep: the wall clock starts once every arm has answered once
     proc.publish_frame(publishers)
     deadline = time.monotonic() + proc.config.startup_timeout
@@ -220,7 +221,9 @@ def _realtime(proc: PlantProcess, inbox: Inbox, stop, publishers: list, cell: st
         while (item := inbox.get(timeout=0.0)) is not None:  # what arrived in the same instant
             _handle(proc, item, cell)
         if not proc.complete():
-            proc.late[proc.unanswered()] += 1
+            # an arm whose controller has gone (a stopping cell) is not late: nothing of it is on its way
+            alive = np.array([f"robot/{a}" in presence.alive for a in proc.arms])
+            proc.late[proc.unanswered() & alive] += 1
         proc.step()
         if time.monotonic() > next_tick + period:  # the plant itself fell a whole period behind: do not burst
             proc.overruns += 1

@@ -219,6 +219,27 @@ def test_real_time_mode_keeps_the_wall_clock(tmp_path):
         _assert_all_exited(cell)
 
 
+def test_real_time_counts_no_lateness_for_an_arm_whose_controller_is_gone(tmp_path):
+    """A stopped controller sends nothing more: the plant stops counting its ticks late once its token goes
+    (it used to count every tick of a stopping cell's last moments)."""
+    cell = DistributedCell(SHORT, tmp_path, cell="gone", mode="realtime", extra={"plant": ["--max-seconds", "4.0"]})
+    try:
+        cell.start()
+        with cell.session() as session:
+            _wait(lambda: (s := _status(session, cell, "plant")) and s["tick"] > 500 and s, 120.0, "the plant's ticks")
+            cell.children["robot/up6"].process.send_signal(signal.SIGTERM)
+            cell.children["robot/up6"].process.wait(timeout=10)
+            plant = cell.children["plant"].process
+            plant.wait(timeout=60)
+        report = json.loads((tmp_path / "plant.json").read_text())
+        assert report["tick"] == 4000
+        # more than half of the run without the UP6: had those ticks counted, its late count would be > 1500
+        assert report["late"]["up6"] < 300, report["late"]
+    finally:
+        cell.stop()
+        _assert_all_exited(cell)
+
+
 def test_processes_find_each_other_through_a_router(tmp_path):
     """tandem router: every process connects to it alone (no mesh, no multicast) and the task runs."""
     from clients.distributed import follow, free_ports
