@@ -25,7 +25,7 @@ from service.coordinator import CoordinationService
 from service.messages import ArmState, prepare_wire_codecs
 from service.protocol import Decoder, Kind, encode, encode_body, key, query_key
 from service.run_log import RunLog
-from service.task import TaskConfig, for_realtime
+from service.task import REALTIME_INTERNAL_KI, TaskConfig, for_realtime
 from service.transport import (
     Endpoints, Inbox, LoopMeter, Presence, TransportError, latency_stats, alive_key, open_session, reply_json, send_time, stop_on_signals,
 )
@@ -166,9 +166,7 @@ class ServiceProcess:
             return
         try:
             if name == "config":
-                settings = self.service.settings() if not request else self.service.change_settings(request)
-                if request:
-                    self.events.append(f"settings changed: {json.dumps(request)}")
+                settings = self.service.settings() if not request else self.change_settings(request)
                 reply_json(query, k, {"settings": settings, "applied_at_cycle": self.cycles})
             else:
                 if self.service.supervisor is None:
@@ -178,6 +176,19 @@ class ServiceProcess:
                 reply_json(query, k, {"state": state})
         except ConfigError as err:
             reply_json(query, k, error=str(err))
+
+    def change_settings(self, request: dict) -> dict:
+        """The config query's change, validated (ConfigError, nothing applied) and applied at this cycle
+        boundary; in real time the internal-force integral gain stays within what late setpoints tolerate."""
+        gains = request.get("gains") if isinstance(request, dict) else None
+        if self.config.mode == "realtime" and isinstance(gains, dict):
+            ki = gains.get("internal_ki")
+            if isinstance(ki, (int, float)) and ki > REALTIME_INTERNAL_KI:
+                raise ConfigError(f"settings: gains.internal_ki must be at most {REALTIME_INTERNAL_KI:g} /s in real "
+                                  f"time (setpoints apply a tick late or more), got {ki:g}")
+        settings = self.service.change_settings(request)
+        self.events.append(f"settings changed: {json.dumps(request)}")
+        return settings
 
     def lose(self, arm: int) -> None:
         """An arm's process is gone: stop the task safely (its last state stands in for it)."""

@@ -9,7 +9,7 @@ from service.coordinator import CoordinationService
 from service.messages import ArmState
 from service.planner import PathPlanner, rectangle_moves, time_scaled
 from service.supervisor import PAUSE_TIME, TaskClock
-from service.task import builtin_task
+from service.task import TaskConfig, builtin_task
 
 PERIOD = 0.001
 
@@ -108,3 +108,21 @@ def test_settings_change_is_validated_and_all_or_nothing():
     assert after["priority"] == "weighted" and after["gains"]["internal_ki"] == 400.0
     assert service.internal.ki == 400.0 and service.mode == "weighted"
     assert service._blend_from == "hic_first", "a priority change blends the commanded wrenches"
+
+
+def test_a_real_time_service_keeps_the_internal_gain_late_setpoints_tolerate():
+    from service.node import ServeConfig, ServiceProcess
+    from service.task import REALTIME_INTERNAL_KI
+
+    proc = ServiceProcess(ServeConfig(task=TaskConfig(), mode="realtime"))
+    assert proc.service.task.gains.internal_ki == REALTIME_INTERNAL_KI  # lowered from the task's 1300
+    assert any("1300 -> 400" in event for event in proc.events)
+    before = proc.service.settings()
+    with pytest.raises(ConfigError, match=r"internal_ki must be at most 400 /s in real time.*got 1300"):
+        proc.change_settings({"priority": "weighted", "gains": {"internal_ki": 1300.0}})
+    assert proc.service.settings() == before, "nothing half-applied"
+    after = proc.change_settings({"gains": {"internal_ki": 300.0}})
+    assert after["gains"]["internal_ki"] == 300.0 and proc.events[-1].startswith("settings changed")
+    lockstep = ServiceProcess(ServeConfig(task=TaskConfig()))
+    assert lockstep.service.task.gains.internal_ki == 1300.0
+    assert lockstep.change_settings({"gains": {"internal_ki": 1300.0}})["gains"]["internal_ki"] == 1300.0
