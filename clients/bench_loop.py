@@ -259,17 +259,17 @@ def realtime_run(seconds: float, progress=None, rt_priority: int | None = None) 
     plant = reports["plant"]
     ticks = max(1, plant["tick"])
     late = sum(plant["late"].values())
+    robots = {role: r for role, r in reports.items() if role.startswith("robot/")}
     # a trip is a hold that began while frames kept coming; every robot holds once the plant has stopped
-    holds = [role for role, r in reports.items() if role.startswith("robot/") and r.get("hold_tick") is not None
-             and r["hold_tick"] < r["tick"]]
+    holds = [role for role, r in robots.items() if r.get("hold_tick") is not None and r["hold_tick"] < r["tick"]]
     return {
         "seconds": seconds, "rt_priority": rt_priority, "ticks": plant["tick"], "late": plant["late"], "overruns": plant["overruns"],
         "late_share": late / (ticks * len(plant["late"])), "safe_hold_trips": holds,
         "loop_latency_us": plant.get("loop_latency_us"), "hop_latency_us": _hops(reports),
         "stop_reason": reports["service"].get("stop_reason"),
-        "hold_reasons": {role: r.get("hold_reason") for role, r in reports.items() if role.startswith("robot/")},
+        "hold_reasons": {role: r.get("hold_reason") for role, r in robots.items()},
         "service_cycles": reports["service"]["cycles"],
-        "setpoint_age_ticks": {role: r.get("setpoint_age_ticks") for role, r in reports.items() if role.startswith("robot/")},
+        "setpoint_age_ticks": {role: r.get("setpoint_age_ticks") for role, r in robots.items()},
         "internal_force_error_N": summary["internal_force_error_N"],
         "position_error_mm": summary["position_error_mm"],
         "summary_error": summary.get("error"),

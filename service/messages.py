@@ -141,7 +141,6 @@ def _codec(name: str):
     """One of the four conversions, compiled once per process: a vector in, a fresh vector out."""
     compiled = Compiled(native(_codec_function(name)))
     size = compiled.function.nnz_in(0)
-
     head, out = compiled.head, compiled.outputs[0]
 
     def convert(values: np.ndarray) -> np.ndarray:

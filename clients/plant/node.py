@@ -202,6 +202,7 @@ def _realtime(proc: PlantProcess, inbox: Inbox, stop, publishers: list, cell: st
     if stop.is_set():
         return
     proc.step()
+    roles = [f"robot/{a}" for a in proc.arms]
     next_tick = time.monotonic()
     while not stop.is_set() and proc.frame.tick < proc.max_ticks:
         published = time.monotonic()
@@ -222,7 +223,7 @@ def _realtime(proc: PlantProcess, inbox: Inbox, stop, publishers: list, cell: st
             _handle(proc, item, cell)
         if not proc.complete():
             # an arm whose controller has gone (a stopping cell) is not late: nothing of it is on its way
-            alive = np.array([f"robot/{a}" in presence.alive for a in proc.arms])
+            alive = np.array([role in presence.alive for role in roles])
             proc.late[proc.unanswered() & alive] += 1
         proc.step()
         if time.monotonic() > next_tick + period:  # the plant itself fell a whole period behind: do not burst
