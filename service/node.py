@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import socket
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,8 +28,9 @@ from service.protocol import Decoder, Kind, encode, encode_body, key, query_key
 from service.run_log import RunLog
 from service.task import REALTIME_INTERNAL_KI, TaskConfig, for_realtime
 from service.transport import (
-    Endpoints, Inbox, LoopMeter, Presence, TransportError, latency_stats, alive_key, open_session, reply_json, send_time, stop_on_signals,
+    Endpoints, Inbox, LoopMeter, Presence, TransportError, latency_stats, alive_key, linked_peers, open_session, reply_json, send_time, stop_on_signals,
 )
+import zenoh  # noqa: E402  (after service.transport, which sets Zenoh's runtime)
 
 STATUS_EVERY = 50
 """Cycles between two status messages (and at every phase change)."""
@@ -48,7 +50,7 @@ class ServeConfig:
     autostart: bool = False
     record: Path | None = None
     period: float = 0.001
-    owner_timeout: float = 1.0  # [s] asking the network whether the cell already has a service
+    owner_timeout: float = 1.0  # [s] at most, to learn whether the cell already has a service (check_owner)
     mode: Literal["lockstep", "realtime"] = "lockstep"  # realtime: the gain for late setpoints (for_realtime)
 
 
@@ -216,12 +218,32 @@ class ServiceProcess:
         }))
 
 
-def check_owner(session, cell: str, timeout: float) -> None:
-    """TransportError when the cell already has a live service (one owner per cell)."""
-    for reply in session.liveliness().get(alive_key(cell, "service"), timeout=timeout):
-        if reply.ok is not None:
-            raise TransportError(f"cell {cell!r} already has a coordination service; one service drives a cell "
-                                 f"(stop it first, or serve another --cell)")
+def check_owner(session, cell: str, links: int, timeout: float) -> None:
+    """TransportError when the cell already has a live service (one owner per cell).
+
+    A session is open before its links are, and a question asked at once reaches nobody (measured with the
+    cell running on two cores: a second service's links came up 0.5 s after its session opened, and it went
+    on to drive the cell). So the answer waits, at most `timeout` [s], for a service's token to show or for
+    the session to be linked to its `links` peers, then asks those peers.
+    """
+    seen = threading.Event()
+    watcher = session.liveliness().declare_subscriber(
+        alive_key(cell, "service"),
+        zenoh.handlers.Callback(lambda s: seen.set() if s.kind == zenoh.SampleKind.PUT else None, indirect=False),
+        history=True)
+    try:
+        deadline = time.monotonic() + timeout
+        while not seen.wait(0.01) and time.monotonic() < deadline:
+            if links and linked_peers(session) >= links:
+                left = max(0.05, deadline - time.monotonic())
+                if any(r.ok is not None for r in session.liveliness().get(alive_key(cell, "service"), timeout=left)):
+                    seen.set()
+                break
+    finally:
+        watcher.undeclare()
+    if seen.is_set():
+        raise TransportError(f"cell {cell!r} already has a coordination service; one service drives a cell "
+                             f"(stop it first, or serve another --cell)")
 
 
 def main(config: ServeConfig, ready=None) -> int:
@@ -231,7 +253,7 @@ def main(config: ServeConfig, ready=None) -> int:
     stop = stop_on_signals(inbox)
     cell = config.cell
     with open_session(config.endpoints) as session:
-        check_owner(session, cell, config.owner_timeout)
+        check_owner(session, cell, config.endpoints.links(), config.owner_timeout)
         subscribers = [session.declare_subscriber(key(cell, Kind.ARM_STATE, arm), inbox.samples(f"state:{k}"))
                        for k, arm in enumerate(proc.arms)]
         queryables = [session.declare_queryable(query_key(cell, "service", name), inbox.queries(f"query:{name}"))

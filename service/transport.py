@@ -58,6 +58,11 @@ class Endpoints:
     mode: str = "peer"
     lowlatency: bool = False
 
+    def links(self) -> int:
+        """Links a session on these endpoints should come to have: a client one (its router or peer), a
+        peer one per connect endpoint (0 when it only scouts)."""
+        return 1 if self.mode == "client" else len(self.connect)
+
 
 def zenoh_config(endpoints: Endpoints) -> zenoh.Config:
     """The Zenoh configuration for `endpoints`; ConfigError names a bad locator."""
@@ -234,11 +239,16 @@ def wait_for_links(session: zenoh.Session, count: int, timeout: float) -> int:
     """
     deadline = time.monotonic() + timeout
     while True:
-        info = session.info
-        linked = len(info.peers_zid()) + len(info.routers_zid())
+        linked = linked_peers(session)
         if linked >= count or time.monotonic() > deadline:
             return linked
         time.sleep(0.01)
+
+
+def linked_peers(session: zenoh.Session) -> int:
+    """How many peers and routers the session has links to now."""
+    info = session.info
+    return len(info.peers_zid()) + len(info.routers_zid())
 
 
 def alive_roles(session: zenoh.Session, cell: str, timeout: float = 1.0) -> list[str]:

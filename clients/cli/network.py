@@ -236,7 +236,7 @@ def register(app: typer.Typer) -> None:
         if seconds:
             _dump_stacks_if_stuck(seconds + 2.0 + CLOSE_WAIT + 20.0)
         with open_session(e) as session, Live(console=console, refresh_per_second=rate) as live:
-            wait_for_links(session, _links_expected(e), 2.0)
+            wait_for_links(session, e.links(), 2.0)
             try:
                 known: dict[str, tuple[dict, float]] = {}  # role -> (its newest answer, when it came)
                 while time.monotonic() < end:
@@ -313,11 +313,6 @@ def _verb_mode(connect) -> str:
     return "client" if connect else "peer"
 
 
-def _links_expected(wiring) -> int:
-    """Links an operator verb's session should have: a client has one (the peer or router it goes through)."""
-    return 1 if wiring.mode == "client" else len(wiring.connect)
-
-
 def _ask(cell, wiring, role, name, payload, timeout) -> list[dict]:
     from service.transport import (TransportError, alive_roles, open_session, query, wait_for_links,
                                    wait_for_queryable)
@@ -326,7 +321,7 @@ def _ask(cell, wiring, role, name, payload, timeout) -> list[dict]:
     _dump_stacks_if_stuck(2 * LINK_WAIT + timeout + CLOSE_WAIT + 10.0)
     try:
         with open_session(wiring) as session:
-            wait_for_links(session, _links_expected(wiring), LINK_WAIT)
+            wait_for_links(session, wiring.links(), LINK_WAIT)
             if "*" not in role:  # one process asked: send once it is reachable, never twice
                 wait_for_queryable(session, key, LINK_WAIT)
                 return query(session, key, payload, timeout)

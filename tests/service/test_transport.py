@@ -88,3 +88,36 @@ def test_realtime_priority_applies_to_the_thread_and_the_threads_it_starts_or_sa
         assert "CAP_SYS_NICE" in " ".join(out)
         pytest.skip("this machine may not raise a priority: the refusal's message was checked")
     assert out == ["True", "True", "3"]
+
+
+def test_a_second_service_whose_links_come_up_late_is_still_refused():
+    """The owner check waits for the session's links: here the second service's session opens before the
+    first service listens, so its link comes up a retry later (a question asked at once would reach nobody,
+    and the check used to let it drive the cell)."""
+    from clients.distributed import free_ports
+    from service.node import check_owner
+    from service.transport import Endpoints, TransportError, alive_key, linked_peers, open_session
+
+    port, other = free_ports(2)
+    first_at = f"tcp/127.0.0.1:{port}"
+    second = open_session(Endpoints(listen=(f"tcp/127.0.0.1:{other}",), connect=(first_at,)))
+    try:
+        with open_session(Endpoints(listen=(first_at,))) as first:
+            token = first.liveliness().declare_token(alive_key("owned", "service"))
+            assert linked_peers(second) == 0  # the retry has not come yet
+            start = time.monotonic()
+            try:
+                check_owner(second, "owned", links=1, timeout=5.0)
+            except TransportError as err:
+                assert "already has a coordination service" in str(err)
+            else:
+                raise AssertionError("the second service was not refused")
+            assert time.monotonic() - start < 5.0
+            token.undeclare()
+        with open_session(Endpoints(listen=(first_at,))) as empty:  # linked, no service: let through, soon
+            start = time.monotonic()
+            check_owner(second, "owned", links=1, timeout=5.0)
+            assert time.monotonic() - start < 4.0
+            del empty
+    finally:
+        second.close()
