@@ -100,6 +100,8 @@ def node_work(task: TaskConfig = SHORT) -> dict:
             a = clock()
             for message in states:
                 service.on_state(message, None)
+            if not service.ready():
+                raise RuntimeError(f"node work: the service lacks states at tick {plant.frame.tick}")
             service.cycle(setpoints)
             t_service = clock() - a
             if service.service.done:

@@ -87,7 +87,9 @@ def compare_estimators(result: RunResult, kinds=("eq5", "eq6", "filtered", "obse
     along world z [N] (max, rms).
     """
     log = result.log
-    period = float(np.median(np.diff(log["t"])))
+    steps = np.diff(log["t"])
+    period = float(np.median(steps))
+    dt = np.concatenate([[period], steps])  # a real-time service's rows are uneven where it skipped ticks
     from models.box import BoxSpec
 
     box = BoxSpec()
@@ -99,7 +101,8 @@ def compare_estimators(result: RunResult, kinds=("eq5", "eq6", "filtered", "obse
     out, series = {}, {}
     for kind in kinds:
         est = make_estimator(kind, period, box.mass, np.diag(box.inertia))
-        values = est.replay(pose6, log["measured_twist"], log["measured_rotation"], log["measured_object_wrench"])[:, 2]
+        values = est.replay(pose6, log["measured_twist"], log["measured_rotation"], log["measured_object_wrench"],
+                            dt)[:, 2]
         series[kind] = values
         move = log["phase"] == "move"
         out[kind] = _stats((values - truth_z)[move])

@@ -85,12 +85,16 @@ def build_robot(task: TaskConfig, cell: Cell, index: int, period: float) -> Robo
 class InProcessCell:
     """The whole system in one process: build it, then `run()`."""
 
-    def __init__(self, task: TaskConfig, plant_config: PlantConfig, setpoint_delay: int = 0):
-        """setpoint_delay: ticks between a setpoint and the torques that apply it (real time over Zenoh has
-        one or more: each robot answers a frame at once with the newest setpoint), to study it in process."""
+    def __init__(self, task: TaskConfig, plant_config: PlantConfig, setpoint_delay: int = 0, skip_every: int = 0):
+        """What real time over Zenoh does, to study it in process: setpoint_delay, ticks between a setpoint and
+        the torques that apply it (each robot answers a frame at once with the newest setpoint); skip_every,
+        the service misses one tick in every skip_every (0: none; the robots apply the last setpoint again,
+        and the service's next cycle integrates over both ticks)."""
         if not 0 <= setpoint_delay <= 100:
             raise ValueError(f"setpoint_delay must be 0-100 ticks, got {setpoint_delay}")
-        self.setpoint_delay = setpoint_delay
+        if skip_every != 0 and not 2 <= skip_every <= 1000:
+            raise ValueError(f"skip_every must be 0 (no skips) or 2-1000 ticks, got {skip_every}")
+        self.setpoint_delay, self.skip_every = setpoint_delay, skip_every
         self.task = task
         self.plant = Plant(plant_config)
         cell = self.plant.cell
@@ -111,16 +115,24 @@ class InProcessCell:
         total = service.supervisor.total
         cycles = 0
         pending: list = []  # the setpoints of the last setpoint_delay + 1 cycles, oldest first
+        ticks, since = 0, 1  # plant ticks, and ticks since the service's last cycle
         while not service.done and frame.time < max_seconds:
-            setpoints, rec = service.cycle(states)
-            pending.append(setpoints)
-            applied = pending.pop(0) if len(pending) > self.setpoint_delay else pending[0]
+            skipped = self.skip_every and ticks % self.skip_every == self.skip_every - 1
+            if not skipped:
+                setpoints, rec = service.cycle(states, since)
+                pending.append(setpoints)
+                applied = pending.pop(0) if len(pending) > self.setpoint_delay else pending[0]
             torques = np.array([r.command(sp) for r, sp in zip(robots, applied)])
-            log.add(t=frame.time, **rec.columns(), truth=plant.truth_row(torques))
+            if skipped:
+                since += 1
+            else:
+                since = 1
+                log.add(t=frame.time, **rec.columns(), truth=plant.truth_row(torques))
+                cycles += 1
             frame = plant.step(torques)
             states = [r.state(frame) for r in robots]
-            cycles += 1
-            if progress is not None and cycles % 100 == 0:
+            ticks += 1
+            if progress is not None and ticks % 100 == 0:
                 progress(frame.time, total, rec.phase)
         c = service.distributor.counters
         return RunResult(

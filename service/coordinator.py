@@ -24,6 +24,7 @@ from service.internal_force import InternalForceController
 from service.messages import ArmSetpoint, ArmState
 from models.errors import ConfigError
 from service.planner import PathPlanner, rectangle_moves, waypoint_moves
+from service.stability import stable_cycle_ticks
 from service.supervisor import Supervisor, TaskClock
 from service.synthesizers import synthesize_motion
 from service.task import TaskConfig, task_from_dict
@@ -118,6 +119,9 @@ class CoordinationService:
         self._hold_pose: np.ndarray | None = None
         self.clock = TaskClock()
         self._elapsed = 0.0  # [s] task time as of the last cycle
+        # a cycle after skipped ticks integrates over them, up to what the target impedance stays stable for
+        self.max_cycle_ticks = stable_cycle_ticks(imp.mass, imp.damping, imp.stiffness, period)
+        self.lost_ticks = 0  # ticks beyond max_cycle_ticks that the task clock did not count
         self.last_errors = (0.0, 0.0, 0.0)  # position [m], orientation [rad], internal force [N], measured
         path = task.path
         if path.kind == "rectangle":
@@ -263,13 +267,23 @@ class CoordinationService:
             self._blend_from, self._blend_start, self.mode = self.mode, self.clock.real_time, wanted
         return self.mode
 
-    def cycle(self, states: list[ArmState]) -> tuple[list[ArmSetpoint], CycleRecord]:
-        """One control cycle (period T): the task clock counts them, the service needs no time of its own.
+    def cycle(self, states: list[ArmState], ticks: int = 1) -> tuple[list[ArmSetpoint], CycleRecord]:
+        """One control cycle, `ticks` periods T after the last (more than one when a real-time service skipped
+        ticks): the task clock counts them, the service needs no time of its own.
 
-        The arithmetic is one evaluation of the fused cycle graph (service.cycle_graph); what stays here is
-        the task's logic: phase, reference, priority mode, the QP when the fast path does not hold, and the
-        blend between modes.
+        The HIC and the F_e estimate integrate over the ticks, up to max_cycle_ticks (section 4's bound for
+        the target impedance; the rest is counted in lost_ticks); the internal-force PI one period per cycle
+        (service.cycle_graph.SCALAR_INPUTS says why). The arithmetic is one
+        evaluation of the fused cycle graph (service.cycle_graph); what stays here is the task's logic: phase,
+        reference, priority mode, the QP when the fast path does not hold, and the blend between modes.
         """
+        if ticks != 1:
+            if not isinstance(ticks, int) or ticks < 1:
+                raise ValueError(f"ticks must be a whole number of periods >= 1, got {ticks!r}")
+            if ticks > self.max_cycle_ticks:
+                self.lost_ticks += ticks - self.max_cycle_ticks
+                ticks = self.max_cycle_ticks
+            self.clock.advance((ticks - 1) * self.period)  # the ticks skipped since the last cycle
         elapsed = self.clock.time
         self._elapsed = elapsed
         sup = self.supervisor
@@ -284,7 +298,8 @@ class CoordinationService:
         limited = last is not None and last.internal_residual > INTERNAL_TOLERANCE
         gains = self.task.gains
         scalars = [sup.path_time(elapsed), rate, rate_dot, ramp, float(phase == "stopped"), squeeze_desired,
-                   float(limited), self.internal.kp, self.internal.ki, gains.relative_damping]  # SCALAR_INPUTS
+                   float(limited), self.internal.kp, self.internal.ki, gains.relative_damping,
+                   ticks * self.period]  # SCALAR_INPUTS
         out = self.graph.evaluate(states, scalars, self._hold_pose if self._hold_pose is not None else _NO_HOLD,
                                   self.planner.origin, self.planner.rotation, self.hic.pose_s, self.hic.twist_s,
                                   self.estimator.state, self.internal.integral)

@@ -29,10 +29,16 @@ from solvers.distribution import FAST_PATH_MARGIN
 
 
 SCALAR_INPUTS = ("path_time", "rate", "rate_dot", "ramp", "stopped", "squeeze_desired", "hold_integral", "internal_kp",
-                 "internal_ki", "relative_damping")
+                 "internal_ki", "relative_damping", "dt")
 """The packed input's scalars, in order: path time [s], its rate [1] and rate of change [1/s], the squeeze
 phase's ramp [1], stopped (0 or 1), the desired squeeze [N], hold the PI's integral (0 or 1), the PI's gains
-[1, 1/s], the decomposer's relative damping [1]."""
+[1, 1/s], the decomposer's relative damping [1], and the time since the last cycle [s] (the period, or a
+multiple of it when a real-time service skipped ticks), which the HIC and the F_e estimate integrate over.
+
+The internal-force PI integrates one period per cycle whatever dt is: its gain per second then falls with
+the service's rate, which keeps its margin against setpoints that come late (in process, one tick in two
+missed and the setpoints two cycles late: 18.4 N and stopped when it integrates over dt, 2.8 N max per
+cycle; the HIC needs dt, or the reference falls behind the twist it commands)."""
 
 class CycleOutputs(NamedTuple):
     """One cycle's outputs, in the fused function's order: views of one vector (matrices row by row)."""
@@ -108,10 +114,11 @@ class CycleGraph:
         center, rotation = pose[:3, 3], pose[:3, :3]
         object_wrench, internal, squeezes = forces_sx(points, center, wrenches)
         pose6 = ca.vertcat(center, so3_log(rotation @ rotation_sx(parts["plan_rotation"]).T))
+        dt = scalar["dt"]
         env_estimate, estimator_state = service.estimator.step_sx(parts["estimator_state"], pose6, twist, rotation,
-                                                                  object_wrench)
+                                                                  object_wrench, dt)
         pose_s, twist_s, acc_s, wrench, error = service.hic.step_sx(reference, pose, twist, env_estimate,
-                                                                    pose_sx(parts["pose_s"]), parts["twist_s"])
+                                                                    pose_sx(parts["pose_s"]), parts["twist_s"], dt)
         squeeze_desired = scalar["squeeze_desired"]
         desired = ca.vertcat(*[ca.vertcat(squeeze_desired, ca.SX.zeros(3)) for _ in range(n - 1)])
         internal_target, integral = service.internal.command_sx(

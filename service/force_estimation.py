@@ -64,12 +64,13 @@ class GraphEstimator:
         self.period, self.mass = period, mass
         self.inertia_body = np.asarray(inertia_body, dtype=float)
         sym = ca.SX.sym
-        state, pose6, twist, rotation, wrench = (sym("state", self.state_size), sym("pose6", 6), sym("twist", 6),
-                                                 sym("rotation", 9), sym("object_wrench", 6))
-        f_e, new_state = self.step_sx(state, pose6, twist, rotation_sx(rotation), wrench)
-        self._step = Compiled(ca.Function(type(self).__name__, [state, pose6, twist, rotation, wrench], [f_e, new_state]))
+        state, pose6, twist, rotation, wrench, dt = (sym("state", self.state_size), sym("pose6", 6), sym("twist", 6),
+                                                     sym("rotation", 9), sym("object_wrench", 6), sym("dt"))
+        f_e, new_state = self.step_sx(state, pose6, twist, rotation_sx(rotation), wrench, dt)
+        self._step = Compiled(ca.Function(type(self).__name__, [state, pose6, twist, rotation, wrench, dt],
+                                          [f_e, new_state]))
         # the same cycle with the state first, for replaying a recorded series in one evaluation (mapaccum)
-        self._accumulate = ca.Function(f"{type(self).__name__}_accumulate", [state, pose6, twist, rotation, wrench],
+        self._accumulate = ca.Function(f"{type(self).__name__}_accumulate", [state, pose6, twist, rotation, wrench, dt],
                                        [new_state, f_e])
         self._replays: dict[int, ca.Function] = {}
         self.reset()
@@ -77,21 +78,28 @@ class GraphEstimator:
     def reset(self) -> None:
         self.state = np.zeros(self.state_size)
 
-    def step_sx(self, state, pose6, twist, rotation, object_wrench) -> tuple:
+    def step_sx(self, state, pose6, twist, rotation, object_wrench, dt) -> tuple:
+        """(F_e, state') as a graph; dt [s]: the time since the last sample (the period, or more when the
+        service skipped ticks)."""
         raise NotImplementedError
 
-    def update(self, pose6: np.ndarray, twist: np.ndarray, rotation: np.ndarray, object_wrench: np.ndarray) -> np.ndarray:
-        """The F_e estimate [N; N m] of this cycle."""
-        f_e, self.state = self._step(self.state, pose6, twist, rotation, object_wrench)
+    def update(self, pose6: np.ndarray, twist: np.ndarray, rotation: np.ndarray, object_wrench: np.ndarray,
+               dt: float | None = None) -> np.ndarray:
+        """The F_e estimate [N; N m] of this cycle, dt [s] after the last (None: one period)."""
+        f_e, self.state = self._step(self.state, pose6, twist, rotation, object_wrench,
+                                     self.period if dt is None else dt)
         return f_e
 
     def replay(self, pose6: np.ndarray, twist: np.ndarray, rotation: np.ndarray,
-               object_wrench: np.ndarray) -> np.ndarray:
+               object_wrench: np.ndarray, dt: np.ndarray | None = None) -> np.ndarray:
         """`update` over a recorded series, a chunk per evaluation: pose6, twist, object_wrench (n x 6), rotation
-        (n x 3 x 3); the n estimates (n x 6). The state carries on from the current one to after the last sample."""
+        (n x 3 x 3), dt (n) [s] each sample's time since the one before (None: one period each); the n
+        estimates (n x 6). The state carries on from the current one to after the last sample."""
         n = len(pose6)
+        dt = np.full(n, self.period) if dt is None else np.asarray(dt, dtype=float).reshape(n)
         columns = [np.asarray(pose6, dtype=float).reshape(n, 6).T, np.asarray(twist, dtype=float).reshape(n, 6).T,
-                   np.asarray(rotation, dtype=float).reshape(n, 9).T, np.asarray(object_wrench, dtype=float).reshape(n, 6).T]
+                   np.asarray(rotation, dtype=float).reshape(n, 9).T, np.asarray(object_wrench, dtype=float).reshape(n, 6).T,
+                   dt.reshape(1, n)]
         estimates = []
         # in chunks: CasADi builds a mapaccum in time that grows faster than its length (0.28 s for 15620 steps,
         # 18 ms for 1024)
@@ -109,7 +117,8 @@ class FiniteDifference(GraphEstimator):
     """Eq. (5) or eq. (6) acceleration estimate, then eq. (7).
 
     State: eq5 [previous twist (6), samples seen (0 or 1)]; eq6 [previous pose6 (6), the one before (6),
-    samples seen (0 to 2)]. The acceleration is zero until enough samples.
+    samples seen (0 to 2), the time between those two [s]]: the second difference taken on uneven samples too
+    (a service that skipped ticks). The acceleration is zero until enough samples.
     """
 
     filter_state = 0  # numbers of state a subclass keeps after the differences'
@@ -118,20 +127,21 @@ class FiniteDifference(GraphEstimator):
         if variant not in ("eq5", "eq6"):
             raise ValueError(f"variant must be 'eq5' or 'eq6', got {variant!r}")
         self.variant = variant
-        self.state_size = (7 if variant == "eq5" else 13) + self.filter_state
+        self.state_size = (7 if variant == "eq5" else 14) + self.filter_state
         super().__init__(period, mass, inertia_body)
 
-    def acceleration_sx(self, state, pose6, twist) -> tuple:
-        dt = self.period
+    def acceleration_sx(self, state, pose6, twist, dt) -> tuple:
         if self.variant == "eq5":
             acc = ca.if_else(state[6] >= 1, (twist - state[:6]) / dt, ca.SX.zeros(6))
             return acc, ca.vertcat(twist, 1.0)
-        acc = ca.if_else(state[12] >= 2, (pose6 - 2.0 * state[:6] + state[6:12]) / dt**2, ca.SX.zeros(6))
-        return acc, ca.vertcat(pose6, state[:6], ca.fmin(state[12] + 1.0, 2.0))
+        before = state[13]
+        second = 2.0 * ((pose6 - state[:6]) / dt - (state[:6] - state[6:12]) / before) / (dt + before)
+        acc = ca.if_else(state[12] >= 2, second, ca.SX.zeros(6))
+        return acc, ca.vertcat(pose6, state[:6], ca.fmin(state[12] + 1.0, 2.0), dt)
 
-    def step_sx(self, state, pose6, twist, rotation, object_wrench):
+    def step_sx(self, state, pose6, twist, rotation, object_wrench, dt):
         inertia = world_inertia_sx(rotation, self.inertia_body)
-        acc, new_state = self.acceleration_sx(state, pose6, twist)
+        acc, new_state = self.acceleration_sx(state, pose6, twist, dt)
         f_e = momentum_sx(self.mass, inertia, acc) + object_bias_sx(self.mass, inertia, twist[3:]) - object_wrench  # (7)
         return f_e, new_state
 
@@ -149,10 +159,10 @@ class FilteredFiniteDifference(FiniteDifference):
         self.cutoff = cutoff
         FiniteDifference.__init__(self, period, mass, inertia_body, "eq5")
 
-    def step_sx(self, state, pose6, twist, rotation, object_wrench):
-        raw, fd_state = FiniteDifference.step_sx(self, state[:7], pose6, twist, rotation, object_wrench)
+    def step_sx(self, state, pose6, twist, rotation, object_wrench, dt):
+        raw, fd_state = FiniteDifference.step_sx(self, state[:7], pose6, twist, rotation, object_wrench, dt)
         y, dy, started = state[7:13], state[13:19], state[19]
-        w, dt = self.cutoff, self.period
+        w = self.cutoff
         # semi-implicit Euler of y'' = w^2 (u - y) - 2 w y'
         dy_next = dy + dt * (w * w * (raw - y) - 2.0 * w * dy)
         y_next = y + dt * dy_next
@@ -172,12 +182,12 @@ class MomentumObserver(GraphEstimator):
         self.gain = gain
         super().__init__(period, mass, inertia_body)
 
-    def step_sx(self, state, pose6, twist, rotation, object_wrench):
+    def step_sx(self, state, pose6, twist, rotation, object_wrench, dt):
         p = momentum_sx(self.mass, world_inertia_sx(rotation, self.inertia_body), twist)
         p0 = ca.if_else(state[6] >= 1, state[:6], p)
         weight = ca.DM([0.0, 0.0, self.mass * GRAVITY, 0.0, 0.0, 0.0])
         # d/dt [m v; I w] = W F_C + F_e + [m g; 0]: the gyroscopic term of C_o is part of d(I w)/dt
-        integral = state[7:13] + self.period * (object_wrench - weight + state[13:19])
+        integral = state[7:13] + dt * (object_wrench - weight + state[13:19])
         r = self.gain * (p - p0 - integral)
         return r, ca.vertcat(p0, 1.0, integral, r)
 

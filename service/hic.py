@@ -94,10 +94,11 @@ class HybridImpedanceController:
         self.pose_s = np.array(pose, dtype=float)
         self.twist_s = np.zeros(6) if twist is None else np.array(twist, dtype=float)
 
-    def step_sx(self, ref, pose, twist, env_estimate, pose_s, twist_s) -> tuple:
+    def step_sx(self, ref, pose, twist, env_estimate, pose_s, twist_s, dt=None) -> tuple:
         """One cycle as a graph: (pose_s' 4x4, twist_s', acceleration, F_o^d, r_o^d - r_o).
 
-        ref: REFERENCE_SIZE numbers; pose, pose_s: 4x4; twist, twist_s, env_estimate: 6.
+        ref: REFERENCE_SIZE numbers; pose, pose_s: 4x4; twist, twist_s, env_estimate: 6; dt [s]: the time
+        this cycle integrates over (None: one period; more when the service skipped ticks).
         """
         rotation = pose[:3, :3]
         error = ca.vertcat(ref[0:3] - pose[:3, 3], so3_log(rotation_sx(ref[9:18]) @ rotation.T))
@@ -105,7 +106,7 @@ class HybridImpedanceController:
         ref_acc = ca.vertcat(ref[6:9], ref[21:24])
         acc = expected_acceleration(ca.DM(np.diagonal(self.S)), ca.DM(self.m_d), ca.DM(self.b_d), ca.DM(self.k_d),
                                     ref_acc, ref_twist, error, twist, ref[24:30], env_estimate)  # eq. (4)
-        dt = self.period
+        dt = self.period if dt is None else dt
         new_twist = twist_s + dt * acc  # eq. (3), integrated once ...
         new_pose = make_pose(so3_exp(dt * new_twist[3:]) @ pose_s[:3, :3], pose_s[:3, 3] + dt * new_twist[:3])  # ... twice
         inertia = world_inertia_sx(rotation, self.inertia_body)

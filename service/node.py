@@ -35,6 +35,9 @@ import zenoh  # noqa: E402  (after service.transport, which sets Zenoh's runtime
 STATUS_EVERY = 50
 """Cycles between two status messages (and at every phase change)."""
 
+PENDING_TICKS = 16
+"""States kept per arm for ticks not cycled on yet (real time: one arm's may arrive before the other's)."""
+
 
 @dataclass
 class ServeConfig:
@@ -67,7 +70,11 @@ class ServiceProcess:
         self.service = CoordinationService.for_cell(task, cell, config.period)
         self.decoder = Decoder(Kind.ARM_STATE)
         prepare_wire_codecs()  # before the cell can see this process: the first cycle must not wait for a compiler
-        self.latest: dict[int, tuple[int, float, ArmState]] = {}
+        # per arm: the states of ticks newer than the last cycle, tick -> (sim time, wire body), converted only
+        # when cycled on; and the state each arm was last cycled with (a lost arm's stands in for it)
+        self.pending: list[dict[int, tuple[float, np.ndarray]]] = [{} for _ in self.arms]
+        self.current: list[ArmState | None] = [None] * len(self.arms)
+        self._tick: int | None = None  # the tick ready() found for the next cycle
         self.lost: set[int] = set()
         self.last_tick = -1
         self.cycles = 0
@@ -81,26 +88,42 @@ class ServiceProcess:
 
     # ---- messages
     def on_state(self, payload: bytes, sent_ns: int | None) -> None:
-        """Keep the newest state of one arm."""
+        """Keep one arm's state of a tick newer than the last cycle."""
         msg = self.decoder.decode(payload)
         if msg is None or msg.arm >= len(self.arms):
             return
         if sent_ns is not None:
             self.latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
-        if msg.arm not in self.latest or msg.sequence > self.latest[msg.arm][0]:
-            self.latest[msg.arm] = (msg.sequence, msg.sim_time, ArmState.from_wire_body(msg.body))
+        if msg.sequence > self.last_tick:
+            pending = self.pending[msg.arm]
+            pending[msg.sequence] = (msg.sim_time, msg.body)
+            if len(pending) > PENDING_TICKS:  # an arm far ahead of another: its oldest cannot be cycled on
+                del pending[min(pending)]
 
     def ready(self) -> bool:
-        """Every arm has reported, and every live arm since the last cycle (in lockstep: all of one tick)."""
-        if len(self.latest) < len(self.arms):
+        """Every live arm has a state of one tick newer than the last cycle (the newest such tick is taken: in
+        lockstep every tick, in real time the newest complete one), and every arm has reported once."""
+        live = [k for k in range(len(self.arms)) if k not in self.lost]
+        if not live or any(self.current[k] is None for k in self.lost):
             return False
-        return all(self.latest[k][0] > self.last_tick for k in range(len(self.arms)) if k not in self.lost)
+        common = set(self.pending[live[0]])
+        for k in live[1:]:
+            common.intersection_update(self.pending[k])
+        self._tick = max(common) if common else None
+        return self._tick is not None
 
     def cycle(self, publishers: list) -> None:
-        """One control cycle on the newest states; setpoints published with the newest tick, the row kept."""
+        """One control cycle on the states of the tick ready() found; setpoints published with it, the row kept."""
         live = [k for k in range(len(self.arms)) if k not in self.lost]
-        tick, t = max((self.latest[k][0], self.latest[k][1]) for k in live)
-        states = [self.latest[k][2] for k in range(len(self.arms))]
+        tick = self._tick
+        for k in live:
+            t, body = self.pending[k][tick]
+            self.current[k] = ArmState.from_wire_body(body)
+        for pending in self.pending:
+            for old in [s for s in pending if s <= tick]:
+                del pending[old]
+        states = list(self.current)
+        ticks = tick - self.last_tick if self.last_tick >= 0 else 1  # real time: more than one after a skip
         self.last_tick = tick
         service = self.service
         if service.supervisor is None:
@@ -108,7 +131,7 @@ class ServiceProcess:
         if service.done:
             return
         self.meter.tick()
-        setpoints, record = service.cycle(states)
+        setpoints, record = service.cycle(states, ticks)
         for k in live:
             publishers[k].put(encode_body(Kind.ARM_SETPOINT, tick, t, k, setpoints[k].wire_body()),
                               attachment=send_time())
@@ -127,7 +150,7 @@ class ServiceProcess:
             "task": s.task.name, "state": s.state, "phase": sup.phase(s._elapsed) if sup else "idle",
             "task_time_s": s.clock.time, "mode": s.mode, "priority": s.task.priority,
             "stop_reason": sup.stop_reason if sup else None, "lost_arms": [self.arms[k] for k in sorted(self.lost)],
-            "cycles": self.cycles, "last_tick": self.last_tick, "loop": self.meter.report(),
+            "cycles": self.cycles, "last_tick": self.last_tick, "lost_ticks": s.lost_ticks, "loop": self.meter.report(),
             "qp": {"solves": c.solves, "failures": c.failures, "fallbacks": c.fallbacks, "fast_path": c.fast},
             "refused": dict(self.decoder.refused), "state_latency_us": latency_stats(self.latency_us),
             "events": self.events[-10:], "forces": self._forces(),

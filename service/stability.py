@@ -168,6 +168,30 @@ def choose_parameters(mass: float, T: float, xi: float = 1.0, margin: float = 0.
             "omega_max": bound, "method": method, "margin": margin, "T": T}
 
 
+def stable_cycle_ticks(mass, damping, stiffness, T: float, margin: float = 0.5, method: str = "exact_delay",
+                       limit: int = 10) -> int:
+    """How many periods T one coordination cycle may integrate over and keep the target impedance stable.
+
+    A real-time service that skipped ticks integrates its next cycle over them (dt = m T). This is the
+    largest m <= limit for which every direction's omega_n = sqrt(K/M) stays within `margin` of the
+    method's bound at period m T (exact_delay: the paper's 2T delay, no approximation); at least 1.
+    mass [kg, kg m^2], damping, stiffness: per direction (six each, as the task's impedance).
+    """
+    directions = []
+    for m_d, b_d, k_d in zip(mass, damping, stiffness):
+        if k_d > 0.0:
+            directions.append((np.sqrt(k_d / m_d), b_d / (2.0 * np.sqrt(k_d * m_d))))
+    bound = {"paper": omega_max_paper, "routh_hurwitz": omega_max_routh_hurwitz, "exact_delay": omega_max_exact_delay,
+             "discrete": omega_max_discrete}[method]
+    ticks = 1
+    for m in range(2, limit + 1):
+        if all(w <= margin * bound(xi, m * T) for w, xi in directions):
+            ticks = m
+        else:
+            break
+    return ticks
+
+
 def plot_regions(periods: list[float], path: str, delay_steps: int = LOOP_DELAY, xis: np.ndarray | None = None) -> None:
     """The paper's Fig. 4 redrawn: the stable omega_n below each method's boundary, one panel per T."""
     import matplotlib

@@ -8,7 +8,7 @@ import pytest
 
 from clients.report import summarize
 from clients.runner import InProcessCell, plant_config_for
-from service.task import Limits, RectanglePath, TaskConfig, WaypointPath, builtin_task
+from service.task import Limits, Phases, RectanglePath, TaskConfig, WaypointPath, builtin_task
 
 
 def _run(task, **kw):
@@ -91,3 +91,34 @@ def test_setpoints_applied_late_need_the_real_time_gain():
     assert summarize(result, None)["internal_force_error_N"]["max"] <= 2.5
     with pytest.raises(ValueError, match="setpoint_delay"):
         InProcessCell(task, plant_config_for(task), setpoint_delay=-1)
+
+
+def test_a_service_that_skips_ticks_integrates_over_them_and_keeps_tracking():
+    """A real-time service misses ticks (it kept 90-97 % of them on this machine). Its next cycle integrates
+    the HIC, F_e and the PI over the ticks it missed, and the task clock counts them: with one tick in five
+    missed the position error stays what it is with none (0.10 mm here). Counting only its own cycles, the
+    reference ran slower than the twist it commanded and the box led it by 1.35 mm."""
+    task = TaskConfig(path=RectanglePath(width=0.06, height=0.04), phases=Phases(hold=0.2, squeeze=0.3))
+    every = summarize(InProcessCell(task, plant_config_for(task)).run(), None)
+    result = InProcessCell(task, plant_config_for(task), skip_every=5).run()
+    skipping = summarize(result, None)
+    assert result.stop_reason is None
+    for axis in "yz":
+        assert skipping["position_error_mm"][axis]["max"] <= 1.2 * every["position_error_mm"][axis]["max"]
+    assert result.cycles == pytest.approx(0.8 * every["cycles"], abs=2)
+    with pytest.raises(ValueError, match="skip_every"):
+        InProcessCell(task, plant_config_for(task), skip_every=1)
+
+
+def test_the_internal_force_loop_holds_when_the_service_misses_half_the_ticks_and_setpoints_come_late():
+    """The internal-force PI integrates one period per cycle, so its gain per second falls with the service's
+    rate. Integrating over the missed ticks instead, this run (one tick in two missed, setpoints two cycles
+    late, the real-time gain) passed the 10 N limit at 0.5 s."""
+    from service.task import for_realtime
+
+    task, _ = for_realtime(TaskConfig(path=RectanglePath(width=0.06, height=0.04), phases=Phases(hold=0.2, squeeze=0.3)))
+    result = InProcessCell(task, plant_config_for(task), setpoint_delay=2, skip_every=2).run()
+    assert result.stop_reason is None
+    summary = summarize(result, None)
+    assert summary["internal_force_error_N"]["max"] <= 4.0
+    assert summary["position_error_mm"]["y"]["max"] <= 0.2

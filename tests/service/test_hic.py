@@ -124,3 +124,27 @@ def test_replaying_a_series_equals_updating_sample_by_sample(kind):
     expected = np.array([one_by_one.update(*row) for row in zip(pose6, twist, rotation, wrench)])
     np.testing.assert_allclose(replayed.replay(pose6, twist, rotation, wrench), expected, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(replayed.state, one_by_one.state, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["eq5", "eq6", "observer"])
+def test_estimators_take_uneven_samples(kind):
+    """A real-time service samples the object every 1-4 ms: the estimates take the time between samples. On a
+    constant acceleration sampled unevenly, eq. (5) and eq. (6) give it exactly and eq. (7) the applied F_e;
+    the observer converges to it. Replayed with the same steps, the same estimates."""
+    from service.force_estimation import make_estimator
+
+    mass, f_e = 1.3, np.array([0.0, 1.5, -2.0, 0, 0, 0])
+    applied = np.array([0.0, 0.0, mass * 9.81, 0, 0, 0])  # W F_C holds the weight: F_e alone accelerates it
+    acc = f_e[:3] / mass
+    rng = np.random.default_rng(7)
+    steps = rng.integers(1, 5, size=600) * 0.001
+    times = np.cumsum(steps)
+    pose6 = np.array([np.r_[0.5 * acc * t**2, 0, 0, 0] for t in times])
+    twist = np.array([np.r_[acc * t, 0, 0, 0] for t in times])
+    rotation = np.repeat(np.eye(3)[None], len(times), axis=0)
+    wrench = np.repeat(applied[None], len(times), axis=0)
+    one_by_one, replayed = (make_estimator(kind, 0.001, mass, np.diag([5.6e-3] * 3)) for _ in range(2))
+    estimates = np.array([one_by_one.update(*row) for row in zip(pose6, twist, rotation, wrench, steps)])
+    np.testing.assert_allclose(estimates[-1][:3], f_e[:3], atol=1e-6 if kind != "observer" else 1e-3)
+    np.testing.assert_allclose(replayed.replay(pose6, twist, rotation, wrench, steps), estimates, rtol=1e-12,
+                               atol=1e-12)

@@ -126,3 +126,37 @@ def test_a_real_time_service_keeps_the_internal_gain_late_setpoints_tolerate():
     lockstep = ServiceProcess(ServeConfig(task=TaskConfig()))
     assert lockstep.service.task.gains.internal_ki == 1300.0
     assert lockstep.change_settings({"gains": {"internal_ki": 1300.0}})["gains"]["internal_ki"] == 1300.0
+
+
+def test_a_cycle_after_skipped_ticks_integrates_over_them():
+    """cycle(states, ticks): the task clock counts every tick, the HIC's expected twist grows over all of them
+    (the same acceleration, so three times the change of one tick), the PI's integral by one period a cycle,
+    and beyond section 4's bound (max_cycle_ticks) the ticks are counted as lost instead of integrated."""
+    changes = {}
+    task = builtin_task("rectangle").model_copy(update={"estimator": "eq5"})  # its first F_e does not depend on dt
+    for ticks in (1, 3):
+        service, states = _service(task)
+        service.start(states)
+        moved = []
+        for k, s in enumerate(states):
+            pose = s.pose.copy()
+            pose[:3, 3] += [0.0, 1e-3, -2e-3]  # off the reference: the HIC accelerates
+            squeeze = (1 - 2 * k) * np.r_[3.0, 2.0, 1.0, 0.0, 0.0, 0.0]  # opposed: an internal force the PI integrates
+            moved.append(ArmState(pose, s.twist, squeeze, s.torque_map, s.torque_low, s.torque_high))
+        service.cycle(moved, ticks)
+        assert service.clock.time == pytest.approx(ticks * PERIOD, rel=1e-12)
+        changes[ticks] = (service.hic.twist_s.copy(), service.internal.integral.copy())
+    (twist_1, integral_1), (twist_3, integral_3) = changes[1], changes[3]
+    assert np.linalg.norm(twist_1) > 1e-6 and np.linalg.norm(integral_1) > 1e-6
+    np.testing.assert_allclose(twist_3, 3.0 * twist_1, rtol=1e-9, atol=1e-15)
+    np.testing.assert_array_equal(integral_3, integral_1)
+
+    service, states = _service()
+    service.start(states)
+    assert service.max_cycle_ticks == 5  # the default impedance (omega_n 30 rad/s, xi 1) at T = 1 ms
+    service.cycle(states, service.max_cycle_ticks + 4)
+    assert service.lost_ticks == 4
+    assert service.clock.time == pytest.approx(service.max_cycle_ticks * PERIOD, rel=1e-12)
+    for bad in (0, 2.5):
+        with pytest.raises(ValueError, match="ticks must be a whole number"):
+            service.cycle(states, bad)

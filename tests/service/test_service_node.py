@@ -1,0 +1,53 @@
+"""The service process's bookkeeping between messages (no network): which tick it cycles on."""
+
+import numpy as np
+import pytest
+
+from clients.bench_loop import _Captured
+from models.cell import Cell, CellConfig
+from service.messages import ArmState
+from service.node import ServeConfig, ServiceProcess
+from service.protocol import Decoder, Kind, encode_body
+from service.task import builtin_task
+
+
+def _state_message(cell: Cell, arm: int, tick: int) -> bytes:
+    pose = cell.world_T_box_nominal() @ cell.box_T_grasp(arm)
+    state = ArmState(pose, np.zeros(6), np.zeros(6), np.eye(6), -1e3 * np.ones(6), 1e3 * np.ones(6))
+    return encode_body(Kind.ARM_STATE, tick, tick * 0.001, arm, state.wire_body())
+
+
+def test_the_service_cycles_on_the_newest_tick_every_arm_has_never_on_a_mix():
+    """In real time one arm's state can come before the other's. A cycle on arm 0's tick 2 and arm 1's tick 1
+    would synthesize the object from grasps a tick apart (at 0.1 m/s, 0.1 mm: eq. (6) read 100 N of it)."""
+    task = builtin_task("rectangle")
+    proc = ServiceProcess(ServeConfig(task=task, autostart=True))
+    cell = Cell(CellConfig(grasp=task.grasp, wall=task.wall))
+    publishers = [_Captured(), _Captured()]
+    sequences = Decoder(Kind.ARM_SETPOINT)
+
+    def feed(arm, *ticks):
+        for tick in ticks:
+            proc.on_state(_state_message(cell, arm, tick), None)
+
+    feed(0, 0, 1, 2)
+    assert not proc.ready(), "arm 1 has not reported"
+    feed(1, 0, 1)
+    assert proc.ready()
+    proc.cycle(publishers)
+    assert proc.last_tick == 1 and [sequences.decode(p.sent[-1]).sequence for p in publishers] == [1, 1]
+    assert not proc.ready(), "tick 2 is arm 0's only"
+    feed(1, 2)
+    assert proc.ready()
+    proc.cycle(publishers)
+    assert proc.last_tick == 2
+    feed(0, 3, 4, 5)
+    feed(1, 5)
+    assert proc.ready()
+    before = proc.service.clock.time
+    proc.cycle(publishers)
+    assert proc.last_tick == 5 and proc.cycles == 3
+    assert proc.service.clock.time - before == pytest.approx(0.003, abs=1e-12), "the task clock counts the three ticks"
+    feed(0, 4)  # older than the last cycle: dropped
+    feed(1, 4)
+    assert not proc.ready()
