@@ -88,7 +88,7 @@ def compare_estimators(result: RunResult, kinds=("eq5", "eq6", "filtered", "obse
     """
     log = result.log
     steps = np.diff(log["t"])
-    period = float(np.median(steps))
+    period = float(np.min(steps)) if len(steps) else 0.001  # the service's period: its shortest step
     dt = np.concatenate([[period], steps])  # a real-time service's rows are uneven where it skipped ticks
     from models.box import BoxSpec
 

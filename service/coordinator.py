@@ -9,6 +9,7 @@ joints: it sees arm states and sends setpoints, all in task space.
 
 from __future__ import annotations
 
+import operator
 from dataclasses import dataclass
 
 import numpy as np
@@ -271,15 +272,21 @@ class CoordinationService:
         """One control cycle, `ticks` periods T after the last (more than one when a real-time service skipped
         ticks): the task clock counts them, the service needs no time of its own.
 
-        The HIC and the F_e estimate integrate over the ticks, up to max_cycle_ticks (section 4's bound for
-        the target impedance; the rest is counted in lost_ticks); the internal-force PI one period per cycle
+        The HIC integrates over the ticks, up to max_cycle_ticks (section 4's bound for the target impedance;
+        the rest is counted in lost_ticks), the F_e estimate over all of them (the states moved over all);
+        the internal-force PI one period per cycle
         (service.cycle_graph.SCALAR_INPUTS says why). The arithmetic is one
         evaluation of the fused cycle graph (service.cycle_graph); what stays here is the task's logic: phase,
         reference, priority mode, the QP when the fast path does not hold, and the blend between modes.
         """
+        sampled = ticks  # the states' own spacing, for the estimate
         if ticks != 1:
-            if not isinstance(ticks, int) or ticks < 1:
-                raise ValueError(f"ticks must be a whole number of periods >= 1, got {ticks!r}")
+            try:
+                sampled = ticks = operator.index(ticks)
+            except TypeError:
+                ticks = None
+            if ticks is None or ticks < 1:
+                raise ValueError(f"ticks must be a whole number of periods >= 1, got {sampled!r}")
             if ticks > self.max_cycle_ticks:
                 self.lost_ticks += ticks - self.max_cycle_ticks
                 ticks = self.max_cycle_ticks
@@ -299,7 +306,7 @@ class CoordinationService:
         gains = self.task.gains
         scalars = [sup.path_time(elapsed), rate, rate_dot, ramp, float(phase == "stopped"), squeeze_desired,
                    float(limited), self.internal.kp, self.internal.ki, gains.relative_damping,
-                   ticks * self.period]  # SCALAR_INPUTS
+                   ticks * self.period, sampled * self.period]  # SCALAR_INPUTS
         out = self.graph.evaluate(states, scalars, self._hold_pose if self._hold_pose is not None else _NO_HOLD,
                                   self.planner.origin, self.planner.rotation, self.hic.pose_s, self.hic.twist_s,
                                   self.estimator.state, self.internal.integral)

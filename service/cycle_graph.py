@@ -29,11 +29,12 @@ from solvers.distribution import FAST_PATH_MARGIN
 
 
 SCALAR_INPUTS = ("path_time", "rate", "rate_dot", "ramp", "stopped", "squeeze_desired", "hold_integral", "internal_kp",
-                 "internal_ki", "relative_damping", "dt")
+                 "internal_ki", "relative_damping", "dt", "sample_dt")
 """The packed input's scalars, in order: path time [s], its rate [1] and rate of change [1/s], the squeeze
 phase's ramp [1], stopped (0 or 1), the desired squeeze [N], hold the PI's integral (0 or 1), the PI's gains
-[1, 1/s], the decomposer's relative damping [1], and the time since the last cycle [s] (the period, or a
-multiple of it when a real-time service skipped ticks), which the HIC and the F_e estimate integrate over.
+[1, 1/s], the decomposer's relative damping [1], the time the HIC integrates over [s] (the period, or a
+multiple of it when a real-time service skipped ticks, at most max_cycle_ticks of them), and the time since
+the last cycle's states [s], all of it, which the F_e estimate differences and integrates over.
 
 The internal-force PI integrates one period per cycle whatever dt is: its gain per second then falls with
 the service's rate, which keeps its margin against setpoints that come late (in process, one tick in two
@@ -116,7 +117,7 @@ class CycleGraph:
         pose6 = ca.vertcat(center, so3_log(rotation @ rotation_sx(parts["plan_rotation"]).T))
         dt = scalar["dt"]
         env_estimate, estimator_state = service.estimator.step_sx(parts["estimator_state"], pose6, twist, rotation,
-                                                                  object_wrench, dt)
+                                                                  object_wrench, scalar["sample_dt"])
         pose_s, twist_s, acc_s, wrench, error = service.hic.step_sx(reference, pose, twist, env_estimate,
                                                                     pose_sx(parts["pose_s"]), parts["twist_s"], dt)
         squeeze_desired = scalar["squeeze_desired"]

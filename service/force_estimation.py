@@ -1,7 +1,8 @@
 """Estimates of the environment's wrench on the object, F_e (the paper's eqs. 5-7, and better ones).
 
 All take the synthesized object state and the measured object wrench W F_C
-each cycle (period T) and return F_e [N; N m] in world axes:
+each cycle, dt after the last (the period T, or more when a real-time service
+skipped ticks), and return F_e [N; N m] in world axes:
 
 - `FiniteDifference("eq5")`: acceleration from two velocities, eq. (5), into eq. (7);
 - `FiniteDifference("eq6")`: acceleration from three positions, eq. (6), into eq. (7);

@@ -35,7 +35,7 @@ import zenoh  # noqa: E402  (after service.transport, which sets Zenoh's runtime
 STATUS_EVERY = 50
 """Cycles between two status messages (and at every phase change)."""
 
-PENDING_TICKS = 16
+PENDING_TICKS = 64
 """States kept per arm for ticks not cycled on yet (real time: one arm's may arrive before the other's)."""
 
 
@@ -75,6 +75,7 @@ class ServiceProcess:
         self.pending: list[dict[int, tuple[float, np.ndarray]]] = [{} for _ in self.arms]
         self.current: list[ArmState | None] = [None] * len(self.arms)
         self._tick: int | None = None  # the tick ready() found for the next cycle
+        self.dropped_states = 0  # states dropped unused: one arm more than PENDING_TICKS ahead of another
         self.lost: set[int] = set()
         self.last_tick = -1
         self.cycles = 0
@@ -99,12 +100,15 @@ class ServiceProcess:
             pending[msg.sequence] = (msg.sim_time, msg.body)
             if len(pending) > PENDING_TICKS:  # an arm far ahead of another: its oldest cannot be cycled on
                 del pending[min(pending)]
+                self.dropped_states += 1
 
     def ready(self) -> bool:
         """Every live arm has a state of one tick newer than the last cycle (the newest such tick is taken: in
-        lockstep every tick, in real time the newest complete one), and every arm has reported once."""
+        lockstep every tick, in real time the newest complete one), and a lost arm has a last state to stand
+        in for it."""
+        self._tick = None
         live = [k for k in range(len(self.arms)) if k not in self.lost]
-        if not live or any(self.current[k] is None for k in self.lost):
+        if not live or any(self.current[k] is None and not self.pending[k] for k in self.lost):
             return False
         common = set(self.pending[live[0]])
         for k in live[1:]:
@@ -114,11 +118,17 @@ class ServiceProcess:
 
     def cycle(self, publishers: list) -> None:
         """One control cycle on the states of the tick ready() found; setpoints published with it, the row kept."""
-        live = [k for k in range(len(self.arms)) if k not in self.lost]
         tick = self._tick
-        for k in live:
-            t, body = self.pending[k][tick]
-            self.current[k] = ArmState.from_wire_body(body)
+        if tick is None:
+            raise RuntimeError("cycle() needs ready() to have found a tick every live arm has")
+        self._tick = None
+        live = [k for k in range(len(self.arms)) if k not in self.lost]
+        t = self.pending[live[0]][tick][0]
+        for k, pending in enumerate(self.pending):
+            if tick in pending:
+                self.current[k] = ArmState.from_wire_body(pending[tick][1])
+            elif self.current[k] is None:  # a lost arm that was never cycled on: its newest state stands in
+                self.current[k] = ArmState.from_wire_body(pending[max(pending)][1])
         for pending in self.pending:
             for old in [s for s in pending if s <= tick]:
                 del pending[old]
@@ -128,6 +138,8 @@ class ServiceProcess:
         service = self.service
         if service.supervisor is None:
             service.start(states, running=self.config.autostart)
+            for k in sorted(self.lost):  # lost before the task began: it stops at once
+                service.supervisor.stop(service._elapsed, f"lost the {self.arms[k]} robot controller")
         if service.done:
             return
         self.meter.tick()
@@ -150,7 +162,8 @@ class ServiceProcess:
             "task": s.task.name, "state": s.state, "phase": sup.phase(s._elapsed) if sup else "idle",
             "task_time_s": s.clock.time, "mode": s.mode, "priority": s.task.priority,
             "stop_reason": sup.stop_reason if sup else None, "lost_arms": [self.arms[k] for k in sorted(self.lost)],
-            "cycles": self.cycles, "last_tick": self.last_tick, "lost_ticks": s.lost_ticks, "loop": self.meter.report(),
+            "cycles": self.cycles, "last_tick": self.last_tick, "lost_ticks": s.lost_ticks,
+            "dropped_states": self.dropped_states, "loop": self.meter.report(),
             "qp": {"solves": c.solves, "failures": c.failures, "fallbacks": c.fallbacks, "fast_path": c.fast},
             "refused": dict(self.decoder.refused), "state_latency_us": latency_stats(self.latency_us),
             "events": self.events[-10:], "forces": self._forces(),
@@ -247,7 +260,8 @@ def check_owner(session, cell: str, links: int, timeout: float) -> None:
     A session is open before its links are, and a question asked at once reaches nobody (measured with the
     cell running on two cores: a second service's links came up 0.5 s after its session opened, and it went
     on to drive the cell). So the answer waits, at most `timeout` [s], for a service's token to show or for
-    the session to be linked to its `links` peers, then asks those peers.
+    the session to be linked to its `links` peers, then asks those peers. With no links to wait for (peers
+    found by scouting) it watches for the whole timeout: a service starts that much later.
     """
     seen = threading.Event()
     watcher = session.liveliness().declare_subscriber(
@@ -256,12 +270,15 @@ def check_owner(session, cell: str, links: int, timeout: float) -> None:
         history=True)
     try:
         deadline = time.monotonic() + timeout
-        while not seen.wait(0.01) and time.monotonic() < deadline:
+        while not seen.is_set():
             if links and linked_peers(session) >= links:
                 left = max(0.05, deadline - time.monotonic())
                 if any(r.ok is not None for r in session.liveliness().get(alive_key(cell, "service"), timeout=left)):
                     seen.set()
                 break
+            if time.monotonic() >= deadline:
+                break
+            seen.wait(0.01)
     finally:
         watcher.undeclare()
     if seen.is_set():

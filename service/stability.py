@@ -174,18 +174,21 @@ def stable_cycle_ticks(mass, damping, stiffness, T: float, margin: float = 0.5, 
 
     A real-time service that skipped ticks integrates its next cycle over them (dt = m T). This is the
     largest m <= limit for which every direction's omega_n = sqrt(K/M) stays within `margin` of the
-    method's bound at period m T (exact_delay: the paper's 2T delay, no approximation); at least 1.
+    method's bound at period m T (exact_delay: the paper's 2T delay, no approximation), and m T B/M within
+    `margin` of Euler's 2 (a direction of damping alone); at least 1.
     mass [kg, kg m^2], damping, stiffness: per direction (six each, as the task's impedance).
     """
-    directions = []
+    directions, rates = [], []
     for m_d, b_d, k_d in zip(mass, damping, stiffness):
+        rates.append(b_d / m_d)  # [1/s]: Euler on the damping alone is stable while dt B/M < 2
         if k_d > 0.0:
             directions.append((np.sqrt(k_d / m_d), b_d / (2.0 * np.sqrt(k_d * m_d))))
     bound = {"paper": omega_max_paper, "routh_hurwitz": omega_max_routh_hurwitz, "exact_delay": omega_max_exact_delay,
              "discrete": omega_max_discrete}[method]
     ticks = 1
     for m in range(2, limit + 1):
-        if all(w <= margin * bound(xi, m * T) for w, xi in directions):
+        if (all(w <= margin * bound(xi, m * T) for w, xi in directions)
+                and all(rate * m * T <= margin * 2.0 for rate in rates)):
             ticks = m
         else:
             break

@@ -94,8 +94,8 @@ def test_setpoints_applied_late_need_the_real_time_gain():
 
 
 def test_a_service_that_skips_ticks_integrates_over_them_and_keeps_tracking():
-    """A real-time service misses ticks (it kept 90-97 % of them on this machine). Its next cycle integrates
-    the HIC, F_e and the PI over the ticks it missed, and the task clock counts them: with one tick in five
+    """A real-time service misses ticks (it kept 55-97 % of them on this machine). Its next cycle integrates
+    the HIC and F_e over the ticks it missed, and the task clock counts them: with one tick in five
     missed the position error stays what it is with none (0.10 mm here). Counting only its own cycles, the
     reference ran slower than the twist it commanded and the box led it by 1.35 mm."""
     task = TaskConfig(path=RectanglePath(width=0.06, height=0.04), phases=Phases(hold=0.2, squeeze=0.3))

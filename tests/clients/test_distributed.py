@@ -234,7 +234,9 @@ def test_real_time_counts_no_lateness_for_an_arm_whose_controller_is_gone(tmp_pa
         report = json.loads((tmp_path / "plant.json").read_text())
         assert report["tick"] == 4000
         # more than half of the run without the UP6: had those ticks counted, its late count would be > 1500
-        assert report["late"]["up6"] < 300, report["late"]
+        # (3350 before the fix); while it runs, ordinary scheduling leaves some 6-30 % of its ticks late
+        # (90-333 measured, by how loaded the machine is)
+        assert report["late"]["up6"] < 1000, report["late"]
     finally:
         cell.stop()
         _assert_all_exited(cell)

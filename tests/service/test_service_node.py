@@ -51,3 +51,28 @@ def test_the_service_cycles_on_the_newest_tick_every_arm_has_never_on_a_mix():
     feed(0, 4)  # older than the last cycle: dropped
     feed(1, 4)
     assert not proc.ready()
+
+
+def test_a_lost_arm_stands_in_with_its_last_state_and_stops_the_task():
+    """An arm lost before the first cycle: its last state stands in and the task stops as it starts (it used
+    to start and run with nothing stopping it); lost before it ever reported, or every arm lost: no cycle."""
+    task = builtin_task("rectangle")
+    cell = Cell(CellConfig(grasp=task.grasp, wall=task.wall))
+    proc = ServiceProcess(ServeConfig(task=task, autostart=True))
+    proc.on_state(_state_message(cell, 1, 0), None)
+    proc.lose(1)
+    proc.on_state(_state_message(cell, 0, 0), None)
+    proc.on_state(_state_message(cell, 0, 1), None)
+    assert proc.ready()
+    proc.cycle([_Captured(), _Captured()])
+    assert proc.last_tick == 1
+    assert proc.service.supervisor.stop_reason.startswith(f"lost the {proc.arms[1]} robot controller")
+    with pytest.raises(RuntimeError, match="needs ready"):
+        proc.cycle([_Captured(), _Captured()])
+
+    never = ServiceProcess(ServeConfig(task=task, autostart=True))
+    never.lose(1)
+    never.on_state(_state_message(cell, 0, 0), None)
+    assert not never.ready(), "no state of the lost arm to stand in"
+    never.lose(0)
+    assert not never.ready()

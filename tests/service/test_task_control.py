@@ -151,12 +151,15 @@ def test_a_cycle_after_skipped_ticks_integrates_over_them():
     np.testing.assert_allclose(twist_3, 3.0 * twist_1, rtol=1e-9, atol=1e-15)
     np.testing.assert_array_equal(integral_3, integral_1)
 
-    service, states = _service()
+    service, states = _service(builtin_task("rectangle").model_copy(update={"estimator": "eq6"}))
     service.start(states)
     assert service.max_cycle_ticks == 5  # the default impedance (omega_n 30 rad/s, xi 1) at T = 1 ms
     service.cycle(states, service.max_cycle_ticks + 4)
     assert service.lost_ticks == 4
     assert service.clock.time == pytest.approx(service.max_cycle_ticks * PERIOD, rel=1e-12)
+    # the states moved over all nine ticks: eq. (6) keeps that spacing, not the HIC's capped one
+    assert service.estimator.state[13] == pytest.approx((service.max_cycle_ticks + 4) * PERIOD, rel=1e-12)
+    service.cycle(states, np.int64(2))  # a numpy integer is a whole number too
     for bad in (0, 2.5):
         with pytest.raises(ValueError, match="ticks must be a whole number"):
             service.cycle(states, bad)

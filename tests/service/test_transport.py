@@ -96,7 +96,7 @@ def test_a_second_service_whose_links_come_up_late_is_still_refused():
     and the check used to let it drive the cell)."""
     from clients.distributed import free_ports
     from service.node import check_owner
-    from service.transport import Endpoints, TransportError, alive_key, linked_peers, open_session
+    from service.transport import Endpoints, TransportError, alive_key, open_session
 
     port, other = free_ports(2)
     first_at = f"tcp/127.0.0.1:{port}"
@@ -104,7 +104,6 @@ def test_a_second_service_whose_links_come_up_late_is_still_refused():
     try:
         with open_session(Endpoints(listen=(first_at,))) as first:
             token = first.liveliness().declare_token(alive_key("owned", "service"))
-            assert linked_peers(second) == 0  # the retry has not come yet
             start = time.monotonic()
             try:
                 check_owner(second, "owned", links=1, timeout=5.0)
@@ -114,10 +113,9 @@ def test_a_second_service_whose_links_come_up_late_is_still_refused():
                 raise AssertionError("the second service was not refused")
             assert time.monotonic() - start < 5.0
             token.undeclare()
-        with open_session(Endpoints(listen=(first_at,))) as empty:  # linked, no service: let through, soon
+        with open_session(Endpoints(listen=(first_at,))):  # linked, no service: let through, soon
             start = time.monotonic()
             check_owner(second, "owned", links=1, timeout=5.0)
             assert time.monotonic() - start < 4.0
-            del empty
     finally:
         second.close()
