@@ -2,9 +2,12 @@
 
 Every process runs one main thread. Subscribers and queryables hand what
 they receive to the process's Inbox (from Zenoh's own thread, which only
-enqueues); the main thread takes it out in arrival order, so the control
-code never runs on a Zenoh thread and never closes a session from a callback.
-Presence is a liveliness token per process under tandem/<cell>/alive/.
+enqueues); the main thread takes it out in arrival order and never closes a
+session from a callback. A robot controller's frames and setpoints are the
+exception (Inbox.handled): answered at once on the Python thread Zenoh hands
+them to (never its network thread), under the inbox's lock, which the main
+thread takes for its own turns. Presence is a liveliness token per process
+under tandem/<cell>/alive/.
 """
 
 from __future__ import annotations
@@ -109,6 +112,9 @@ class Inbox:
         self._items: collections.deque = collections.deque()
         self._maybe = threading.Lock()  # free when an item may be waiting
         self._maybe.acquire()
+        self.lock = threading.Lock()
+        """Held by a `handled` subscriber's handler while it runs; the main thread takes it to touch the same state."""
+        self._closed = False
 
     def _put(self, item: tuple) -> None:
         self._items.append(item)
@@ -130,6 +136,35 @@ class Inbox:
         # indirect: Zenoh hands the sample to a Python thread of its own; measured on the bare ring, 1800
         # cycles/s against 1420 when the network thread itself takes the GIL to run the callback
         return zenoh.handlers.Callback(on_sample, indirect=True)
+
+    def handled(self, handler) -> zenoh.handlers.Callback:
+        """A subscriber handler that runs handler(payload, send_ns) at once on Zenoh's Python thread, under
+        `lock`, instead of waking the main thread for it. Measured for the robot controllers: 45-50 us less CPU
+        a cycle each; real time 20 s, the arms under SCHED_FIFO: late torques 0.065-0.080 -> 0.035-0.048 %, the
+        service's cycles 11481-11628 -> 13000-13437 (the CPU left to it); lockstep 612-615 -> 615-620
+        cycles/s. An exception is handed to the main thread as ("error", exception, None); after close()
+        nothing more runs."""
+        lock, put = self.lock, self._put
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            attachment = sample.attachment
+            sent = SEND_TIME.unpack(attachment.to_bytes())[0] if attachment is not None else None
+            payload = sample.payload.to_bytes()
+            with lock:
+                if self._closed:
+                    return
+                try:
+                    handler(payload, sent)
+                except Exception as err:  # noqa: BLE001 - the main thread raises it
+                    self._closed = True
+                    put(("error", err, None))
+
+        return zenoh.handlers.Callback(on_sample, indirect=True)
+
+    def close(self) -> None:
+        """No `handled` handler runs from now on (the main thread is about to undeclare what they use)."""
+        with self.lock:
+            self._closed = True
 
     def queries(self, tag: str) -> zenoh.handlers.Callback:
         """A queryable handler putting (tag, query, None) into the inbox; the main thread replies."""

@@ -171,54 +171,63 @@ def main(config: RobotNodeConfig, ready=None) -> int:
     stop = stop_on_signals(inbox)
     cell, arm, k = config.cell, config.arm, proc.index
     with open_session(config.endpoints) as session:
-        subscribers = [
-            session.declare_subscriber(key(cell, Kind.SENSOR_FRAME, arm), inbox.samples("sensors")),
-            session.declare_subscriber(key(cell, Kind.ARM_SETPOINT, arm), inbox.samples("setpoint")),
-        ]
-        status_query = session.declare_queryable(query_key(cell, f"robot/{arm}", "status"), inbox.queries("status"))
         state_pub = session.declare_publisher(key(cell, Kind.ARM_STATE, arm), express=True)
         torque_pub = session.declare_publisher(key(cell, Kind.TORQUE_COMMAND, arm), express=True)
-        token = session.liveliness().declare_token(alive_key(cell, f"robot/{arm}"))
 
         def send_torques(torques: np.ndarray) -> None:
             torque_pub.put(encode_body(Kind.TORQUE_COMMAND, proc.tick, proc.time, k, torques), attachment=send_time())
 
+        def on_sensors(payload: bytes, sent: int | None) -> None:
+            state, torques = proc.on_sensors(payload, sent)
+            if torques is not None:  # first: the plant's tick waits for them, the service does not
+                send_torques(torques)
+            if state is not None:
+                state_pub.put(encode_body(Kind.ARM_STATE, proc.tick, proc.time, k, state.wire_body()),
+                              attachment=send_time())
+
+        def on_setpoint(payload: bytes, sent: int | None) -> None:
+            torques = proc.on_setpoint(payload, sent)
+            if torques is not None:
+                send_torques(torques)
+
+        # frames and setpoints are answered on Zenoh's threads (Inbox.handled); the main thread keeps the clock
+        # of the safe hold and answers status queries, under the same lock
+        subscribers = [
+            session.declare_subscriber(key(cell, Kind.SENSOR_FRAME, arm), inbox.handled(on_sensors)),
+            session.declare_subscriber(key(cell, Kind.ARM_SETPOINT, arm), inbox.handled(on_setpoint)),
+        ]
+        status_query = session.declare_queryable(query_key(cell, f"robot/{arm}", "status"), inbox.queries("status"))
+        token = session.liveliness().declare_token(alive_key(cell, f"robot/{arm}"))
         if ready is not None:
             ready()
         exit_at = None
         try:
             while exit_at is None or time.monotonic() < exit_at:
-                if stop.is_set() and exit_at is None:
-                    exit_at = time.monotonic() + HOLD_ON_EXIT
-                    torques = proc.start_hold("stopping")
-                    if torques is not None:
-                        send_torques(torques)
-                timeout = config.hold_after if proc.silent_since is None else max(
-                    0.0, proc.silent_since + config.hold_after - time.monotonic())
-                if exit_at is not None:
-                    timeout = min(timeout, max(0.0, exit_at - time.monotonic()))
+                with inbox.lock:
+                    if stop.is_set() and exit_at is None:
+                        exit_at = time.monotonic() + HOLD_ON_EXIT
+                        torques = proc.start_hold("stopping")
+                        if torques is not None:
+                            send_torques(torques)
+                    timeout = config.hold_after if proc.silent_since is None else max(
+                        0.0, proc.silent_since + config.hold_after - time.monotonic())
+                    if exit_at is not None:
+                        timeout = min(timeout, max(0.0, exit_at - time.monotonic()))
                 item = inbox.get(timeout=timeout)
-                if proc.hold_due():
-                    torques = proc.start_hold(f"no setpoint for {config.hold_after:g} s after tick {proc.tick}")
-                    if torques is not None:
-                        send_torques(torques)
-                if item is None:
-                    continue
-                tag, payload, sent = item
-                if tag == "sensors":
-                    state, torques = proc.on_sensors(payload, sent)
-                    if torques is not None:  # first: the plant's tick waits for them, the service does not
-                        send_torques(torques)
-                    if state is not None:
-                        state_pub.put(encode_body(Kind.ARM_STATE, proc.tick, proc.time, k, state.wire_body()),
-                                      attachment=send_time())
-                elif tag == "setpoint":
-                    torques = proc.on_setpoint(payload, sent)
-                    if torques is not None:
-                        send_torques(torques)
-                elif tag == "status":
-                    reply_json(payload, query_key(cell, f"robot/{arm}", "status"), proc.status())
+                with inbox.lock:
+                    if proc.hold_due():
+                        torques = proc.start_hold(f"no setpoint for {config.hold_after:g} s after tick {proc.tick}")
+                        if torques is not None:
+                            send_torques(torques)
+                    if item is None:
+                        continue
+                    tag, payload, _ = item
+                    if tag == "error":
+                        raise payload
+                    if tag == "status":
+                        reply_json(payload, query_key(cell, f"robot/{arm}", "status"), proc.status())
         finally:
+            inbox.close()
             proc.write_record()
             token.undeclare()
             for entity in (*subscribers, status_query, state_pub, torque_pub):

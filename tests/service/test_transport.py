@@ -119,3 +119,48 @@ def test_a_second_service_whose_links_come_up_late_is_still_refused():
             assert time.monotonic() - start < 4.0
     finally:
         second.close()
+
+
+def test_a_handled_subscriber_runs_on_zenohs_thread_under_the_lock_and_hands_errors_to_the_main_thread():
+    from service.transport import Endpoints, open_session
+
+    inbox = Inbox()
+    seen, done = [], threading.Event()
+
+    def handler(payload, sent):
+        seen.append((payload, threading.current_thread() is threading.main_thread(), inbox.lock.locked()))
+        if payload == b"bad":
+            raise ValueError("a handler's own error")
+        done.set()
+
+    with open_session(Endpoints()) as session:
+        subscriber = session.declare_subscriber("tandem/test/handled", inbox.handled(handler))
+        publisher = session.declare_publisher("tandem/test/handled")
+        with inbox.lock:  # the main thread's turn: the handler waits for it
+            publisher.put(b"first")
+            time.sleep(0.2)
+            assert seen == []
+        assert done.wait(5.0)
+        assert seen == [(b"first", False, True)]
+        publisher.put(b"bad")
+        tag, error, _ = inbox.get(timeout=5.0)
+        assert tag == "error" and isinstance(error, ValueError)
+        publisher.put(b"after")  # after an error nothing more runs: the main thread is on its way out
+        time.sleep(0.2)
+        assert [p for p, _, _ in seen] == [b"first", b"bad"]
+        subscriber.undeclare()
+        publisher.undeclare()
+
+    closed, ran, early = Inbox(), [], threading.Event()
+    with open_session(Endpoints()) as session:
+        subscriber = session.declare_subscriber("tandem/test/closed",
+                                                closed.handled(lambda p, s: (ran.append(p), early.set())))
+        publisher = session.declare_publisher("tandem/test/closed")
+        publisher.put(b"early")
+        assert early.wait(5.0)
+        closed.close()
+        publisher.put(b"late")
+        time.sleep(0.2)
+        assert ran == [b"early"]
+        subscriber.undeclare()
+        publisher.undeclare()
