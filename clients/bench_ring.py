@@ -4,8 +4,9 @@ Per cycle, as in the real loop: the plant publishes one sensor frame per
 arm; each robot answers with its arm state; the service, once it has every
 state, publishes one setpoint per arm; each robot answers with torques; the
 plant, once it has every arm's torques, starts the next cycle. Same keys
-(under another cell), same sizes, the same Inbox and publishers; payloads
-are zeros, nothing is encoded, decoded or computed.
+(under another cell), same sizes, the same Inbox and publishers (the robots
+answering on Zenoh's thread, as the robot controllers do); payloads are
+zeros, nothing is encoded, decoded or computed.
 
     python -m clients.bench_ring ROLE CELL CYCLES OUT LISTEN CONNECT...
 """
@@ -33,13 +34,23 @@ def ring_process(role: str, cell: str, cycles: int, out: Path, endpoints: Endpoi
         elif role == "service":
             subs = [session.declare_subscriber(key(cell, Kind.ARM_STATE, a), inbox.samples("s")) for a in ARMS]
             pubs = [session.declare_publisher(key(cell, Kind.ARM_SETPOINT, a), express=True) for a in ARMS]
-        else:
+        else:  # answering on Zenoh's thread, as the robot controllers do (Inbox.handled)
             arm = role.split("/")[1]
-            subs = [session.declare_subscriber(key(cell, Kind.SENSOR_FRAME, arm), inbox.samples("sensor")),
-                    session.declare_subscriber(key(cell, Kind.ARM_SETPOINT, arm), inbox.samples("setpoint"))]
             state = session.declare_publisher(key(cell, Kind.ARM_STATE, arm), express=True)
             torque = session.declare_publisher(key(cell, Kind.TORQUE_COMMAND, arm), express=True)
             pubs = [state, torque]
+            heard = [time.monotonic() + 115.0]  # the plant may start last, on a loaded machine
+
+            def answer(publisher, kind):
+                def handler(_payload, _sent):
+                    heard[0] = time.monotonic()
+                    publisher.put(payload[kind])
+                return handler
+
+            subs = [session.declare_subscriber(key(cell, Kind.SENSOR_FRAME, arm),
+                                               inbox.handled(answer(state, Kind.ARM_STATE))),
+                    session.declare_subscriber(key(cell, Kind.ARM_SETPOINT, arm),
+                                               inbox.handled(answer(torque, Kind.TORQUE_COMMAND)))]
         token = session.liveliness().declare_token(f"tandem/{cell}/alive/{role}")
         presence = Presence(session, cell)
         try:
@@ -58,23 +69,25 @@ def ring_process(role: str, cell: str, cycles: int, out: Path, endpoints: Endpoi
                 wall = time.perf_counter() - start
                 out.write_text(json.dumps({"cycles": cycles, "wall_s": wall, "cycles_per_s": cycles / wall}))
                 return
+            if role != "service":
+                while time.monotonic() - heard[0] < 5.0:  # the plant is done when the frames stop
+                    item = inbox.get(timeout=0.5)
+                    if item is not None and item[0] == "error":
+                        raise item[1]
+                return
             first = True
             while True:
                 item = inbox.get(timeout=120.0 if first else 5.0)  # the plant may start last, on a loaded machine
                 first = False
                 if item is None:
                     return  # the plant is done
-                if role == "service":
-                    second = inbox.get(timeout=5.0)
-                    if second is None:
-                        return
-                    for p in pubs:
-                        p.put(payload[Kind.ARM_SETPOINT])
-                elif item[0] == "sensor":
-                    state.put(payload[Kind.ARM_STATE])
-                else:
-                    torque.put(payload[Kind.TORQUE_COMMAND])
+                second = inbox.get(timeout=5.0)
+                if second is None:
+                    return
+                for p in pubs:
+                    p.put(payload[Kind.ARM_SETPOINT])
         finally:
+            inbox.close()
             token.undeclare()
             presence.undeclare()
             for entity in (*subs, *pubs):
