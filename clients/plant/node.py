@@ -138,11 +138,16 @@ def main(config: PlantNodeConfig, ready=None) -> int:
     stop = stop_on_signals(inbox)
     cell = config.cell
     with open_session(config.endpoints) as session:
-        subscribers = [session.declare_subscriber(key(cell, Kind.TORQUE_COMMAND, arm), inbox.samples("torques"))
-                       for arm in proc.arms]
-        status_query = session.declare_queryable(query_key(cell, "plant", "status"), inbox.queries("status"))
         sensor_pubs = [session.declare_publisher(key(cell, Kind.SENSOR_FRAME, arm), express=True)
                        for arm in proc.arms]
+        clock = _RealtimeClock(proc) if config.mode == "realtime" else None
+        # lockstep: torques through the inbox (measured: stepping on Zenoh's thread instead, 1.4 % fewer cycles
+        # a second); real time: taken on Zenoh's thread (Inbox.handled), the main thread only keeps the clock
+        subscribers = [session.declare_subscriber(key(cell, Kind.TORQUE_COMMAND, arm),
+                                                  inbox.samples("torques") if config.mode == "lockstep"
+                                                  else inbox.handled(clock.on_torques))
+                       for arm in proc.arms]
+        status_query = session.declare_queryable(query_key(cell, "plant", "status"), inbox.queries("status"))
         presence = Presence(session, cell)
         token = session.liveliness().declare_token(alive_key(cell, "plant"))
         if ready is not None:
@@ -154,8 +159,9 @@ def main(config: PlantNodeConfig, ready=None) -> int:
             if config.mode == "lockstep":
                 _lockstep(proc, inbox, stop, sensor_pubs, cell)
             else:
-                _realtime(proc, inbox, stop, sensor_pubs, cell, period, presence)
+                _realtime(proc, inbox, stop, sensor_pubs, cell, period, presence, clock)
         finally:
+            inbox.close()
             proc.write_record()
             token.undeclare()
             presence.undeclare()
@@ -165,11 +171,31 @@ def main(config: PlantNodeConfig, ready=None) -> int:
 
 
 def _handle(proc: PlantProcess, item, cell: str) -> None:
+    """An item for the main thread (in real time under the inbox's lock): torques (lockstep), a status
+    query, or a handler's error."""
     tag, payload, sent = item
     if tag == "torques":
         proc.on_torques(payload, sent)
     elif tag == "status":
         reply_json(payload, query_key(cell, "plant", "status"), proc.status())
+    elif tag == "error":
+        raise payload
+
+
+class _RealtimeClock:
+    """Real time: torques are kept as they come; the main thread steps on the wall clock."""
+
+    def __init__(self, proc: PlantProcess):
+        self.proc = proc
+        self.published_at = 0.0
+        self.answered = True  # every arm's torques for the current tick are in (timed once)
+
+    def on_torques(self, payload: bytes, sent: int | None) -> None:
+        proc = self.proc
+        proc.on_torques(payload, sent)
+        if not self.answered and proc.complete():
+            proc.cycle_us.append((time.monotonic() - self.published_at) * 1e6)
+            self.answered = True
 
 
 def _lockstep(proc: PlantProcess, inbox: Inbox, stop, publishers: list, cell: str) -> None:
@@ -191,41 +217,42 @@ def _lockstep(proc: PlantProcess, inbox: Inbox, stop, publishers: list, cell: st
 
 
 def _realtime(proc: PlantProcess, inbox: Inbox, stop, publishers: list, cell: str, period: float,
-              presence: Presence) -> None:
+              presence: Presence, clock: _RealtimeClock) -> None:
     # the first tick in lockstep: the wall clock starts once every arm has answered once
-    proc.publish_frame(publishers)
+    with inbox.lock:
+        proc.publish_frame(publishers)
     deadline = time.monotonic() + proc.config.startup_timeout
-    while not proc.complete() and not stop.is_set() and time.monotonic() < deadline:
-        item = inbox.get(timeout=0.1)
+    while not stop.is_set() and time.monotonic() < deadline:
+        with inbox.lock:
+            if proc.complete():
+                break
+        item = inbox.get(timeout=0.05)
         if item is not None:
-            _handle(proc, item, cell)
+            with inbox.lock:
+                _handle(proc, item, cell)
     if stop.is_set():
         return
-    proc.step()
+    with inbox.lock:
+        proc.step()
     roles = [f"robot/{a}" for a in proc.arms]
     next_tick = time.monotonic()
     while not stop.is_set() and proc.frame.tick < proc.max_ticks:
-        published = time.monotonic()
-        proc.publish_frame(publishers)
+        with inbox.lock:
+            clock.published_at = time.monotonic()
+            clock.answered = False
+            proc.publish_frame(publishers)
         next_tick += period
-        answered = False
-        while True:
-            left = next_tick - time.monotonic()
-            if left <= 0.0:
-                break
+        while (left := next_tick - time.monotonic()) > 0.0:
             item = inbox.get(timeout=left)
             if item is not None:
-                _handle(proc, item, cell)
-                if not answered and proc.complete():
-                    proc.cycle_us.append((time.monotonic() - published) * 1e6)
-                    answered = True
-        while (item := inbox.get(timeout=0.0)) is not None:  # what arrived in the same instant
-            _handle(proc, item, cell)
-        if not proc.complete():
-            # an arm whose controller has gone (a stopping cell) is not late: nothing of it is on its way
-            alive = np.array([role in presence.alive for role in roles])
-            proc.late[proc.unanswered() & alive] += 1
-        proc.step()
+                with inbox.lock:
+                    _handle(proc, item, cell)
+        with inbox.lock:
+            if not proc.complete():
+                # an arm whose controller has gone (a stopping cell) is not late: nothing of it is on its way
+                alive = np.array([role in presence.alive for role in roles])
+                proc.late[proc.unanswered() & alive] += 1
+            proc.step()
         if time.monotonic() > next_tick + period:  # the plant itself fell a whole period behind: do not burst
             proc.overruns += 1
             next_tick = time.monotonic()
