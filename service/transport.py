@@ -3,10 +3,10 @@
 Every process runs one main thread. Subscribers and queryables hand what
 they receive to the process's Inbox (from Zenoh's own thread, which only
 enqueues); the main thread takes it out in arrival order and never closes a
-session from a callback. A robot controller's frames and setpoints are the
-exception (Inbox.handled): answered at once on the Python thread Zenoh hands
-them to (never its network thread), under the inbox's lock, which the main
-thread takes for its own turns. Presence is a liveliness token per process
+session from a callback. A robot controller's frames and setpoints and the
+real-time plant's torques are the exception (Inbox.handled): handled on the
+Python thread Zenoh hands them to (never its network thread), under the
+inbox's lock, which the main thread takes for its own turns. Presence is a liveliness token per process
 under tandem/<cell>/alive/.
 """
 
@@ -113,8 +113,10 @@ class Inbox:
         self._maybe = threading.Lock()  # free when an item may be waiting
         self._maybe.acquire()
         self.lock = threading.Lock()
-        """Held by a `handled` subscriber's handler while it runs; the main thread takes it to touch the same state."""
+        """Held by a `handled` subscriber's handler while it runs; the main thread takes it to touch the same state
+        (a signal handler must never take it)."""
         self._closed = False
+        self.error: Exception | None = None  # what a `handled` handler raised
 
     def _put(self, item: tuple) -> None:
         self._items.append(item)
@@ -138,33 +140,41 @@ class Inbox:
         return zenoh.handlers.Callback(on_sample, indirect=True)
 
     def handled(self, handler) -> zenoh.handlers.Callback:
-        """A subscriber handler that runs handler(payload, send_ns) at once on Zenoh's Python thread, under
-        `lock`, instead of waking the main thread for it. Measured for the robot controllers: 45-50 us less CPU
+        """A subscriber handler that runs handler(payload, send_ns) on the Python thread Zenoh gives this
+        subscriber (one per subscriber; frames and setpoints then keep no common order, only the lock's), as
+        soon as it holds `lock`, instead of waking the main thread for it. Measured for the robot controllers: 45-50 us less CPU
         a cycle each; real time 20 s, the arms under SCHED_FIFO: late torques 0.065-0.080 -> 0.035-0.048 %, the
         service's cycles 11481-11628 -> 13000-13437 (the CPU left to it); lockstep 612-615 -> 615-620
-        cycles/s. An exception is handed to the main thread as ("error", exception, None); after close()
-        nothing more runs."""
+        cycles/s. An Exception raised in it is handed to the main thread as ("error", exception, None) and
+        kept in `error` (check() raises it), and no handler of this inbox runs after it or after close()."""
         lock, put = self.lock, self._put
 
         def on_sample(sample: zenoh.Sample) -> None:
-            attachment = sample.attachment
-            sent = SEND_TIME.unpack(attachment.to_bytes())[0] if attachment is not None else None
-            payload = sample.payload.to_bytes()
             with lock:
                 if self._closed:
                     return
                 try:
-                    handler(payload, sent)
+                    attachment = sample.attachment
+                    sent = SEND_TIME.unpack(attachment.to_bytes())[0] if attachment is not None else None
+                    handler(sample.payload.to_bytes(), sent)
                 except Exception as err:  # noqa: BLE001 - the main thread raises it
-                    self._closed = True
+                    self._closed, self.error = True, err
                     put(("error", err, None))
 
         return zenoh.handlers.Callback(on_sample, indirect=True)
 
     def close(self) -> None:
-        """No `handled` handler runs from now on (the main thread is about to undeclare what they use)."""
+        """No `handled` handler runs from now on; one running now is waited for (the main thread is about to
+        undeclare what they use)."""
         with self.lock:
             self._closed = True
+
+    def check(self) -> None:
+        """close(), then raise the error a handler stopped on, if one did (it may have come after the main
+        thread's last get)."""
+        self.close()
+        if self.error is not None:
+            raise self.error
 
     def queries(self, tag: str) -> zenoh.handlers.Callback:
         """A queryable handler putting (tag, query, None) into the inbox; the main thread replies."""
@@ -396,10 +406,13 @@ class LoopMeter:
     def __init__(self):
         self.cycles = 0
         self._wall0 = self._cpu0 = None
+        # the main thread's own clock, whichever thread ticks (a robot's handlers run on Zenoh's)
+        self._main_clock = time.pthread_getcpuclockid(threading.main_thread().ident)
 
     def tick(self) -> None:
         if self._wall0 is None:
-            self._wall0, self._cpu0, self._main0 = time.monotonic(), time.process_time(), time.thread_time()
+            self._wall0, self._cpu0 = time.monotonic(), time.process_time()
+            self._main0 = time.clock_gettime(self._main_clock)
             return
         self.cycles += 1
 
@@ -410,7 +423,7 @@ class LoopMeter:
         wall = time.monotonic() - self._wall0
         return {"cycles": self.cycles, "cycles_per_s": self.cycles / wall, "wall_s": wall,
                 "cpu_us_per_cycle": (time.process_time() - self._cpu0) / self.cycles * 1e6,
-                "main_thread_cpu_us_per_cycle": (time.thread_time() - self._main0) / self.cycles * 1e6}
+                "main_thread_cpu_us_per_cycle": (time.clock_gettime(self._main_clock) - self._main0) / self.cycles * 1e6}
 
 
 def latency_stats(samples_us: list[float]) -> dict:

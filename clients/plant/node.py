@@ -142,7 +142,8 @@ def main(config: PlantNodeConfig, ready=None) -> int:
                        for arm in proc.arms]
         clock = _RealtimeClock(proc) if config.mode == "realtime" else None
         # lockstep: torques through the inbox (measured: stepping on Zenoh's thread instead, 1.4 % fewer cycles
-        # a second); real time: taken on Zenoh's thread (Inbox.handled), the main thread only keeps the clock
+        # a second); real time: taken on Zenoh's thread (Inbox.handled), the main thread keeping the clock
+        # (and answering status)
         subscribers = [session.declare_subscriber(key(cell, Kind.TORQUE_COMMAND, arm),
                                                   inbox.samples("torques") if config.mode == "lockstep"
                                                   else inbox.handled(clock.on_torques))
@@ -160,6 +161,7 @@ def main(config: PlantNodeConfig, ready=None) -> int:
                 _lockstep(proc, inbox, stop, sensor_pubs, cell)
             else:
                 _realtime(proc, inbox, stop, sensor_pubs, cell, period, presence, clock)
+            inbox.check()
         finally:
             inbox.close()
             proc.write_record()
@@ -188,7 +190,7 @@ class _RealtimeClock:
     def __init__(self, proc: PlantProcess):
         self.proc = proc
         self.published_at = 0.0
-        self.answered = True  # every arm's torques for the current tick are in (timed once)
+        self.answered = True  # the current tick's torques are all in and timed, or not to be timed (startup)
 
     def on_torques(self, payload: bytes, sent: int | None) -> None:
         proc = self.proc
@@ -240,7 +242,7 @@ def _realtime(proc: PlantProcess, inbox: Inbox, stop, publishers: list, cell: st
         with inbox.lock:
             clock.published_at = time.monotonic()
             clock.answered = False
-            proc.publish_frame(publishers)
+        proc.publish_frame(publishers)  # the frame and the plant are the main thread's: no lock
         next_tick += period
         while (left := next_tick - time.monotonic()) > 0.0:
             item = inbox.get(timeout=left)

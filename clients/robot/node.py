@@ -226,10 +226,11 @@ def main(config: RobotNodeConfig, ready=None) -> int:
                         raise payload
                     if tag == "status":
                         reply_json(payload, query_key(cell, f"robot/{arm}", "status"), proc.status())
+            inbox.check()
         finally:
             inbox.close()
+            token.undeclare()  # first: a real-time plant counts a live, silent arm late
             proc.write_record()
-            token.undeclare()
             for entity in (*subscribers, status_query, state_pub, torque_pub):
                 entity.undeclare()
     return 0

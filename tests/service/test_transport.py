@@ -148,6 +148,12 @@ def test_a_handled_subscriber_runs_on_zenohs_thread_under_the_lock_and_hands_err
         publisher.put(b"after")  # after an error nothing more runs: the main thread is on its way out
         time.sleep(0.2)
         assert [p for p, _, _ in seen] == [b"first", b"bad"]
+        try:  # and check() raises it, for an error that came after the main thread's last get
+            inbox.check()
+        except ValueError as err:
+            assert err is error
+        else:
+            raise AssertionError("check() did not raise the handler's error")
         subscriber.undeclare()
         publisher.undeclare()
 
@@ -164,3 +170,25 @@ def test_a_handled_subscriber_runs_on_zenohs_thread_under_the_lock_and_hands_err
         assert ran == [b"early"]
         subscriber.undeclare()
         publisher.undeclare()
+
+
+def test_the_loop_meter_times_the_main_thread_whoever_ticks():
+    """A robot's handlers tick its meter on Zenoh's thread; the main thread's CPU is still the main thread's."""
+    from service.transport import LoopMeter
+
+    meter = LoopMeter()
+
+    def spin_and_tick():
+        for _ in range(200):
+            end = time.thread_time() + 0.0005
+            while time.thread_time() < end:
+                pass
+            meter.tick()
+
+    worker = threading.Thread(target=spin_and_tick)
+    worker.start()
+    worker.join()  # the main thread idles meanwhile
+    report = meter.report()
+    assert report["cycles"] == 199
+    assert report["main_thread_cpu_us_per_cycle"] < 100.0  # the worker spent 500 us a cycle
+    assert report["cpu_us_per_cycle"] > 400.0
