@@ -28,7 +28,7 @@ from service.protocol import Decoder, Kind, encode, encode_body, key, query_key
 from service.run_log import RunLog
 from service.task import REALTIME_INTERNAL_KI, TaskConfig, for_realtime
 from service.transport import (
-    Endpoints, Inbox, LoopMeter, Presence, TransportError, latency_stats, alive_key, linked_peers, open_session, reply_json, send_time, stop_on_signals,
+    Endpoints, Inbox, LoopMeter, Presence, TransportError, latency_stats, alive_key, linked_peers, open_session, recent_samples, reply_json, send_time, stop_on_signals,
 )
 import zenoh  # noqa: E402  (after service.transport, which sets Zenoh's runtime)
 
@@ -82,7 +82,7 @@ class ServiceProcess:
         self.meter = LoopMeter()
         self.log = RunLog()
         self.events: list[str] = [] if note is None else [note]
-        self.latency_us: list[float] = []
+        self.latency_us = recent_samples()  # robot -> service [us]
         self.status_sequence = 0
         self.last_record = None
         self._last_phase = None

@@ -426,7 +426,17 @@ class LoopMeter:
                 "main_thread_cpu_us_per_cycle": (time.clock_gettime(self._main_clock) - self._main0) / self.cycles * 1e6}
 
 
-def latency_stats(samples_us: list[float]) -> dict:
+RECENT_SAMPLES = 1 << 18
+"""Per-message samples a process keeps (latency, ages): about two minutes at two a tick, 1 kHz."""
+
+
+def recent_samples() -> collections.deque:
+    """A buffer of the newest RECENT_SAMPLES samples: a process that runs for hours keeps constant memory
+    (a list grew some 100 MB an hour per process) and its status stays as cheap as after two minutes."""
+    return collections.deque(maxlen=RECENT_SAMPLES)
+
+
+def latency_stats(samples_us) -> dict:
     """Median, p99 and max [us] of latency samples (None when there are none)."""
     if not samples_us:
         return {"median": None, "p99": None, "max": None, "count": 0}

@@ -26,7 +26,7 @@ from service.protocol import Decoder, Kind, encode_body, key, message_floats, qu
 from service.run_log import RunLog
 from service.task import TaskConfig
 from service.transport import (
-    Endpoints, Inbox, LoopMeter, Presence, alive_key, latency_stats, open_session, realtime_priority, reply_json, send_time,
+    Endpoints, Inbox, LoopMeter, Presence, alive_key, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_time,
     stop_on_signals, wait_for_subscribers,
 )
 
@@ -64,8 +64,8 @@ class PlantProcess:
         self.misses = np.zeros(n, dtype=int)
         self.late = np.zeros(n, dtype=int)
         self.overruns = 0  # realtime: ticks the plant itself started late
-        self.latency_us: list[float] = []  # torque message latency (send to receive)
-        self.cycle_us: list[float] = []  # realtime: wall time from publishing tick k to its last torques [us]
+        self.latency_us = recent_samples()  # torque message latency (send to receive)
+        self.cycle_us = recent_samples()  # realtime: wall time from publishing tick k to its last torques [us]
         self.log = RunLog()
         self.frame = self.plant.reset()
         self.meter = LoopMeter()

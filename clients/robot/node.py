@@ -30,7 +30,7 @@ from service.messages import ArmSetpoint, prepare_wire_codecs
 from service.protocol import Decoder, Kind, encode_body, key, query_key
 from service.task import TaskConfig
 from service.transport import (
-    Endpoints, Inbox, LoopMeter, alive_key, latency_stats, open_session, realtime_priority, reply_json, send_time, stop_on_signals,
+    Endpoints, Inbox, LoopMeter, alive_key, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_time, stop_on_signals,
 )
 
 HOLD_ON_EXIT = 0.2
@@ -78,9 +78,9 @@ class RobotProcess:
         self.commands = 0
         self.setpoint: ArmSetpoint | None = None  # realtime: the newest one
         self.setpoint_tick = -1
-        self.setpoint_age: list[int] = []  # realtime: ticks between a setpoint and the frame it is applied to
-        self.sensor_latency_us: list[float] = []  # plant -> this controller [us]
-        self.setpoint_latency_us: list[float] = []  # service -> this controller [us]
+        self.setpoint_age = recent_samples()  # realtime: ticks between a setpoint and the frame it is applied to
+        self.sensor_latency_us = recent_samples()  # plant -> this controller [us]
+        self.setpoint_latency_us = recent_samples()  # service -> this controller [us]
         self.meter = LoopMeter()
 
     def on_sensors(self, payload: bytes, sent_ns: int | None):

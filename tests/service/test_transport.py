@@ -192,3 +192,14 @@ def test_the_loop_meter_times_the_main_thread_whoever_ticks():
     assert report["cycles"] == 199
     assert report["main_thread_cpu_us_per_cycle"] < 100.0  # the worker spent 500 us a cycle
     assert report["cpu_us_per_cycle"] > 400.0
+
+
+def test_a_process_keeps_the_newest_samples_only():
+    """Per-message samples are bounded: a cell that runs for hours keeps constant memory."""
+    from service.transport import RECENT_SAMPLES, latency_stats, recent_samples
+
+    samples = recent_samples()
+    samples.extend(range(RECENT_SAMPLES + 10))
+    assert len(samples) == RECENT_SAMPLES and samples[0] == 10
+    assert latency_stats(samples)["count"] == RECENT_SAMPLES
+    assert latency_stats(samples)["max"] == RECENT_SAMPLES + 9
