@@ -15,16 +15,18 @@ from __future__ import annotations
 
 import json
 import sys
+import threading
 import time
 from pathlib import Path
 
 from service.protocol import Kind, key, message_size
-from service.transport import Endpoints, Inbox, Presence, open_session, wait_for_subscribers
+from service.transport import Endpoints, Inbox, Presence, cell_runtime, open_session, wait_for_subscribers
 
 ARMS = ("sv3x", "up6")
 
 
 def ring_process(role: str, cell: str, cycles: int, out: Path, endpoints: Endpoints) -> None:
+    cell_runtime()  # as the cell's processes
     inbox = Inbox()
     payload = {kind: bytes(message_size(kind)) for kind in Kind}
     with open_session(endpoints) as session:
@@ -51,13 +53,13 @@ def ring_process(role: str, cell: str, cycles: int, out: Path, endpoints: Endpoi
                                                inbox.handled(answer(state, Kind.ARM_STATE))),
                     session.declare_subscriber(key(cell, Kind.ARM_SETPOINT, arm),
                                                inbox.handled(answer(torque, Kind.TORQUE_COMMAND)))]
+        never = threading.Event()
+        if role != "plant":  # the first answer must not go before its subscriber is known: the plant waits for this
+            wait_for_subscribers(pubs, 60.0, never)
         token = session.liveliness().declare_token(f"tandem/{cell}/alive/{role}")
         presence = Presence(session, cell)
         try:
             if role == "plant":
-                import threading
-
-                never = threading.Event()
                 presence.wait_for(["service", *(f"robot/{a}" for a in ARMS)], 60.0, never)
                 wait_for_subscribers(pubs, 60.0, never)
                 start = time.perf_counter()
