@@ -20,13 +20,12 @@ import time
 from pathlib import Path
 
 from service.protocol import Kind, key, message_size
-from service.transport import Endpoints, Inbox, Presence, cell_runtime, open_session, wait_for_subscribers
+from service.transport import Endpoints, Inbox, Presence, open_session, wait_for_subscribers
 
 ARMS = ("sv3x", "up6")
 
 
 def ring_process(role: str, cell: str, cycles: int, out: Path, endpoints: Endpoints) -> None:
-    cell_runtime()  # as the cell's processes
     inbox = Inbox()
     payload = {kind: bytes(message_size(kind)) for kind in Kind}
     with open_session(endpoints) as session:

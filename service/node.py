@@ -28,7 +28,7 @@ from service.protocol import Decoder, Kind, encode, encode_body, key, query_key
 from service.run_log import RunLog
 from service.task import REALTIME_INTERNAL_KI, TaskConfig, for_realtime
 from service.transport import (
-    Endpoints, cell_runtime, Inbox, LoopMeter, Presence, TransportError, latency_stats, alive_key, linked_peers, open_session, recent_samples, reply_json, send_time, stop_on_signals,
+    Endpoints, Inbox, LoopMeter, Presence, TransportError, latency_stats, alive_key, linked_peers, open_session, recent_samples, reply_json, send_time, stop_on_signals,
 )
 import zenoh  # noqa: E402  (after service.transport, which sets Zenoh's runtime)
 
@@ -288,7 +288,6 @@ def check_owner(session, cell: str, links: int, timeout: float) -> None:
 
 def main(config: ServeConfig, ready=None) -> int:
     """Run the service until SIGTERM/SIGINT; 0 on a clean stop. ready(): called once it is on the network."""
-    cell_runtime()  # before the first session: this process is one of the cell's
     proc = ServiceProcess(config)
     inbox = Inbox()
     stop = stop_on_signals(inbox)

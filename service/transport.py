@@ -22,24 +22,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-ZENOH_RUNTIME = ("(app: (worker_threads: 2), rx: (handover: app), tx: (handover: app), net: (handover: app), "
-                 "acc: (handover: app))")
-"""Zenoh's async runtimes folded into one of two threads, for the cell's own processes (cell_runtime).
-
-Measured in lockstep on the 2-core machine: 530 -> 570 cycles/s, about 40 us less CPU per cycle in every
-process (fewer threads handing each message on); one worker thread gave the same rate. Not for the launcher,
-the CLI or the tests: a launcher's session, joining a running cell on this runtime, once deadlocked inside
-Zenoh (gdb: one worker blocked in a low-latency send from gossip, holding the routing tables, the other
-workers and Session.get waiting on those tables), and the test waiting on it hung.
-"""
-
-
-def cell_runtime() -> None:
-    """Run this process's Zenoh on ZENOH_RUNTIME (a plant, robot or service process: call it before the
-    process's first session opens, which is when Zenoh reads it). A ZENOH_RUNTIME set in the environment wins."""
-    os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
-
-
+# Zenoh's own runtime layout, not ZENOH_RUNTIME's folding of it into two threads: folded, a session joining a
+# running cell deadlocked inside Zenoh (gdb: an app worker blocked in a low-latency gossip send holding the
+# routing tables, the other workers and Session.get waiting on them), in the tests' process and in a second
+# service; the folding bought 530 -> 570 cycles/s in lockstep.
 import zenoh  # noqa: E402
 
 from models.errors import ConfigError, TandemError  # noqa: E402

@@ -26,7 +26,7 @@ from service.protocol import Decoder, Kind, encode_body, key, message_floats, qu
 from service.run_log import RunLog
 from service.task import TaskConfig
 from service.transport import (
-    Endpoints, cell_runtime, Inbox, LoopMeter, Presence, alive_key, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_time,
+    Endpoints, Inbox, LoopMeter, Presence, alive_key, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_time,
     stop_on_signals, wait_for_subscribers,
 )
 
@@ -132,7 +132,6 @@ class PlantProcess:
 
 def main(config: PlantNodeConfig, ready=None) -> int:
     """Run the plant until SIGTERM/SIGINT or max_seconds of simulated time; 0 on a clean stop."""
-    cell_runtime()  # before the first session: this process is one of the cell's
     proc = PlantProcess(config)
     realtime_priority(config.rt_priority)
     inbox = Inbox()

@@ -30,7 +30,7 @@ from service.messages import ArmSetpoint, prepare_wire_codecs
 from service.protocol import Decoder, Kind, encode_body, key, query_key
 from service.task import TaskConfig
 from service.transport import (
-    Endpoints, cell_runtime, Inbox, LoopMeter, alive_key, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_time, stop_on_signals,
+    Endpoints, Inbox, LoopMeter, alive_key, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_time, stop_on_signals,
 )
 
 HOLD_ON_EXIT = 0.2
@@ -165,7 +165,6 @@ class RobotProcess:
 
 def main(config: RobotNodeConfig, ready=None) -> int:
     """Run one robot controller until SIGTERM/SIGINT (then a short safe hold); 0 on a clean stop."""
-    cell_runtime()  # before the first session: this process is one of the cell's
     proc = RobotProcess(config)
     realtime_priority(config.rt_priority)
     inbox = Inbox()
