@@ -18,13 +18,13 @@ from clients.plant.plant import PlantConfig
 from clients.plant.sensors import SensorConfig
 from clients.runner import InProcessCell
 from models.cell import CellConfig
-from service.stability import LOOP_DELAY, omega_max
+from service.stability import LOOP_DELAY, omega_max_by
 from service.task import Gains, Impedance, Limits, Phases, TaskConfig, WaypointPath
 
 
 def validate(T: float, factor: float, xi: float = 1.0, mass: float = 10.0, delay_steps: int = LOOP_DELAY) -> dict:
     """One closed-loop run at factor x the predicted boundary; its growth ratio and verdict."""
-    bound = omega_max(xi, T, delay_steps)["discrete"]
+    bound = omega_max_by("discrete", xi, T, delay_steps)
     w = factor * bound
     rot = (0.2,) * 3
     impedance = Impedance(mass=(mass,) * 3 + rot, damping=(2 * xi * w * mass,) * 3 + (12.0,) * 3,

@@ -282,14 +282,13 @@ class CoordinationService:
         sampled = ticks  # the states' own spacing, for the estimate
         if ticks != 1:
             try:
-                sampled = ticks = operator.index(ticks)
+                sampled = operator.index(ticks)
             except TypeError:
-                ticks = None
-            if ticks is None or ticks < 1:
-                raise ValueError(f"ticks must be a whole number of periods >= 1, got {sampled!r}")
-            if ticks > self.max_cycle_ticks:
-                self.lost_ticks += ticks - self.max_cycle_ticks
-                ticks = self.max_cycle_ticks
+                sampled = 0
+            if sampled < 1:
+                raise ValueError(f"ticks must be a whole number of periods >= 1, got {ticks!r}")
+            ticks = min(sampled, self.max_cycle_ticks)
+            self.lost_ticks += sampled - ticks
             self.clock.advance((ticks - 1) * self.period)  # the ticks skipped since the last cycle
         elapsed = self.clock.time
         self._elapsed = elapsed

@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import os
 import socket
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,7 +29,6 @@ from service.task import REALTIME_INTERNAL_KI, TaskConfig, for_realtime
 from service.transport import (
     Endpoints, Inbox, LoopMeter, Presence, TransportError, latency_stats, alive_key, linked_peers, open_session, recent_samples, reply_json, send_time, stop_on_signals,
 )
-import zenoh  # noqa: E402  (after service.transport, which sets Zenoh's runtime)
 
 STATUS_EVERY = 50
 """Cycles between two status messages (and at every phase change)."""
@@ -263,25 +261,20 @@ def check_owner(session, cell: str, links: int, timeout: float) -> None:
     the session to be linked to its `links` peers, then asks those peers. With no links to wait for (peers
     found by scouting) it watches for the whole timeout: a service starts that much later.
     """
-    seen = threading.Event()
-    watcher = session.liveliness().declare_subscriber(
-        alive_key(cell, "service"),
-        zenoh.handlers.Callback(lambda s: seen.set() if s.kind == zenoh.SampleKind.PUT else None, indirect=False),
-        history=True)
+    presence = Presence(session, cell)
     try:
         deadline = time.monotonic() + timeout
-        while not seen.is_set():
+        while not (owned := "service" in presence.alive):
             if links and linked_peers(session) >= links:
                 left = max(0.05, deadline - time.monotonic())
-                if any(r.ok is not None for r in session.liveliness().get(alive_key(cell, "service"), timeout=left)):
-                    seen.set()
+                owned = any(r.ok is not None for r in session.liveliness().get(alive_key(cell, "service"), timeout=left))
                 break
             if time.monotonic() >= deadline:
                 break
-            seen.wait(0.01)
+            time.sleep(0.01)
     finally:
-        watcher.undeclare()
-    if seen.is_set():
+        presence.undeclare()
+    if owned:
         raise TransportError(f"cell {cell!r} already has a coordination service; one service drives a cell "
                              f"(stop it first, or serve another --cell)")
 

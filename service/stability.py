@@ -143,14 +143,19 @@ def omega_max_discrete(xi: float, T: float, delay_steps: int = LOOP_DELAY) -> fl
     return float(lo)
 
 
+def omega_max_by(method: str, xi: float, T: float, delay_steps: int = LOOP_DELAY) -> float:
+    """The largest stable omega_n [rad/s] by one of METHODS."""
+    if method == "discrete":
+        return omega_max_discrete(xi, T, delay_steps)
+    bounds = {"paper": omega_max_paper, "routh_hurwitz": omega_max_routh_hurwitz, "exact_delay": omega_max_exact_delay}
+    if method not in bounds:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    return bounds[method](xi, T)
+
+
 def omega_max(xi: float, T: float, delay_steps: int = LOOP_DELAY) -> dict[str, float]:
     """The largest stable omega_n [rad/s] by every method."""
-    return {
-        "paper": omega_max_paper(xi, T),
-        "routh_hurwitz": omega_max_routh_hurwitz(xi, T),
-        "exact_delay": omega_max_exact_delay(xi, T),
-        "discrete": omega_max_discrete(xi, T, delay_steps),
-    }
+    return {method: omega_max_by(method, xi, T, delay_steps) for method in METHODS}
 
 
 def choose_parameters(mass: float, T: float, xi: float = 1.0, margin: float = 0.5, delay_steps: int = LOOP_DELAY,
@@ -162,7 +167,7 @@ def choose_parameters(mass: float, T: float, xi: float = 1.0, margin: float = 0.
     """
     if not 0.0 < margin < 1.0:
         raise ValueError(f"margin must be in (0, 1), got {margin}")
-    bound = omega_max(xi, T, delay_steps)[method]
+    bound = omega_max_by(method, xi, T, delay_steps)
     w = margin * bound
     return {"omega_n": w, "xi": xi, "M": mass, "B": 2.0 * xi * w * mass, "K": w**2 * mass,
             "omega_max": bound, "method": method, "margin": margin, "T": T}
@@ -183,11 +188,9 @@ def stable_cycle_ticks(mass, damping, stiffness, T: float, margin: float = 0.5, 
         rates.append(b_d / m_d)  # [1/s]: Euler on the damping alone is stable while dt B/M < 2
         if k_d > 0.0:
             directions.append((np.sqrt(k_d / m_d), b_d / (2.0 * np.sqrt(k_d * m_d))))
-    bound = {"paper": omega_max_paper, "routh_hurwitz": omega_max_routh_hurwitz, "exact_delay": omega_max_exact_delay,
-             "discrete": omega_max_discrete}[method]
     ticks = 1
     for m in range(2, limit + 1):
-        if (all(w <= margin * bound(xi, m * T) for w, xi in directions)
+        if (all(w <= margin * omega_max_by(method, xi, m * T) for w, xi in directions)
                 and all(rate * m * T <= margin * 2.0 for rate in rates)):
             ticks = m
         else:
@@ -207,7 +210,7 @@ def plot_regions(periods: list[float], path: str, delay_steps: int = LOOP_DELAY,
     styles = {"paper": ("k--", "paper, eq. (13)"), "routh_hurwitz": ("C0-", "Routh-Hurwitz, all conditions"),
               "exact_delay": ("C1-", "exact delay e^{-2Ts}"), "discrete": ("C2-", f"sampled loop, delay {delay_steps} T")}
     for ax, T in zip(axes[0], periods):
-        bounds = {m: np.array([omega_max(xi, T, delay_steps)[m] for xi in xis]) for m in METHODS}
+        bounds = {m: np.array([omega_max_by(m, xi, T, delay_steps) for xi in xis]) for m in METHODS}
         ax.fill_between(xis, 0, bounds["discrete"], color="C2", alpha=0.15, label="stable as it runs")
         for m in METHODS:
             style, label = styles[m]

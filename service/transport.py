@@ -26,9 +26,9 @@ import numpy as np
 # running cell deadlocked inside Zenoh (gdb: an app worker blocked in a low-latency gossip send holding the
 # routing tables, the other workers and Session.get waiting on them), in the tests' process and in a second
 # service; the folding bought 530 -> 570 cycles/s in lockstep.
-import zenoh  # noqa: E402
+import zenoh
 
-from models.errors import ConfigError, TandemError  # noqa: E402
+from models.errors import ConfigError, TandemError
 
 SEND_TIME = struct.Struct("<q")
 """Attachment of every control message: the sender's CLOCK_MONOTONIC [ns], for per-hop latency on one machine."""
@@ -125,9 +125,7 @@ class Inbox:
         put = self._put
 
         def on_sample(sample: zenoh.Sample) -> None:
-            attachment = sample.attachment
-            sent = SEND_TIME.unpack(attachment.to_bytes())[0] if attachment is not None else None
-            put((tag, sample.payload.to_bytes(), sent))
+            put((tag, sample.payload.to_bytes(), _send_ns(sample)))
 
         # indirect: Zenoh hands the sample to a Python thread of its own; measured on the bare ring, 1800
         # cycles/s against 1420 when the network thread itself takes the GIL to run the callback
@@ -148,9 +146,7 @@ class Inbox:
                 if self._closed:
                     return
                 try:
-                    attachment = sample.attachment
-                    sent = SEND_TIME.unpack(attachment.to_bytes())[0] if attachment is not None else None
-                    handler(sample.payload.to_bytes(), sent)
+                    handler(sample.payload.to_bytes(), _send_ns(sample))
                 except Exception as err:  # noqa: BLE001 - the main thread raises it
                     self._closed, self.error = True, err
                     put(("error", err, None))
@@ -216,6 +212,12 @@ def realtime_priority(priority: int | None) -> None:
                           "setcap cap_sys_nice+ep on the interpreter, or an rtprio limit in "
                           "/etc/security/limits.conf) and, in a container, a real-time CPU budget "
                           "(docker run --cpu-rt-runtime=950000 --ulimit rtprio=99)") from err
+
+
+def _send_ns(sample: zenoh.Sample) -> int | None:
+    """The send time a sample's attachment carries (send_time), or None."""
+    attachment = sample.attachment
+    return SEND_TIME.unpack(attachment.to_bytes())[0] if attachment is not None else None
 
 
 def send_time() -> bytes:

@@ -221,8 +221,7 @@ def _lockstep(proc: PlantProcess, inbox: Inbox, stop, publishers: list, cell: st
 def _realtime(proc: PlantProcess, inbox: Inbox, stop, publishers: list, cell: str, period: float,
               presence: Presence, clock: _RealtimeClock) -> None:
     # the first tick in lockstep: the wall clock starts once every arm has answered once
-    with inbox.lock:
-        proc.publish_frame(publishers)
+    proc.publish_frame(publishers)  # the frame and the plant are the main thread's: no lock
     deadline = time.monotonic() + proc.config.startup_timeout
     while not stop.is_set() and time.monotonic() < deadline:
         with inbox.lock:
