@@ -26,8 +26,8 @@ import numpy as np
 from clients.runner import RunResult, derive_truth
 from models.cell import Cell, CellConfig
 from models.errors import TandemError
-from service.protocol import Decoder, Kind, key
-from service.task import TaskConfig
+from service.protocol import CellMode, Decoder, Kind, key
+from service.task import TaskConfig, for_late_setpoints
 from service.transport import Endpoints, Inbox, open_session
 
 STOP_WAIT = 2.0
@@ -79,7 +79,7 @@ class Child:
 class DistributedCell:
     """The four processes of one run, started, watched and stopped by this launcher (use as a context manager)."""
 
-    def __init__(self, task: TaskConfig, folder: Path, cell: str = "cell", mode: str = "lockstep",
+    def __init__(self, task: TaskConfig, folder: Path, cell: str = "cell", mode: CellMode = "lockstep",
                  noise: bool = True, mismatch: bool = True, seed: int = 0, autostart: bool = True,
                  extra: dict[str, list[str]] | None = None, router: str | None = None, rt_priority: int | None = None):
         """router: a Zenoh router's endpoint that every process connects to instead of the loopback mesh;
@@ -102,7 +102,7 @@ class DistributedCell:
                       *([] if noise else ["--no-noise"]), *([] if mismatch else ["--no-mismatch"])],
             "service": ["serve", *common, "--mode", mode, *(["--autostart"] if autostart else [])],
             **{f"robot/{a}": ["robot", a, *common, "--mode", mode,
-                              "--hold-after", "1.0" if mode == "lockstep" else "0.1"] for a in self.arms},
+                              "--hold-after", "0.1" if mode == "realtime" else "1.0"] for a in self.arms},
         }
         if rt_priority is not None:
             for role in ("plant", *(f"robot/{a}" for a in self.arms)):
@@ -230,7 +230,7 @@ def merge_records(folder: Path, task: TaskConfig) -> RunResult:
                      saturated_cycles=saturated)
 
 
-def run_distributed(task: TaskConfig, folder: Path, mode: str = "lockstep", noise: bool = True,
+def run_distributed(task: TaskConfig, folder: Path, mode: CellMode = "lockstep", noise: bool = True,
                     mismatch: bool = True, seed: int = 0, timeout: float = 1800.0,
                     progress: Callable[[float, str], None] | None = None,
                     rt_priority: int | None = None) -> tuple[RunResult, dict]:
@@ -247,4 +247,5 @@ def run_distributed(task: TaskConfig, folder: Path, mode: str = "lockstep", nois
         raise LaunchError(f"processes did not stop cleanly: {bad}; see the logs in {folder}")
     plant = json.loads((folder / "plant.json").read_text())
     report = {"wall_s": wall, "exit_codes": codes, "plant": plant}
-    return merge_records(folder, task), report
+    ran = task if mode == "lockstep" else for_late_setpoints(task, mode)[0]  # the gain the service lowered to
+    return merge_records(folder, ran), report

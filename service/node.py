@@ -1,8 +1,9 @@
 """The coordination service as a process (`tandem serve`): arm states in over Zenoh, setpoints out.
 
 It cycles when every live arm's state for the same plant tick has arrived,
-so it needs no clock of its own: in lockstep the plant is the clock, in
-real time the newest complete tick is taken. It owns its cell (a second
+so it needs no clock of its own: in lockstep and pipelined the plant is the
+clock and every tick is cycled on in order, in real time the newest complete
+tick is taken. It owns its cell (a second
 service is refused), answers status, config and command queries between
 cycles, and stops the task safely when an arm's liveliness token goes.
 """
@@ -15,7 +16,6 @@ import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 
@@ -23,9 +23,9 @@ from models.cell import Cell, CellConfig
 from models.errors import ConfigError
 from service.coordinator import CoordinationService
 from service.messages import ArmState, prepare_wire_codecs
-from service.protocol import Decoder, Kind, encode, encode_body, key, query_key
+from service.protocol import CellMode, Decoder, Kind, encode, encode_body, key, query_key
 from service.run_log import RunLog
-from service.task import REALTIME_INTERNAL_KI, TaskConfig, for_realtime
+from service.task import REALTIME_INTERNAL_KI, TaskConfig, for_late_setpoints
 from service.transport import (
     Endpoints, Inbox, LoopMeter, Presence, TransportError, latency_stats, alive_key, linked_peers, open_session, recent_samples, reply_json, send_time, stop_on_signals,
 )
@@ -52,7 +52,7 @@ class ServeConfig:
     record: Path | None = None
     period: float = 0.001
     owner_timeout: float = 1.0  # [s] at most, to learn whether the cell already has a service (check_owner)
-    mode: Literal["lockstep", "realtime"] = "lockstep"  # realtime: the gain for late setpoints (for_realtime)
+    mode: CellMode = "lockstep"  # pipelined, realtime: the gain for late setpoints (for_late_setpoints)
 
 
 class ServiceProcess:
@@ -62,7 +62,7 @@ class ServiceProcess:
         self.config = config
         cell = Cell(CellConfig(grasp=config.task.grasp, wall=config.task.wall))
         self.arms = [s.name for s in cell.specs]
-        task, note = for_realtime(config.task) if config.mode == "realtime" else (config.task, None)
+        task, note = (config.task, None) if config.mode == "lockstep" else for_late_setpoints(config.task, config.mode)
         if note is not None:
             print(note, flush=True)
         self.service = CoordinationService.for_cell(task, cell, config.period)
@@ -101,9 +101,9 @@ class ServiceProcess:
                 self.dropped_states += 1
 
     def ready(self) -> bool:
-        """Every live arm has a state of one tick newer than the last cycle (the newest such tick is taken: in
-        lockstep every tick, in real time the newest complete one), and a lost arm has a last state to stand
-        in for it."""
+        """Every live arm has a state of one tick newer than the last cycle (in real time the newest such tick
+        is taken; otherwise the oldest, so that every tick is cycled on: pipelined, the next tick's states may
+        come before this tick's cycle), and a lost arm has a last state to stand in for it."""
         self._tick = None
         live = [k for k in range(len(self.arms)) if k not in self.lost]
         if not live or any(self.current[k] is None and not self.pending[k] for k in self.lost):
@@ -111,7 +111,7 @@ class ServiceProcess:
         common = set(self.pending[live[0]])
         for k in live[1:]:
             common.intersection_update(self.pending[k])
-        self._tick = max(common) if common else None
+        self._tick = (max(common) if self.config.mode == "realtime" else min(common)) if common else None
         return self._tick is not None
 
     def cycle(self, publishers: list) -> None:
@@ -215,13 +215,14 @@ class ServiceProcess:
 
     def change_settings(self, request: dict) -> dict:
         """The config query's change, validated (ConfigError, nothing applied) and applied at this cycle
-        boundary; in real time the internal-force integral gain stays within what late setpoints tolerate."""
+        boundary; pipelined and in real time the internal-force integral gain stays within what late setpoints
+        tolerate."""
         gains = request.get("gains") if isinstance(request, dict) else None
-        if self.config.mode == "realtime" and isinstance(gains, dict):
+        if self.config.mode != "lockstep" and isinstance(gains, dict):
             ki = gains.get("internal_ki")
             if isinstance(ki, (int, float)) and ki > REALTIME_INTERNAL_KI:
-                raise ConfigError(f"settings: gains.internal_ki must be at most {REALTIME_INTERNAL_KI:g} /s in real "
-                                  f"time (setpoints apply a tick late or more), got {ki:g}")
+                raise ConfigError(f"settings: gains.internal_ki must be at most {REALTIME_INTERNAL_KI:g} /s in "
+                                  f"{self.config.mode} mode (setpoints apply a tick late or more), got {ki:g}")
         settings = self.service.change_settings(request)
         self.events.append(f"settings changed: {json.dumps(request)}")
         return settings

@@ -20,14 +20,35 @@ import math
 import struct
 from collections import Counter
 from enum import IntEnum
+from typing import Literal, get_args
 
 import numpy as np
 
-from models.errors import TandemError
+from models.errors import ConfigError, TandemError
 
 MAGIC = b"TNDM"
 VERSION = 1
 HEADER = struct.Struct("<4sHHQd")
+
+
+CellMode = Literal["lockstep", "pipelined", "realtime"]
+"""How the cell's processes keep time (docs/protocol.md, One cycle):
+
+lockstep: the plant is the clock, and tick k's torques apply the setpoints of tick k (four hops a tick);
+pipelined: the plant is the clock, and tick k's torques apply the setpoints of tick k - 1 (tick 0's its
+own), so the service's cycle runs while the plant steps, as in real time, but deterministically;
+realtime: the plant steps on the wall clock every period; each frame is answered with the newest setpoint.
+"""
+CELL_MODES: tuple[str, ...] = get_args(CellMode)
+SETPOINT_LAG = {"lockstep": 0, "pipelined": 1}
+"""[ticks] between the setpoint and the torques that apply it, in the modes where it is fixed."""
+
+
+def cell_mode(mode: str) -> CellMode:
+    """`mode` checked against CELL_MODES (ConfigError naming what is allowed)."""
+    if mode not in CELL_MODES:
+        raise ConfigError(f"mode must be one of {', '.join(CELL_MODES)}, got {mode!r}")
+    return mode  # type: ignore[return-value]
 
 
 class Kind(IntEnum):

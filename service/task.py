@@ -126,15 +126,16 @@ setpoints delayed (tests/clients/test_closed_loop.py, docs/performance.md): the 
 internal-force limit with one tick of delay; 400 /s stays stable with a steady delay of up to 3 ticks."""
 
 
-def for_realtime(task: "TaskConfig") -> tuple["TaskConfig", str | None]:
-    """The task with its internal-force integral gain at most REALTIME_INTERNAL_KI, and a line saying so
-    (None when the task's gain was already within it)."""
+def for_late_setpoints(task: "TaskConfig", mode: str = "realtime") -> tuple["TaskConfig", str | None]:
+    """The task with its internal-force integral gain at most REALTIME_INTERNAL_KI, for a cell `mode` whose
+    setpoints apply a tick late or more (pipelined, realtime), and a line saying so (None when the task's gain
+    was already within it)."""
     ki = task.gains.internal_ki
     if ki <= REALTIME_INTERNAL_KI:
         return task, None
     gains = task.gains.model_copy(update={"internal_ki": REALTIME_INTERNAL_KI})
     return (task.model_copy(update={"gains": gains}),
-            f"real time: internal_ki {ki:g} -> {REALTIME_INTERNAL_KI:g} /s (setpoints apply a tick late or more)")
+            f"{mode}: internal_ki {ki:g} -> {REALTIME_INTERNAL_KI:g} /s (setpoints apply a tick late or more)")
 
 
 class TaskConfig(_Strict):

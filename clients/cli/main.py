@@ -19,7 +19,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from clients.cli.network import register as register_network
-from clients.cli.network import rt_priority_option
+from clients.cli.network import check_mode, rt_priority_option
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help="tandem: two arms carrying one object.")
 models_app = typer.Typer(no_args_is_help=True, help="The arm and cell models.")
@@ -412,7 +412,8 @@ def run_cmd(
     seconds: Annotated[float, typer.Option(help="hold only: how long [s]", min=0.01, max=600.0)] = 3.0,
     distributed: Annotated[bool, typer.Option(help="plant, robot controllers and service as separate processes "
                                                    "over Zenoh (loopback, no router)")] = False,
-    mode: Annotated[str, typer.Option(help="distributed only: lockstep or realtime")] = "lockstep",
+    mode: Annotated[str, typer.Option(help="distributed only: lockstep, pipelined (setpoints a tick "
+                                                   "behind, the service's cycle beside the plant's step) or realtime")] = "lockstep",
     rt_priority: rt_priority_option("the plant and robot controllers (distributed only)") = None,
 ) -> None:
     """Run a task on the simulated cell, in one process or as four over Zenoh; write the run folder."""
@@ -458,13 +459,12 @@ def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: 
     from clients.distributed import LaunchError, run_distributed
     from clients.report import write_run
 
-    if mode not in ("lockstep", "realtime"):
-        fail(f"mode must be lockstep or realtime, got {mode!r}")
+    check_mode(mode)
     config = _task(task)
-    if mode == "realtime" and not as_json:
-        from service.task import for_realtime
+    if mode != "lockstep" and not as_json:
+        from service.task import for_late_setpoints
 
-        note = for_realtime(config)[1]
+        note = for_late_setpoints(config, mode)[1]
         if note is not None:
             console.print(f"{note}: the service lowers it")
     name = f"{config.name}-distributed-{time.strftime('%Y%m%d-%H%M%S')}"

@@ -40,6 +40,17 @@ def _fail(message: str) -> None:
     raise typer.Exit(code=2)
 
 
+def check_mode(mode: str) -> None:
+    """A cell mode (lockstep, pipelined, realtime) or exit 2 naming what is allowed."""
+    from models.errors import ConfigError
+    from service.protocol import cell_mode
+
+    try:
+        cell_mode(mode)
+    except ConfigError as err:
+        _fail(str(err))
+
+
 def endpoints(listen, connect, multicast, mode: str = "peer", lowlatency: bool = False):
     from models.errors import ConfigError
     from service.transport import Endpoints, zenoh_config
@@ -90,7 +101,7 @@ def register(app: typer.Typer) -> None:
     def plant_cmd(
         task: TaskOpt = "rectangle", cell: Cell = "cell", listen: Listen = None, connect: Connect = None,
         multicast: Multicast = None, lowlatency: LowLatency = False,
-        mode: Annotated[str, typer.Option(help="lockstep (the plant is the clock) or realtime (1 kHz wall clock)")]
+        mode: Annotated[str, typer.Option(help="lockstep or pipelined (the plant is the clock; the same for the plant) or realtime (1 kHz wall clock)")]
         = "lockstep",
         noise: Annotated[bool, typer.Option(help="sensor noise, bias and quantization")] = True,
         mismatch: Annotated[bool, typer.Option(help="plant differs from the controllers' models")] = True,
@@ -104,8 +115,7 @@ def register(app: typer.Typer) -> None:
         """The simulated cell (MuJoCo): sensor frames out, torques in."""
         from clients.plant.node import PlantNodeConfig, main
 
-        if mode not in ("lockstep", "realtime"):
-            _fail(f"mode must be lockstep or realtime, got {mode!r}")
+        check_mode(mode)
         _run_process(main, PlantNodeConfig(
             task=_task(task), cell=cell, endpoints=endpoints(listen, connect, multicast, lowlatency=lowlatency),
             mode=mode, noise=noise,
@@ -119,15 +129,15 @@ def register(app: typer.Typer) -> None:
         multicast: Multicast = None, lowlatency: LowLatency = False,
         hold_after: Annotated[float, typer.Option(help="[s] without a setpoint before the safe hold",
                                                   min=0.002, max=60.0)] = 1.0,
-        mode: Annotated[str, typer.Option(help="lockstep (answer each setpoint) or realtime (answer each sensor "
-                                               "frame with the newest setpoint)")] = "lockstep",
+        mode: Annotated[str, typer.Option(help="lockstep (answer each setpoint), pipelined (answer frame k with "
+                                               "setpoint k - 1) or realtime (answer each frame with the newest "
+                                               "setpoint)")] = "lockstep",
         record: Record = None, rt_priority: RtPriority = None,
     ) -> None:
         """One arm's controller (eqs. 14-15): sensor frames and setpoints in, arm state and torques out."""
         from clients.robot.node import RobotNodeConfig, main
 
-        if mode not in ("lockstep", "realtime"):
-            _fail(f"mode must be lockstep or realtime, got {mode!r}")
+        check_mode(mode)
         config = _task(task)
         names = ("sv3x", "up6")
         if arm not in names:
@@ -143,15 +153,15 @@ def register(app: typer.Typer) -> None:
         multicast: Multicast = None, lowlatency: LowLatency = False,
         autostart: Annotated[bool, typer.Option(help="start the task at once (else: tandem task start)")] = False,
         record: Record = None,
-        mode: Annotated[str, typer.Option(help="lockstep, or realtime (the robots apply setpoints a tick late or "
-                                               "more: the internal-force gain is lowered to tolerate it)")]
+        mode: Annotated[str, typer.Option(help="lockstep, or pipelined or realtime (the robots apply setpoints a "
+                                               "tick late or more: the internal-force gain is lowered to tolerate "
+                                               "it)")]
         = "lockstep",
     ) -> None:
         """The coordination service: arm states in, setpoints out; status, config and command queries."""
         from service.node import ServeConfig, main
 
-        if mode not in ("lockstep", "realtime"):
-            _fail(f"mode must be lockstep or realtime, got {mode!r}")
+        check_mode(mode)
         _run_process(main, ServeConfig(task=_task(task), cell=cell,
                                        endpoints=endpoints(listen, connect, multicast, lowlatency=lowlatency),
                                        autostart=autostart, record=record, mode=mode))

@@ -1,6 +1,7 @@
 """The simulated cell as a process (`tandem plant`): sensor frames out, torque commands in, over Zenoh.
 
-lockstep: the plant is the clock. It publishes tick k's sensor frames and
+lockstep and pipelined (the same here; they differ in which setpoint the
+robots' torques apply): the plant is the clock. It publishes tick k's sensor frames and
 steps when every arm's torques for tick k have arrived, or when `deadline`
 [s] of wall time has passed (a miss, counted per arm; that arm's last
 torques are applied).
@@ -16,13 +17,12 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 
 from clients.plant.plant import Plant
 from clients.runner import plant_config_for
-from service.protocol import Decoder, Kind, encode_body, key, message_floats, query_key
+from service.protocol import CellMode, Decoder, Kind, encode_body, key, message_floats, query_key
 from service.run_log import RunLog
 from service.task import TaskConfig
 from service.transport import (
@@ -38,7 +38,7 @@ class PlantNodeConfig:
     task: TaskConfig
     cell: str = "cell"
     endpoints: Endpoints = field(default_factory=Endpoints)
-    mode: Literal["lockstep", "realtime"] = "lockstep"
+    mode: CellMode = "lockstep"
     noise: bool = True
     mismatch: bool = True
     seed: int = 0
@@ -145,7 +145,7 @@ def main(config: PlantNodeConfig, ready=None) -> int:
         # a second); real time: taken on Zenoh's thread (Inbox.handled), the main thread keeping the clock
         # (and answering status)
         subscribers = [session.declare_subscriber(key(cell, Kind.TORQUE_COMMAND, arm),
-                                                  inbox.samples("torques") if config.mode == "lockstep"
+                                                  inbox.samples("torques") if clock is None
                                                   else inbox.handled(clock.on_torques))
                        for arm in proc.arms]
         status_query = session.declare_queryable(query_key(cell, "plant", "status"), inbox.queries("status"))
@@ -157,7 +157,7 @@ def main(config: PlantNodeConfig, ready=None) -> int:
             presence.wait_for(["service", *(f"robot/{a}" for a in proc.arms)], config.startup_timeout, stop)
             wait_for_subscribers(sensor_pubs, config.startup_timeout, stop)
             period = proc.plant.config.control_period
-            if config.mode == "lockstep":
+            if clock is None:
                 _lockstep(proc, inbox, stop, sensor_pubs, cell)
             else:
                 _realtime(proc, inbox, stop, sensor_pubs, cell, period, presence, clock)

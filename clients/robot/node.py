@@ -2,6 +2,8 @@
 torques out, over Zenoh.
 
 lockstep: the torques of tick k answer the service's setpoint of tick k.
+pipelined: the torques of tick k apply the setpoint of tick k - 1 (tick 0's its own), sent as soon as both
+the frame and that setpoint are in.
 realtime: every sensor frame is answered at once with torques from the newest
 setpoint (the arm's own loop keeps the plant's 1 kHz whatever the service's
 rate); how many ticks old that setpoint was is counted.
@@ -20,14 +22,13 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 
 from clients.runner import build_robot
 from models.cell import Cell, CellConfig
 from service.messages import ArmSetpoint, prepare_wire_codecs
-from service.protocol import Decoder, Kind, encode_body, key, query_key
+from service.protocol import SETPOINT_LAG, CellMode, Decoder, Kind, encode_body, key, query_key
 from service.task import TaskConfig
 from service.transport import (
     Endpoints, Inbox, LoopMeter, alive_key, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_time, stop_on_signals,
@@ -48,7 +49,7 @@ class RobotNodeConfig:
     hold_after: float = 1.0
     record: Path | None = None
     period: float = 0.001
-    mode: Literal["lockstep", "realtime"] = "lockstep"
+    mode: CellMode = "lockstep"
     rt_priority: int | None = None  # SCHED_FIFO priority of the process (realtime_priority), None: ordinary
 
 
@@ -76,7 +77,8 @@ class RobotProcess:
         self.last_wrench = np.zeros(6)
         self.late = 0
         self.commands = 0
-        self.setpoint: ArmSetpoint | None = None  # realtime: the newest one
+        self.lag = SETPOINT_LAG.get(config.mode, 0)  # [ticks] the setpoint a frame's torques apply: tick - lag
+        self.setpoint: ArmSetpoint | None = None  # realtime: the newest one; pipelined: the newest, for the next frame
         self.setpoint_tick = -1
         self.setpoint_age = recent_samples()  # realtime: ticks between a setpoint and the frame it is applied to
         self.sensor_latency_us = recent_samples()  # plant -> this controller [us]
@@ -98,6 +100,9 @@ class RobotProcess:
         if self.config.mode == "realtime" and self.setpoint is not None:
             self.setpoint_age.append(self.tick - self.setpoint_tick)
             return state, self._answer(self.setpoint)
+        if self.lag and self.setpoint is not None and self.setpoint_tick == max(self.tick - self.lag, 0):
+            self.silent_since = None
+            return state, self._answer(self.setpoint)
         if self.silent_since is None:
             self.silent_since = time.monotonic()
         return state, None
@@ -109,7 +114,7 @@ class RobotProcess:
             return None
         if sent_ns is not None:
             self.setpoint_latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
-        if msg.sequence != self.tick:
+        if msg.sequence < self.tick - self.lag:
             self.late += 1  # real time: the setpoint of an older tick, applied to the newest state
         setpoint = ArmSetpoint.from_wire_body(msg.body)
         self.last_wrench = setpoint.wrench
@@ -117,6 +122,10 @@ class RobotProcess:
             self.setpoint, self.setpoint_tick = setpoint, msg.sequence
             self.silent_since = time.monotonic()  # the safe hold counts from the newest setpoint
             return self._answer(setpoint) if self.answered < self.tick else None
+        if self.lag:
+            self.setpoint, self.setpoint_tick = setpoint, msg.sequence
+            if msg.sequence != max(self.tick - self.lag, 0) or self.answered >= self.tick:
+                return None  # for the next frame
         self.silent_since = None
         return self._answer(setpoint)
 

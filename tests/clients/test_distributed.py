@@ -16,7 +16,8 @@ import pytest
 from clients.distributed import DistributedCell, merge_records, run_distributed
 from clients.report import summarize
 from clients.runner import InProcessCell, plant_config_for
-from service.task import Phases, RectanglePath, TaskConfig, builtin_task
+from service.protocol import SETPOINT_LAG
+from service.task import Phases, RectanglePath, TaskConfig, builtin_task, for_late_setpoints
 from service.transport import query
 
 pytestmark = pytest.mark.multiprocess
@@ -56,18 +57,23 @@ def assert_same_summary(a: dict, b: dict, path: str = "") -> None:
             assert a[k] == b[k], f"{path}.{k}"
 
 
-def _compare_with_in_process(task: TaskConfig, folder: Path) -> None:
-    distributed, report = run_distributed(task, folder)
+def _compare_with_in_process(task: TaskConfig, folder: Path, mode: str = "lockstep") -> None:
+    """The distributed run in `mode` against the in-process run with the same setpoint lag (pipelined: one
+    tick, and the gain the service lowers to for it)."""
+    distributed, report = run_distributed(task, folder, mode=mode)
     assert report["exit_codes"] == {"service": 0, "robot/sv3x": 0, "robot/up6": 0, "plant": 0}
     assert sum(report["plant"]["misses"].values()) == 0
-    local = InProcessCell(task, plant_config_for(task)).run()
+    if mode == "pipelined":
+        task = for_late_setpoints(task, mode)[0]
+    local = InProcessCell(task, plant_config_for(task), setpoint_delay=SETPOINT_LAG[mode]).run()
     assert distributed.cycles == local.cycles
     assert_same_run(local.log, distributed.log)
     assert_same_summary(summarize(local, None), summarize(distributed, None))
 
 
-def test_lockstep_short_run_equals_the_in_process_run(tmp_path):
-    _compare_with_in_process(SHORT, tmp_path)
+@pytest.mark.parametrize("mode", ["lockstep", "pipelined"])
+def test_a_short_run_equals_the_in_process_run(tmp_path, mode):
+    _compare_with_in_process(SHORT, tmp_path, mode)
 
 
 @pytest.mark.slow

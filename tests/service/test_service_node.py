@@ -21,7 +21,7 @@ def test_the_service_cycles_on_the_newest_tick_every_arm_has_never_on_a_mix():
     """In real time one arm's state can come before the other's. A cycle on arm 0's tick 2 and arm 1's tick 1
     would synthesize the object from grasps a tick apart (at 0.1 m/s, 0.1 mm: eq. (6) read 100 N of it)."""
     task = builtin_task("rectangle")
-    proc = ServiceProcess(ServeConfig(task=task, autostart=True))
+    proc = ServiceProcess(ServeConfig(task=task, autostart=True, mode="realtime"))
     cell = Cell(CellConfig(grasp=task.grasp, wall=task.wall))
     publishers = [_Captured(), _Captured()]
     sequences = Decoder(Kind.ARM_SETPOINT)
@@ -63,9 +63,10 @@ def test_a_lost_arm_stands_in_with_its_last_state_and_stops_the_task():
     proc.lose(1)
     proc.on_state(_state_message(cell, 0, 0), None)
     proc.on_state(_state_message(cell, 0, 1), None)
-    assert proc.ready()
-    proc.cycle([_Captured(), _Captured()])
-    assert proc.last_tick == 1
+    for tick in (0, 1):  # lockstep: every tick in order
+        assert proc.ready()
+        proc.cycle([_Captured(), _Captured()])
+        assert proc.last_tick == tick
     assert proc.service.supervisor.stop_reason.startswith(f"lost the {proc.arms[1]} robot controller")
     with pytest.raises(RuntimeError, match="needs ready"):
         proc.cycle([_Captured(), _Captured()])
@@ -76,3 +77,22 @@ def test_a_lost_arm_stands_in_with_its_last_state_and_stops_the_task():
     assert not never.ready(), "no state of the lost arm to stand in"
     never.lose(0)
     assert not never.ready()
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "pipelined"])
+def test_with_the_plant_as_clock_the_service_cycles_on_every_tick_in_order(mode):
+    """Pipelined, tick k + 1's states can come before tick k's cycle (the robots' torques of tick k + 1 apply
+    the setpoint of tick k): taking the newest tick would skip tick k, whose setpoint the robots wait for."""
+    task = builtin_task("rectangle")
+    cell = Cell(CellConfig(grasp=task.grasp, wall=task.wall))
+    proc = ServiceProcess(ServeConfig(task=task, autostart=True, mode=mode))
+    publishers = [_Captured(), _Captured()]
+    sequences = Decoder(Kind.ARM_SETPOINT)
+    for arm in (0, 1):
+        for tick in (0, 1):
+            proc.on_state(_state_message(cell, arm, tick), None)
+    for tick in (0, 1):
+        assert proc.ready()
+        proc.cycle(publishers)
+        assert proc.last_tick == tick and [sequences.decode(p.sent[-1]).sequence for p in publishers] == [tick, tick]
+    assert not proc.ready() and proc.cycles == 2

@@ -118,7 +118,7 @@ def test_a_real_time_service_keeps_the_internal_gain_late_setpoints_tolerate():
     assert proc.service.task.gains.internal_ki == REALTIME_INTERNAL_KI  # lowered from the task's 1300
     assert any("1300 -> 400" in event for event in proc.events)
     before = proc.service.settings()
-    with pytest.raises(ConfigError, match=r"internal_ki must be at most 400 /s in real time.*got 1300"):
+    with pytest.raises(ConfigError, match=r"internal_ki must be at most 400 /s in realtime mode.*got 1300"):
         proc.change_settings({"priority": "weighted", "gains": {"internal_ki": 1300.0}})
     assert proc.service.settings() == before, "nothing half-applied"
     after = proc.change_settings({"gains": {"internal_ki": 300.0}})
