@@ -5,11 +5,12 @@
 - service side for N arms: the coordination cycle alone for N = 2..8 arms
   gripping a box around its vertical axis, each arm following its setpoint
   exactly (no plant), cost per cycle;
-- distributed (lockstep): the real cell on four processes, cycles per second
-  at the plant and each process's CPU time per cycle, beside the bare ring
-  (clients/bench_ring.py: the same processes, keys and message sizes, no
-  computation) run in the same benchmark, and the processes' own work
-  (node_work: their message handling in one process, no Zenoh);
+- distributed (lockstep, then pipelined): the real cell on four processes,
+  cycles per second at the plant and each process's CPU time per cycle,
+  each beside the bare ring of its pattern (clients/bench_ring.py: the same
+  processes, keys and message sizes, no computation) run just before it, and
+  the processes' own work (node_work: their message handling in one process,
+  no Zenoh);
 - real time: the cell stepping at 1 kHz of wall time for a given time: the
   share of late cycles, latency per hop, safe-hold trips.
 """
@@ -32,11 +33,15 @@ from models.box import BoxSpec
 from models.errors import TandemError
 from service.coordinator import CoordinationService
 from service.messages import ArmState
+from service.protocol import SETPOINT_LAG
 from service.task import Phases, RectanglePath, TaskConfig, WaypointPath
 
+CLOCKED_MODES = ("lockstep", "pipelined")
+"""The modes with the plant as clock, whose rate is the cell's (real time is held to 1 kHz)."""
 GOALS = {"in_process_cycles_per_s": 5000.0, "distributed_cycles_per_s": 1000.0, "ring_ratio_max": 2.0,
          "late_share_max": 0.001}
-"""The issues' goals: in-process >= 5x real time, lockstep >= real time and <= 2x the bare ring, late <= 0.1 %."""
+"""The issues' goals: in-process >= 5x real time; with the plant as clock (each of CLOCKED_MODES) >= real time and
+<= 2x the bare ring of the same pattern; late <= 0.1 %."""
 
 SHORT = TaskConfig(name="bench", path=RectanglePath(width=0.06, height=0.04),
                    phases=Phases(hold=0.05, squeeze=0.1, settle=0.05, final_hold=0.05))
@@ -171,17 +176,17 @@ def service_scaling(arms=(2, 3, 4, 6, 8), cycles: int = 1500) -> list[dict]:
     return out
 
 
-def bare_ring(cycles: int = 5000) -> dict:
-    """The bare ring's rate on four processes (clients/bench_ring.py)."""
+def bare_ring(cycles: int = 5000, lag: int = 0) -> dict:
+    """The bare ring's rate on four processes (clients/bench_ring.py); lag 1: the pipelined mode's pattern."""
     roles = ["plant", "robot/sv3x", "robot/up6", "service"]
     endpoints = {r: f"tcp/127.0.0.1:{p}" for r, p in zip(roles, free_ports(len(roles)))}
     with tempfile.TemporaryDirectory() as folder:
         out = Path(folder) / "ring.json"
         procs = [subprocess.Popen([sys.executable, "-m", "clients.bench_ring", r, f"ring{int(time.time())}",
-                                   str(cycles), str(out), endpoints[r], *(endpoints[o] for o in roles if o != r)])
+                                   str(cycles), str(lag), str(out), endpoints[r], *(endpoints[o] for o in roles if o != r)])
                  for r in roles]
         try:
-            procs[0].wait(timeout=600)
+            procs[0].wait(timeout=float(__import__("os").environ.get("RING_TIMEOUT", "600")))
             for p in procs[1:]:
                 p.wait(timeout=30)
         finally:
@@ -202,11 +207,12 @@ def _process_reports(folder: Path) -> dict:
     return reports
 
 
-def distributed_rate(task: TaskConfig = SHORT, progress=None) -> dict:
-    """Lockstep on four processes: cycles/s at the plant, CPU time per cycle of each process."""
+def distributed_rate(task: TaskConfig = SHORT, progress=None, mode: str = "lockstep") -> dict:
+    """The cell on four processes with the plant as clock (lockstep or pipelined): cycles/s at the plant, CPU
+    time per cycle of each process, latency per hop."""
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
-        cell = DistributedCell(task, folder)
+        cell = DistributedCell(task, folder, mode=mode)
         with cell:
             with cell.session() as session:
                 follow(cell, session, 1800.0, progress)
@@ -304,16 +310,18 @@ def bench_loop(distributed: bool = False, realtime_seconds: float = 0.0, ring_cy
     met = {"in_process_cycles_per_s": report["in_process"]["cycles_per_s"] >= GOALS["in_process_cycles_per_s"],
            "scaling_no_worse_than_linear": max(report["service_scaling_per_arm_ratio"]) <= 1.0}
     if distributed:
-        say("bare Zenoh ring")
-        report["ring"] = bare_ring(ring_cycles)
         say("the processes' own work in one process")
         report["node_work"] = node_work()
-        say("lockstep on four processes")
-        report["distributed"] = distributed_rate(progress=lambda t, phase: say(f"lockstep: t = {t:.2f} s, {phase}"))
-        ratio = report["ring"]["cycles_per_s"] / report["distributed"]["cycles_per_s"]
-        report["ring_over_distributed"] = ratio
-        met["distributed_cycles_per_s"] = report["distributed"]["cycles_per_s"] >= GOALS["distributed_cycles_per_s"]
-        met["ring_ratio_max"] = ratio <= GOALS["ring_ratio_max"]
+        report["distributed"] = {}
+        for mode in CLOCKED_MODES:  # each beside its own ring, back to back: the host's load moves across a run
+            say(f"bare Zenoh ring, {mode}")
+            ring = bare_ring(ring_cycles, lag=SETPOINT_LAG[mode])
+            say(f"{mode} on four processes")
+            cell = distributed_rate(mode=mode, progress=lambda t, phase, m=mode: say(f"{m}: t = {t:.2f} s, {phase}"))
+            ratio = ring["cycles_per_s"] / cell["cycles_per_s"]
+            report["distributed"][mode] = {**cell, "ring": ring, "ring_over_cell": ratio}
+            met[f"{mode}_cycles_per_s"] = cell["cycles_per_s"] >= GOALS["distributed_cycles_per_s"]
+            met[f"{mode}_ring_ratio_max"] = ratio <= GOALS["ring_ratio_max"]
     if realtime_seconds > 0:
         say(f"real time for {realtime_seconds:g} s")
         report["realtime"] = realtime_run(realtime_seconds, progress=say, rt_priority=rt_priority)
@@ -330,11 +338,13 @@ def plot_loop(report: dict, path: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
-    names, rates = ["in process"], [report["in_process"]["cycles_per_s"]]
-    if "distributed" in report:
-        names += ["4 processes (lockstep)", "bare ring"]
-        rates += [report["distributed"]["cycles_per_s"], report["ring"]["cycles_per_s"]]
-    axes[0].bar(names, rates, color=["C0", "C1", "C2"][: len(names)])
+    names, rates, colors = ["in process"], [report["in_process"]["cycles_per_s"]], ["C0"]
+    for mode, d in report.get("distributed", {}).items():
+        names += [f"4 processes\n({mode})", f"bare ring\n({mode})"]
+        rates += [d["cycles_per_s"], d["ring"]["cycles_per_s"]]
+        colors += ["C1", "C2"]
+    axes[0].bar(names, rates, color=colors)
+    axes[0].tick_params(axis="x", labelsize=8)
     axes[0].axhline(1000.0, color="k", ls="--", lw=1, label="real time (1 kHz)")
     axes[0].set(ylabel="cycles per second of wall time", title="closed loop")
     axes[0].legend()
@@ -346,7 +356,7 @@ def plot_loop(report: dict, path: str) -> None:
                  label="linear from N = 2")
     axes[1].set(xlabel="arms", ylabel="[us]", title="coordination cycle against N arms")
     axes[1].legend()
-    hops = report.get("distributed", {}).get("hop_latency_us", {})
+    hops = report.get("distributed", {}).get("lockstep", {}).get("hop_latency_us", {})
     if hops:
         labels = list(hops)
         axes[2].barh(labels, [hops[h]["median"] for h in labels], label="median")

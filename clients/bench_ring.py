@@ -6,9 +6,12 @@ state, publishes one setpoint per arm; each robot answers with torques; the
 plant, once it has every arm's torques, starts the next cycle. Same keys
 (under another cell), same sizes, the same Inbox and publishers (the robots
 answering on Zenoh's thread, as the robot controllers do); payloads are
-zeros, nothing is encoded, decoded or computed.
+zeros, nothing is encoded, decoded or computed. With LAG 1 (the pipelined
+mode's pattern) each robot answers frame k with torques once it has the
+setpoint of tick k - 1 (tick 0: its own), torques first, as the robot
+controllers do.
 
-    python -m clients.bench_ring ROLE CELL CYCLES OUT LISTEN CONNECT...
+    python -m clients.bench_ring ROLE CELL CYCLES LAG OUT LISTEN CONNECT...
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from service.transport import Endpoints, Inbox, Presence, open_session, wait_for
 ARMS = ("sv3x", "up6")
 
 
-def ring_process(role: str, cell: str, cycles: int, out: Path, endpoints: Endpoints) -> None:
+def ring_process(role: str, cell: str, cycles: int, out: Path, endpoints: Endpoints, lag: int = 0) -> None:
     inbox = Inbox()
     payload = {kind: bytes(message_size(kind)) for kind in Kind}
     with open_session(endpoints) as session:
@@ -41,17 +44,26 @@ def ring_process(role: str, cell: str, cycles: int, out: Path, endpoints: Endpoi
             torque = session.declare_publisher(key(cell, Kind.TORQUE_COMMAND, arm), express=True)
             pubs = [state, torque]
             heard = [time.monotonic() + 115.0]  # the plant may start last, on a loaded machine
+            counts = {"frames": 0, "setpoints": 0, "answered": 0}  # under the inbox's lock (Inbox.handled)
 
-            def answer(publisher, kind):
-                def handler(_payload, _sent):
-                    heard[0] = time.monotonic()
-                    publisher.put(payload[kind])
-                return handler
+            def answer_if_due():  # frame k (counted from 1) takes setpoint max(k - lag, 1)
+                frames = counts["frames"]
+                if counts["answered"] < frames and counts["setpoints"] >= max(frames - lag, 1):
+                    counts["answered"] = frames
+                    torque.put(payload[Kind.TORQUE_COMMAND])
 
-            subs = [session.declare_subscriber(key(cell, Kind.SENSOR_FRAME, arm),
-                                               inbox.handled(answer(state, Kind.ARM_STATE))),
-                    session.declare_subscriber(key(cell, Kind.ARM_SETPOINT, arm),
-                                               inbox.handled(answer(torque, Kind.TORQUE_COMMAND)))]
+            def on_frame(_payload, _sent):
+                heard[0] = time.monotonic()
+                counts["frames"] += 1
+                answer_if_due()
+                state.put(payload[Kind.ARM_STATE])
+
+            def on_setpoint(_payload, _sent):
+                counts["setpoints"] += 1
+                answer_if_due()
+
+            subs = [session.declare_subscriber(key(cell, Kind.SENSOR_FRAME, arm), inbox.handled(on_frame)),
+                    session.declare_subscriber(key(cell, Kind.ARM_SETPOINT, arm), inbox.handled(on_setpoint))]
         never = threading.Event()
         if role != "plant":  # the first answer must not go before its subscriber is known: the plant waits for this
             wait_for_subscribers(pubs, 60.0, never)
@@ -96,6 +108,7 @@ def ring_process(role: str, cell: str, cycles: int, out: Path, endpoints: Endpoi
 
 
 if __name__ == "__main__":
-    role, cell, cycles, out, listen, *connect = sys.argv[1:]
+    role, cell, cycles, lag, out, listen, *connect = sys.argv[1:]
     ring_process(role, cell, int(cycles), Path(out),
-                 Endpoints(listen=(listen,), connect=tuple(connect), lowlatency=True))  # as the cell's processes
+                 Endpoints(listen=(listen,), connect=tuple(connect), lowlatency=True),  # as the cell's processes
+                 lag=int(lag))

@@ -307,7 +307,7 @@ def wait_for_queryable(session: zenoh.Session, key: str, timeout: float) -> bool
     querier = session.declare_querier(key, target=zenoh.QueryTarget.ALL)
     try:
         deadline = time.monotonic() + timeout
-        while not querier.matching_status:
+        while not querier.matching_status.matching:  # (a MatchingStatus is always true itself)
             if time.monotonic() > deadline:
                 return False
             time.sleep(0.01)
@@ -377,7 +377,7 @@ def wait_for_subscribers(publishers: list, timeout: float, stop: threading.Event
     """Return when every publisher has a matching subscriber; TransportError naming the others after `timeout`."""
     deadline = time.monotonic() + timeout
     while not stop.is_set():
-        missing = [str(p.key_expr) for p in publishers if not p.matching_status]
+        missing = [str(p.key_expr) for p in publishers if not p.matching_status.matching]
         if not missing:
             return
         if time.monotonic() > deadline:

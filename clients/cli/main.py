@@ -326,7 +326,8 @@ def bench_solvers_cmd(
 def bench_loop_cmd(
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
     out: Annotated[str, typer.Option(help="folder for the report (JSON and plot)")] = "runs/bench_loop",
-    distributed: Annotated[bool, typer.Option(help="also the four processes in lockstep, beside the bare ring")]
+    distributed: Annotated[bool, typer.Option(help="also the four processes, lockstep and pipelined, each "
+                                                      "beside the bare ring of its pattern")]
     = False,
     realtime: Annotated[float, typer.Option(help="also real time at 1 kHz for this long [s] (0: not)", min=0.0,
                                             max=600.0)] = 0.0,
@@ -359,16 +360,16 @@ def bench_loop_cmd(
     for s, ratio in zip(report["service_scaling"], report["service_scaling_per_arm_ratio"]):
         table.add_row(f"service cycle, {s['arms']} arms [us]", f"{s['median_us']:.0f} (p99 {s['p99_us']:.0f}); "
                       f"per arm x{ratio:.2f} of N = 2", "no worse than linear", "")
-    if distributed:
-        d = report["distributed"]
-        table.add_row("lockstep, 4 processes [cycles/s]", f"{d['cycles_per_s']:.0f}",
-                      f">= {goals['distributed_cycles_per_s']:.0f}", str(met["distributed_cycles_per_s"]))
-        table.add_row("bare ring [cycles/s]", f"{report['ring']['cycles_per_s']:.0f}",
-                      f"ring / loop <= {goals['ring_ratio_max']:g} (is {report['ring_over_distributed']:.2f})",
-                      str(met["ring_ratio_max"]))
-        own = report["node_work"]["median_us_per_cycle"]
+    own = report.get("node_work", {}).get("median_us_per_cycle", {})
+    for mode, d in report.get("distributed", {}).items():
+        table.add_row(f"{mode}, 4 processes [cycles/s]", f"{d['cycles_per_s']:.0f}",
+                      f">= {goals['distributed_cycles_per_s']:.0f}", str(met[f"{mode}_cycles_per_s"]))
+        table.add_row(f"bare ring, {mode}'s pattern [cycles/s]", f"{d['ring']['cycles_per_s']:.0f}",
+                      f"ring / cell <= {goals['ring_ratio_max']:g} (is {d['ring_over_cell']:.2f})",
+                      str(met[f"{mode}_ring_ratio_max"]))
         for role, cpu in d["cpu_us_per_cycle"].items():
-            table.add_row(f"CPU per cycle, {role} [us]", f"{cpu:.0f} (own work alone: {own[role]:.0f})", "", "")
+            table.add_row(f"{mode}: CPU per cycle, {role} [us]", f"{cpu:.0f} (own work alone: {own[role]:.0f})",
+                          "", "")
     if realtime:
         r = report["realtime"]
         table.add_row(f"real time {realtime:g} s" + (f" (SCHED_FIFO {rt_priority})" if rt_priority else "")

@@ -38,6 +38,7 @@ def test_node_work_runs_the_whole_task_through_the_nodes_messages():
 
 
 @pytest.mark.multiprocess
-def test_bare_ring_completes_its_cycles():
-    report = bare_ring(cycles=300)
+@pytest.mark.parametrize("lag", [0, 1])
+def test_bare_ring_completes_its_cycles(lag):
+    report = bare_ring(cycles=300, lag=lag)
     assert report["cycles"] == 300 and report["cycles_per_s"] > 0.0

@@ -203,3 +203,23 @@ def test_a_process_keeps_the_newest_samples_only():
     assert len(samples) == RECENT_SAMPLES and samples[0] == 10
     assert latency_stats(samples)["count"] == RECENT_SAMPLES
     assert latency_stats(samples)["max"] == RECENT_SAMPLES + 9
+
+
+def test_waiting_for_subscribers_and_queryables_waits_until_one_is_there():
+    """A zenoh MatchingStatus is true as an object whatever it says: both waits used to return at once."""
+    import pytest
+
+    from service.transport import Endpoints, TransportError, open_session, wait_for_queryable, wait_for_subscribers
+
+    never = threading.Event()
+    with open_session(Endpoints()) as session:
+        publisher = session.declare_publisher("tandem/test/matching")
+        with pytest.raises(TransportError, match="nobody subscribes to tandem/test/matching"):
+            wait_for_subscribers([publisher], 0.2, never)
+        assert not wait_for_queryable(session, "tandem/test/matching/query", 0.2)
+        subscriber = session.declare_subscriber("tandem/test/matching", lambda sample: None)
+        queryable = session.declare_queryable("tandem/test/matching/query", lambda query: None)
+        wait_for_subscribers([publisher], 5.0, never)
+        assert wait_for_queryable(session, "tandem/test/matching/query", 5.0)
+        for entity in (publisher, subscriber, queryable):
+            entity.undeclare()
