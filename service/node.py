@@ -28,6 +28,7 @@ from service.run_log import RunLog
 from service.task import REALTIME_INTERNAL_KI, TaskConfig, for_late_setpoints
 from service.transport import (
     Endpoints, Inbox, LoopMeter, Presence, TransportError, latency_stats, alive_key, linked_peers, open_session, recent_samples, reply_json, send_time, stop_on_signals,
+    wait_for_subscribers,
 )
 
 STATUS_EVERY = 50
@@ -298,6 +299,7 @@ def main(config: ServeConfig, ready=None) -> int:
         roles = {f"robot/{arm}": k for k, arm in enumerate(proc.arms)}
         presence = Presence(session, cell, on_change=lambda role, alive: (
             None if alive or role not in roles else inbox.put("lost", roles[role])))
+        wait_for_subscribers(setpoint_pubs, None, stop)  # the robots first: a setpoint put before is lost
         token = session.liveliness().declare_token(alive_key(cell, "service"))
         if ready is not None:
             ready()

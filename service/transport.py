@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import collections
 import json
+import math
 import os
 import struct
 import threading
@@ -373,9 +374,10 @@ def stop_on_signals(inbox: Inbox) -> threading.Event:
     return stop
 
 
-def wait_for_subscribers(publishers: list, timeout: float, stop: threading.Event) -> None:
-    """Return when every publisher has a matching subscriber; TransportError naming the others after `timeout`."""
-    deadline = time.monotonic() + timeout
+def wait_for_subscribers(publishers: list, timeout: float | None, stop: threading.Event) -> None:
+    """Return when every publisher has a matching subscriber (or stop is set); TransportError naming the others
+    after `timeout` [s] (None: no limit)."""
+    deadline = math.inf if timeout is None else time.monotonic() + timeout
     while not stop.is_set():
         missing = [str(p.key_expr) for p in publishers if not p.matching_status.matching]
         if not missing:

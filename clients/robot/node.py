@@ -32,6 +32,7 @@ from service.protocol import SETPOINT_LAG, CellMode, Decoder, Kind, encode_body,
 from service.task import TaskConfig
 from service.transport import (
     Endpoints, Inbox, LoopMeter, alive_key, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_time, stop_on_signals,
+    wait_for_subscribers,
 )
 
 HOLD_ON_EXIT = 0.2
@@ -206,6 +207,9 @@ def main(config: RobotNodeConfig, ready=None) -> int:
             session.declare_subscriber(key(cell, Kind.ARM_SETPOINT, arm), inbox.handled(on_setpoint)),
         ]
         status_query = session.declare_queryable(query_key(cell, f"robot/{arm}", "status"), inbox.queries("status"))
+        # the service and the plant first (the plant starts ticking once it sees this token): a message put
+        # before its subscriber is known is lost, and a lost first state would leave this arm's frame unanswered
+        wait_for_subscribers([state_pub, torque_pub], None, stop)
         token = session.liveliness().declare_token(alive_key(cell, f"robot/{arm}"))
         if ready is not None:
             ready()
