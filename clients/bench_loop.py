@@ -186,7 +186,7 @@ def bare_ring(cycles: int = 5000, lag: int = 0) -> dict:
                                    str(cycles), str(lag), str(out), endpoints[r], *(endpoints[o] for o in roles if o != r)])
                  for r in roles]
         try:
-            procs[0].wait(timeout=float(__import__("os").environ.get("RING_TIMEOUT", "600")))
+            procs[0].wait(timeout=600)
             for p in procs[1:]:
                 p.wait(timeout=30)
         finally:
