@@ -27,7 +27,7 @@ from clients.runner import RunResult, derive_truth
 from models.cell import Cell, CellConfig
 from models.errors import TandemError
 from service.protocol import CellMode, Decoder, Kind, key
-from service.task import TaskConfig, for_late_setpoints
+from service.task import TaskConfig, task_for_mode
 from service.transport import Endpoints, Inbox, open_session
 
 STOP_WAIT = 2.0
@@ -247,5 +247,5 @@ def run_distributed(task: TaskConfig, folder: Path, mode: CellMode = "lockstep",
         raise LaunchError(f"processes did not stop cleanly: {bad}; see the logs in {folder}")
     plant = json.loads((folder / "plant.json").read_text())
     report = {"wall_s": wall, "exit_codes": codes, "plant": plant}
-    ran = task if mode == "lockstep" else for_late_setpoints(task, mode)[0]  # the gain the service lowered to
+    ran = task_for_mode(task, mode)[0]  # the gain the service lowered to
     return merge_records(folder, ran), report

@@ -86,7 +86,8 @@ class InProcessCell:
     """The whole system in one process: build it, then `run()`."""
 
     def __init__(self, task: TaskConfig, plant_config: PlantConfig, setpoint_delay: int = 0, skip_every: int = 0):
-        """What real time over Zenoh does, to study it in process: setpoint_delay, the service's cycles between a
+        """What pipelined and real time over Zenoh do, to study it in process: setpoint_delay, the service's
+        cycles between a
         setpoint and the torques that apply it (each robot answers a frame at once with the newest setpoint;
         ticks when the service skips none); skip_every,
         the service misses one tick in every skip_every (0: none; the robots apply the last setpoint again,

@@ -25,10 +25,9 @@ from service.coordinator import CoordinationService
 from service.messages import ArmState, prepare_wire_codecs
 from service.protocol import CellMode, Decoder, Kind, encode, encode_body, key, query_key
 from service.run_log import RunLog
-from service.task import REALTIME_INTERNAL_KI, TaskConfig, for_late_setpoints
+from service.task import REALTIME_INTERNAL_KI, TaskConfig, task_for_mode
 from service.transport import (
     Endpoints, Inbox, LoopMeter, Presence, TransportError, latency_stats, alive_key, linked_peers, open_session, recent_samples, reply_json, send_time, stop_on_signals,
-    wait_for_subscribers,
 )
 
 STATUS_EVERY = 50
@@ -53,7 +52,7 @@ class ServeConfig:
     record: Path | None = None
     period: float = 0.001
     owner_timeout: float = 1.0  # [s] at most, to learn whether the cell already has a service (check_owner)
-    mode: CellMode = "lockstep"  # pipelined, realtime: the gain for late setpoints (for_late_setpoints)
+    mode: CellMode = "lockstep"  # pipelined, realtime: the gain for late setpoints (task_for_mode)
 
 
 class ServiceProcess:
@@ -63,7 +62,7 @@ class ServiceProcess:
         self.config = config
         cell = Cell(CellConfig(grasp=config.task.grasp, wall=config.task.wall))
         self.arms = [s.name for s in cell.specs]
-        task, note = (config.task, None) if config.mode == "lockstep" else for_late_setpoints(config.task, config.mode)
+        task, note = task_for_mode(config.task, config.mode)
         if note is not None:
             print(note, flush=True)
         self.service = CoordinationService.for_cell(task, cell, config.period)
@@ -281,8 +280,8 @@ def check_owner(session, cell: str, links: int, timeout: float) -> None:
                              f"(stop it first, or serve another --cell)")
 
 
-def main(config: ServeConfig, ready=None) -> int:
-    """Run the service until SIGTERM/SIGINT; 0 on a clean stop. ready(): called once it is on the network."""
+def main(config: ServeConfig) -> int:
+    """Run the service until SIGTERM/SIGINT; 0 on a clean stop."""
     proc = ServiceProcess(config)
     inbox = Inbox()
     stop = stop_on_signals(inbox)
@@ -299,14 +298,13 @@ def main(config: ServeConfig, ready=None) -> int:
         roles = {f"robot/{arm}": k for k, arm in enumerate(proc.arms)}
         presence = Presence(session, cell, on_change=lambda role, alive: (
             None if alive or role not in roles else inbox.put("lost", roles[role])))
-        wait_for_subscribers(setpoint_pubs, None, stop)  # the robots first: a setpoint put before is lost
+        # (no wait for the setpoints' subscribers: a robot declares its own before it sends the state that a
+        # setpoint answers, on the same link)
         token = session.liveliness().declare_token(alive_key(cell, "service"))
-        if ready is not None:
-            ready()
         try:
             while not stop.is_set():
                 item = inbox.get(timeout=0.2)
-                while item is not None:  # everything waiting, then one cycle on the newest states
+                while item is not None:  # everything waiting, then a cycle on each tick ready (real time: one)
                     tag, payload, sent = item
                     if tag.startswith("state:"):
                         proc.on_state(payload, sent)
@@ -316,7 +314,7 @@ def main(config: ServeConfig, ready=None) -> int:
                         proc.lose(payload)
                         status_pub.put(proc.status_message())
                     item = inbox.get(timeout=0.0)
-                if proc.ready():
+                while proc.ready():  # pipelined: the next tick's states may have come during this tick's cycle
                     proc.cycle(setpoint_pubs)
                     phase = proc.service.supervisor.phase(proc.service._elapsed)
                     if proc.cycles % STATUS_EVERY == 0 or phase != proc._last_phase:

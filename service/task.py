@@ -126,12 +126,12 @@ setpoints delayed (tests/clients/test_closed_loop.py, docs/performance.md): the 
 internal-force limit with one tick of delay; 400 /s stays stable with a steady delay of up to 3 ticks."""
 
 
-def for_late_setpoints(task: "TaskConfig", mode: str = "realtime") -> tuple["TaskConfig", str | None]:
-    """The task with its internal-force integral gain at most REALTIME_INTERNAL_KI, for a cell `mode` whose
-    setpoints apply a tick late or more (pipelined, realtime), and a line saying so (None when the task's gain
-    was already within it)."""
+def task_for_mode(task: "TaskConfig", mode: str) -> tuple["TaskConfig", str | None]:
+    """The task a cell in `mode` runs: as given in lockstep; pipelined and in real time, where setpoints apply
+    a tick late or more, with its internal-force integral gain at most REALTIME_INTERNAL_KI. And a line saying
+    what was lowered (None when nothing was)."""
     ki = task.gains.internal_ki
-    if ki <= REALTIME_INTERNAL_KI:
+    if mode == "lockstep" or ki <= REALTIME_INTERNAL_KI:
         return task, None
     gains = task.gains.model_copy(update={"internal_ki": REALTIME_INTERNAL_KI})
     return (task.model_copy(update={"gains": gains}),

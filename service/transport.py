@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import collections
 import json
-import math
 import os
 import struct
 import threading
@@ -308,7 +307,7 @@ def wait_for_queryable(session: zenoh.Session, key: str, timeout: float) -> bool
     querier = session.declare_querier(key, target=zenoh.QueryTarget.ALL)
     try:
         deadline = time.monotonic() + timeout
-        while not querier.matching_status.matching:  # (a MatchingStatus is always true itself)
+        while not querier.matching_status.matching:  # (a MatchingStatus is true as an object: see subscribed)
             if time.monotonic() > deadline:
                 return False
             time.sleep(0.01)
@@ -374,12 +373,18 @@ def stop_on_signals(inbox: Inbox) -> threading.Event:
     return stop
 
 
-def wait_for_subscribers(publishers: list, timeout: float | None, stop: threading.Event) -> None:
+def subscribed(publishers: list) -> bool:
+    """Every publisher has a matching subscriber (a zenoh MatchingStatus is true as an object whatever it says:
+    its `matching` is the answer)."""
+    return all(p.matching_status.matching for p in publishers)
+
+
+def wait_for_subscribers(publishers: list, timeout: float, stop: threading.Event) -> None:
     """Return when every publisher has a matching subscriber (or stop is set); TransportError naming the others
-    after `timeout` [s] (None: no limit)."""
-    deadline = math.inf if timeout is None else time.monotonic() + timeout
+    after `timeout` [s]."""
+    deadline = time.monotonic() + timeout
     while not stop.is_set():
-        missing = [str(p.key_expr) for p in publishers if not p.matching_status.matching]
+        missing = [str(p.key_expr) for p in publishers if not subscribed([p])]
         if not missing:
             return
         if time.monotonic() > deadline:

@@ -333,7 +333,8 @@ def bench_loop_cmd(
                                             max=600.0)] = 0.0,
     rt_priority: rt_priority_option("the plant and robot controllers in the real-time run") = None,
 ) -> None:
-    """The closed loop's rate: in process, the service for N arms, and over Zenoh (lockstep, real time)."""
+    """The closed loop's rate: in process, the service for N arms, and over Zenoh (lockstep, pipelined, real
+    time)."""
     from pathlib import Path
 
     from clients.bench_loop import bench_loop, plot_loop
@@ -462,10 +463,10 @@ def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: 
 
     check_mode(mode)
     config = _task(task)
-    if mode != "lockstep" and not as_json:
-        from service.task import for_late_setpoints
+    if not as_json:
+        from service.task import task_for_mode
 
-        note = for_late_setpoints(config, mode)[1]
+        note = task_for_mode(config, mode)[1]
         if note is not None:
             console.print(f"{note}: the service lowers it")
     name = f"{config.name}-distributed-{time.strftime('%Y%m%d-%H%M%S')}"

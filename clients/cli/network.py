@@ -106,7 +106,8 @@ def register(app: typer.Typer) -> None:
         noise: Annotated[bool, typer.Option(help="sensor noise, bias and quantization")] = True,
         mismatch: Annotated[bool, typer.Option(help="plant differs from the controllers' models")] = True,
         seed: Annotated[int, typer.Option(help="seed of the sensors' noise", min=0)] = 0,
-        deadline: Annotated[float, typer.Option(help="lockstep: [s] to wait for an arm's torques (a miss after)",
+        deadline: Annotated[float, typer.Option(help="lockstep, pipelined: [s] to wait for an arm's torques (a miss "
+                                                     "after)",
                                                 min=0.001, max=60.0)] = 2.0,
         startup_timeout: Annotated[float, typer.Option(help="[s] to wait for the other processes", min=0.1)] = 60.0,
         max_seconds: Annotated[float, typer.Option(help="[s] of simulated time, then exit", min=0.001)] = 600.0,

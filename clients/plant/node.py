@@ -130,7 +130,7 @@ class PlantProcess:
         (folder / "plant.json").write_text(json.dumps(self.status()))
 
 
-def main(config: PlantNodeConfig, ready=None) -> int:
+def main(config: PlantNodeConfig) -> int:
     """Run the plant until SIGTERM/SIGINT or max_seconds of simulated time; 0 on a clean stop."""
     proc = PlantProcess(config)
     realtime_priority(config.rt_priority)
@@ -151,8 +151,6 @@ def main(config: PlantNodeConfig, ready=None) -> int:
         status_query = session.declare_queryable(query_key(cell, "plant", "status"), inbox.queries("status"))
         presence = Presence(session, cell)
         token = session.liveliness().declare_token(alive_key(cell, "plant"))
-        if ready is not None:
-            ready()
         try:
             presence.wait_for(["service", *(f"robot/{a}" for a in proc.arms)], config.startup_timeout, stop)
             wait_for_subscribers(sensor_pubs, config.startup_timeout, stop)

@@ -32,7 +32,7 @@ from service.protocol import SETPOINT_LAG, CellMode, Decoder, Kind, encode_body,
 from service.task import TaskConfig
 from service.transport import (
     Endpoints, Inbox, LoopMeter, alive_key, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_time, stop_on_signals,
-    wait_for_subscribers,
+    subscribed,
 )
 
 HOLD_ON_EXIT = 0.2
@@ -109,16 +109,18 @@ class RobotProcess:
         return state, None
 
     def on_setpoint(self, payload: bytes, sent_ns: int | None):
-        """Torques to send for a setpoint, or None (refused, holding, no frame yet, or the frame answered)."""
+        """Torques to send for a setpoint, or None (refused, holding, no frame yet, the frame answered, or,
+        pipelined, kept for the next frame)."""
         msg = self.setpoints.decode(payload)
         if msg is None or msg.arm != self.index or self.hold is not None or self.tick < 0:
             return None
         if sent_ns is not None:
             self.setpoint_latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
+        if msg.sequence < self.setpoint_tick:
+            return None  # older than the one kept (each publisher's order is kept: not expected)
         if msg.sequence < self.tick - self.lag:
             self.late += 1  # real time: the setpoint of an older tick, applied to the newest state
         setpoint = ArmSetpoint.from_wire_body(msg.body)
-        self.last_wrench = setpoint.wrench
         if self.config.mode == "realtime":
             self.setpoint, self.setpoint_tick = setpoint, msg.sequence
             self.silent_since = time.monotonic()  # the safe hold counts from the newest setpoint
@@ -131,8 +133,9 @@ class RobotProcess:
         return self._answer(setpoint)
 
     def _answer(self, setpoint: ArmSetpoint) -> np.ndarray:
-        """Torques for the current frame from `setpoint` (eqs. 14-15)."""
+        """Torques for the current frame from `setpoint` (eqs. 14-15); its grasp wrench is the one a hold keeps."""
         self.answered = self.tick
+        self.last_wrench = setpoint.wrench
         self.commands += 1
         self.meter.tick()
         return self.controller.command(setpoint)
@@ -173,7 +176,7 @@ class RobotProcess:
         (self.config.record / f"robot-{self.config.arm}.json").write_text(json.dumps(self.status()))
 
 
-def main(config: RobotNodeConfig, ready=None) -> int:
+def main(config: RobotNodeConfig) -> int:
     """Run one robot controller until SIGTERM/SIGINT (then a short safe hold); 0 on a clean stop."""
     proc = RobotProcess(config)
     realtime_priority(config.rt_priority)
@@ -207,15 +210,14 @@ def main(config: RobotNodeConfig, ready=None) -> int:
             session.declare_subscriber(key(cell, Kind.ARM_SETPOINT, arm), inbox.handled(on_setpoint)),
         ]
         status_query = session.declare_queryable(query_key(cell, f"robot/{arm}", "status"), inbox.queries("status"))
-        # the service and the plant first (the plant starts ticking once it sees this token): a message put
-        # before its subscriber is known is lost, and a lost first state would leave this arm's frame unanswered
-        wait_for_subscribers([state_pub, torque_pub], None, stop)
-        token = session.liveliness().declare_token(alive_key(cell, f"robot/{arm}"))
-        if ready is not None:
-            ready()
+        # the token once the service and the plant subscribe (the plant starts ticking when it sees it): a
+        # message put before its subscriber is known is lost, and a lost first state leaves a frame unanswered
+        token = None
         exit_at = None
         try:
             while exit_at is None or time.monotonic() < exit_at:
+                if token is None and subscribed([state_pub, torque_pub]):
+                    token = session.liveliness().declare_token(alive_key(cell, f"robot/{arm}"))
                 with inbox.lock:
                     if stop.is_set() and exit_at is None:
                         exit_at = time.monotonic() + HOLD_ON_EXIT
@@ -226,6 +228,8 @@ def main(config: RobotNodeConfig, ready=None) -> int:
                         0.0, proc.silent_since + config.hold_after - time.monotonic())
                     if exit_at is not None:
                         timeout = min(timeout, max(0.0, exit_at - time.monotonic()))
+                    if token is None:
+                        timeout = min(timeout, 0.01)  # a look at the subscribers again soon
                 item = inbox.get(timeout=timeout)
                 with inbox.lock:
                     if proc.hold_due():
@@ -242,7 +246,8 @@ def main(config: RobotNodeConfig, ready=None) -> int:
             inbox.check()
         finally:
             inbox.close()
-            token.undeclare()  # first: a real-time plant counts a live, silent arm late
+            if token is not None:
+                token.undeclare()  # first: a real-time plant counts a live, silent arm late
             proc.write_record()
             for entity in (*subscribers, status_query, state_pub, torque_pub):
                 entity.undeclare()

@@ -17,7 +17,7 @@ from clients.distributed import DistributedCell, merge_records, run_distributed
 from clients.report import summarize
 from clients.runner import InProcessCell, plant_config_for
 from service.protocol import SETPOINT_LAG
-from service.task import Phases, RectanglePath, TaskConfig, builtin_task, for_late_setpoints
+from service.task import Phases, RectanglePath, TaskConfig, builtin_task, task_for_mode
 from service.transport import query
 
 pytestmark = pytest.mark.multiprocess
@@ -63,8 +63,11 @@ def _compare_with_in_process(task: TaskConfig, folder: Path, mode: str = "lockst
     distributed, report = run_distributed(task, folder, mode=mode)
     assert report["exit_codes"] == {"service": 0, "robot/sv3x": 0, "robot/up6": 0, "plant": 0}
     assert sum(report["plant"]["misses"].values()) == 0
-    if mode == "pipelined":
-        task = for_late_setpoints(task, mode)[0]
+    for arm in ("sv3x", "up6"):  # no setpoint late, no hold before the task's last tick (one on exit is fine)
+        robot = json.loads((folder / f"robot-{arm}.json").read_text())
+        assert robot["late_setpoints"] == 0, arm
+        assert robot["hold_tick"] is None or robot["hold_tick"] >= distributed.cycles - 1, (arm, robot["hold_reason"])
+    task = task_for_mode(task, mode)[0]
     local = InProcessCell(task, plant_config_for(task), setpoint_delay=SETPOINT_LAG[mode]).run()
     assert distributed.cycles == local.cycles
     assert_same_run(local.log, distributed.log)

@@ -72,7 +72,9 @@ def test_pipelined_torques_of_tick_k_apply_the_setpoint_of_tick_k_minus_one_whic
     np.testing.assert_array_equal(torques, cell.twin.command(setpoints[2]))
     assert robot.silent_since is None and robot.late == 0 and robot.commands == 4
     cell.step(torques)
-    # tick 4, its setpoint (tick 3's) lost: tick 4's own is kept for tick 5, never applied to tick 4
+    # tick 4, its setpoint (tick 3's) lost: tick 4's own is kept for tick 5, never applied to tick 4 (in a
+    # cell the robot holds after hold_after, 1 s, before the plant's deadline, 2 s, steps on: the rule is what
+    # keeps a pipelined run deterministic whatever the timeouts)
     assert cell.frame() is None
     message, setpoints[4] = _setpoint(4, robot)
     assert robot.on_setpoint(message, None) is None
