@@ -208,8 +208,9 @@ def _process_reports(folder: Path) -> dict:
 
 
 def distributed_rate(task: TaskConfig = SHORT, progress=None, mode: str = "lockstep") -> dict:
-    """The cell on four processes with the plant as clock (lockstep or pipelined): cycles/s at the plant, CPU
-    time per cycle of each process, latency per hop."""
+    """The cell on four processes with the plant as clock (lockstep or pipelined): cycles/s over the task (the
+    service's first to last cycle; every one of them a tick of the plant), CPU time per cycle of each
+    process, latency per hop."""
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
         cell = DistributedCell(task, folder, mode=mode)
@@ -218,9 +219,12 @@ def distributed_rate(task: TaskConfig = SHORT, progress=None, mode: str = "locks
                 follow(cell, session, 1800.0, progress)
             cell.stop()
         reports = _process_reports(folder)
-    plant = reports["plant"]
+    plant, service = reports["plant"], reports["service"]
     return {
-        "cycles_per_s": plant["loop"]["cycles_per_s"], "cycles": plant["loop"]["cycles"],
+        # the task's cycles, first to last: the plant's own count runs on through the shutdown (the arms wait
+        # hold_after for a setpoint, then hold, until the launcher stops the plant)
+        "cycles_per_s": service["loop"]["cycles_per_s"], "cycles": service["loop"]["cycles"],
+        "plant_cycles_per_s": plant["loop"]["cycles_per_s"], "plant_cycles": plant["loop"]["cycles"],
         "misses": plant["misses"],
         "cpu_us_per_cycle": {role: r["loop"]["cpu_us_per_cycle"] for role, r in reports.items() if "loop" in r},
         "main_thread_cpu_us_per_cycle": {role: r["loop"]["main_thread_cpu_us_per_cycle"] for role, r in

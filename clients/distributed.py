@@ -246,6 +246,7 @@ def run_distributed(task: TaskConfig, folder: Path, mode: CellMode = "lockstep",
     if bad:
         raise LaunchError(f"processes did not stop cleanly: {bad}; see the logs in {folder}")
     plant = json.loads((folder / "plant.json").read_text())
-    report = {"wall_s": wall, "exit_codes": codes, "plant": plant}
+    service_loop = json.loads((folder / "service.json").read_text())["loop"]  # the task's cycles, first to last
+    report = {"wall_s": wall, "exit_codes": codes, "plant": plant, "service_loop": service_loop}
     ran = task_for_mode(task, mode)[0]  # the gain the service lowered to
     return merge_records(folder, ran), report

@@ -403,30 +403,45 @@ def run_router(endpoints: Endpoints) -> int:
 
 
 class LoopMeter:
-    """A process's loop from its first cycle on: cycles per second of wall time, CPU time per cycle (the whole
-    process, and its main thread alone: the rest is Zenoh's threads)."""
+    """A process's loop from its first cycle to its last: cycles per second of wall time, CPU time per cycle
+    (the whole process, and its main thread alone: the rest is Zenoh's threads).
+
+    Both end at the last cycle, not when asked: a process reports at exit, after the cell's shutdown and its
+    own record writing, which would count as loop time (measured: a 4.5 s lockstep run read 691 cycles/s to
+    its exit, and more to its last cycle). The CPU clocks, system calls, are read every SAMPLE_EVERY cycles.
+    """
+
+    SAMPLE_EVERY = 64
 
     def __init__(self):
         self.cycles = 0
-        self._wall0 = self._cpu0 = None
+        self._wall0 = self._last = None
         # the main thread's own clock, whichever thread ticks (a robot's handlers run on Zenoh's)
         self._main_clock = time.pthread_getcpuclockid(threading.main_thread().ident)
+        self._sampled = None  # (cycles, process CPU, main-thread CPU) at the last sample
+
+    def _cpu(self) -> tuple[float, float]:
+        return time.process_time(), time.clock_gettime(self._main_clock)
 
     def tick(self) -> None:
+        now = time.monotonic()
         if self._wall0 is None:
-            self._wall0, self._cpu0 = time.monotonic(), time.process_time()
-            self._main0 = time.clock_gettime(self._main_clock)
+            self._wall0, self._cpu0 = now, self._cpu()
             return
         self.cycles += 1
+        self._last = now
+        if self.cycles % self.SAMPLE_EVERY == 0:
+            self._sampled = (self.cycles, *self._cpu())
 
     def report(self) -> dict:
         if self._wall0 is None or self.cycles == 0:
             return {"cycles": 0, "cycles_per_s": 0.0, "cpu_us_per_cycle": 0.0, "wall_s": 0.0,
                     "main_thread_cpu_us_per_cycle": 0.0}
-        wall = time.monotonic() - self._wall0
-        return {"cycles": self.cycles, "cycles_per_s": self.cycles / wall, "wall_s": wall,
-                "cpu_us_per_cycle": (time.process_time() - self._cpu0) / self.cycles * 1e6,
-                "main_thread_cpu_us_per_cycle": (time.clock_gettime(self._main_clock) - self._main0) / self.cycles * 1e6}
+        wall = self._last - self._wall0
+        cycles, cpu, main = self._sampled if self._sampled is not None else (self.cycles, *self._cpu())
+        return {"cycles": self.cycles, "cycles_per_s": self.cycles / wall if wall > 0.0 else 0.0, "wall_s": wall,
+                "cpu_us_per_cycle": (cpu - self._cpu0[0]) / cycles * 1e6,
+                "main_thread_cpu_us_per_cycle": (main - self._cpu0[1]) / cycles * 1e6}
 
 
 RECENT_SAMPLES = 1 << 18

@@ -487,15 +487,16 @@ def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: 
         fail(f"interrupted: the cell was stopped in order (service, robot controllers, plant); logs in {folder}")
     run_dir, summary = write_run(result, out, name)
     summary["distributed"] = {"mode": mode, "wall_s": processes["wall_s"], "plant": processes["plant"],
-                              "exit_codes": processes["exit_codes"]}
+                              "service_loop": processes["service_loop"], "exit_codes": processes["exit_codes"]}
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     if as_json:
         print(json.dumps(summary))
         return
     print_summary(summary)
     p = processes["plant"]
-    console.print(f"distributed ({mode}): {processes['wall_s']:.1f} s of wall time, {p['loop']['cycles_per_s']:.0f} "
-                  f"cycles/s at the plant; misses {p['misses']}, late {p['late']}")
+    console.print(f"distributed ({mode}): {processes['wall_s']:.1f} s of wall time, "
+                  f"{processes['service_loop']['cycles_per_s']:.0f} cycles/s over the task "
+                  f"({p['loop']['cycles_per_s']:.0f} at the plant, to its stop); misses {p['misses']}, late {p['late']}")
 
 
 stability_app = typer.Typer(no_args_is_help=True, help="Stability of the target impedance (the paper's section 4).")

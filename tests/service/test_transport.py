@@ -194,6 +194,27 @@ def test_the_loop_meter_times_the_main_thread_whoever_ticks():
     assert report["cpu_us_per_cycle"] > 400.0
 
 
+def test_the_loop_meter_ends_at_the_last_cycle_not_at_the_report():
+    """A process reports at exit, after the cell's shutdown and its record's writing: that time is not the
+    loop's (a 4.5 s lockstep run read about a fifth slower to its exit)."""
+    from service.transport import LoopMeter
+
+    meter = LoopMeter()
+    for _ in range(129):
+        meter.tick()
+        end = time.thread_time() + 0.0005  # 500 us of CPU a cycle
+        while time.thread_time() < end:
+            pass
+    time.sleep(0.3)  # the shutdown
+    end = time.thread_time() + 0.05  # the record, after the last cycle
+    while time.thread_time() < end:
+        pass
+    report = meter.report()
+    assert report["cycles"] == 128 and report["wall_s"] < 0.2
+    assert report["cycles_per_s"] > 128 / 0.2
+    assert 400.0 < report["cpu_us_per_cycle"] < 650.0  # not the 50 ms of the record spread over the cycles
+
+
 def test_a_process_keeps_the_newest_samples_only():
     """Per-message samples are bounded: a cell that runs for hours keeps constant memory."""
     from service.transport import RECENT_SAMPLES, latency_stats, recent_samples
