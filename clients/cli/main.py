@@ -414,26 +414,36 @@ def run_cmd(
     seconds: Annotated[float, typer.Option(help="hold only: how long [s]", min=0.01, max=600.0)] = 3.0,
     distributed: Annotated[bool, typer.Option(help="plant, robot controllers and service as separate processes "
                                                    "over Zenoh (loopback, no router)")] = False,
-    mode: Annotated[str, typer.Option(help="distributed only: lockstep, pipelined (setpoints a tick "
-                                                   "behind, the service's cycle beside the plant's step) or realtime")] = "lockstep",
+    mode: Annotated[str, typer.Option(help="lockstep, pipelined (setpoints a tick behind, the service's cycle "
+                                                   "beside the plant's step) or, distributed only, realtime")]
+    = "lockstep",
     rt_priority: rt_priority_option("the plant and robot controllers (distributed only)") = None,
 ) -> None:
     """Run a task on the simulated cell, in one process or as four over Zenoh; write the run folder."""
     if rt_priority is not None and not distributed:
         fail("--rt-priority applies to the processes of a distributed run: give --distributed too")
+    check_mode(mode)
     if task == "hold":
         _run_hold(seconds, noise, as_json)
         return
     if distributed:
         _run_distributed(task, as_json, out, noise, mismatch, seed, mode, rt_priority)
         return
+    if mode == "realtime":
+        fail("mode realtime needs --distributed (in one process there is no wall clock to keep)")
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from clients.report import write_run
     from clients.runner import InProcessCell, plant_config_for
+    from service.protocol import SETPOINT_LAG
+    from service.task import task_for_mode
 
-    config = _task(task)
-    cell = InProcessCell(config, plant_config_for(config, noise=noise, mismatch=mismatch, seed=seed))
+    config, note = task_for_mode(_task(task), mode)
+    if note is not None and not as_json:
+        console.print(note)
+    # pipelined in process: the setpoints applied one tick late, as the distributed pipelined run applies them
+    cell = InProcessCell(config, plant_config_for(config, noise=noise, mismatch=mismatch, seed=seed),
+                         setpoint_delay=SETPOINT_LAG[mode])
     if as_json:
         result = cell.run()
     else:
@@ -447,6 +457,9 @@ def run_cmd(
 
             result = cell.run(progress=update)
     run_dir, summary = write_run(result, out)
+    if mode != "lockstep":
+        summary["mode"] = mode
+        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     if as_json:
         print(json.dumps(summary))
     else:
@@ -461,7 +474,6 @@ def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: 
     from clients.distributed import LaunchError, run_distributed
     from clients.report import write_run
 
-    check_mode(mode)
     config = _task(task)
     if not as_json:
         from service.task import task_for_mode

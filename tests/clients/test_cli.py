@@ -125,3 +125,45 @@ def test_a_verb_stuck_after_its_answer_exits_and_says_where():
     assert done.returncode == 0 and time.monotonic() - t0 < 10
     assert "did not close within 0.2 s" in done.stderr
     assert "File" in done.stderr  # the stacks of where it was stuck
+
+
+SHORT_TASK = """name = "short"
+[path]
+kind = "rectangle"
+width = 0.02
+height = 0.015
+[phases]
+hold = 0.05
+squeeze = 0.1
+settle = 0.05
+final_hold = 0.05
+"""
+
+
+def test_run_pipelined_in_process_is_the_run_with_setpoints_a_tick_late(tmp_path):
+    """`tandem run --mode pipelined` without --distributed: what the pipelined cell does, in one process (the
+    lowered gain, the setpoints applied one tick late), so a distributed pipelined run can be checked by hand."""
+    from clients.report import summarize
+    from clients.runner import InProcessCell, plant_config_for
+    from service.task import load_task, task_for_mode
+
+    path = tmp_path / "short.toml"
+    path.write_text(SHORT_TASK)
+    result = tandem("run", str(path), "--mode", "pipelined", "--json", "--out", str(tmp_path / "runs"))
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)
+    task = task_for_mode(load_task(str(path)), "pipelined")[0]
+    expected = summarize(InProcessCell(task, plant_config_for(task), setpoint_delay=1).run(), None)
+    assert out["mode"] == "pipelined" and out["cycles"] == expected["cycles"]
+    assert out["internal_force_error_N"]["max"] == pytest.approx(expected["internal_force_error_N"]["max"], rel=1e-12)
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--mode", "realtime"], "mode realtime needs --distributed"),
+    (["--mode", "fast"], "mode must be one of lockstep, pipelined, realtime, got 'fast'"),
+])
+def test_run_mode_refused_in_one_line(args, words):
+    result = tandem("run", "rectangle", *args, "--json")
+    assert result.returncode == 2 and result.stdout == ""
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and words in lines[0], result.stderr
