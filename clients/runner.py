@@ -87,11 +87,10 @@ class InProcessCell:
 
     def __init__(self, task: TaskConfig, plant_config: PlantConfig, setpoint_delay: int = 0, skip_every: int = 0):
         """What pipelined and real time over Zenoh do, to study it in process: setpoint_delay, the service's
-        cycles between a
-        setpoint and the torques that apply it (each robot answers a frame at once with the newest setpoint;
-        ticks when the service skips none); skip_every,
-        the service misses one tick in every skip_every (0: none; the robots apply the last setpoint again,
-        and the service's next cycle integrates over both ticks)."""
+        cycles between a setpoint and the torques that apply it (each robot answers a frame at once with the
+        newest setpoint; ticks when the service skips none); skip_every, the service misses one tick in every
+        skip_every (0: none; the robots apply the last setpoint again, and the service's next cycle integrates
+        over both ticks)."""
         if not 0 <= setpoint_delay <= 100:
             raise ValueError(f"setpoint_delay must be 0-100 ticks, got {setpoint_delay}")
         if skip_every != 0 and not 2 <= skip_every <= 1000:

@@ -101,7 +101,8 @@ def register(app: typer.Typer) -> None:
     def plant_cmd(
         task: TaskOpt = "rectangle", cell: Cell = "cell", listen: Listen = None, connect: Connect = None,
         multicast: Multicast = None, lowlatency: LowLatency = False,
-        mode: Annotated[str, typer.Option(help="lockstep or pipelined (the plant is the clock; the same for the plant) or realtime (1 kHz wall clock)")]
+        mode: Annotated[str, typer.Option(help="lockstep or pipelined (the plant is the clock; the same for the "
+                                               "plant) or realtime (1 kHz wall clock)")]
         = "lockstep",
         noise: Annotated[bool, typer.Option(help="sensor noise, bias and quantization")] = True,
         mismatch: Annotated[bool, typer.Option(help="plant differs from the controllers' models")] = True,

@@ -101,7 +101,7 @@ class RobotProcess:
         if self.config.mode == "realtime" and self.setpoint is not None:
             self.setpoint_age.append(self.tick - self.setpoint_tick)
             return state, self._answer(self.setpoint)
-        if self.lag and self.setpoint is not None and self.setpoint_tick == max(self.tick - self.lag, 0):
+        if self.lag and self.setpoint is not None and self.setpoint_tick == self._due_tick():
             self.silent_since = None
             return state, self._answer(self.setpoint)
         if self.silent_since is None:
@@ -127,10 +127,14 @@ class RobotProcess:
             return self._answer(setpoint) if self.answered < self.tick else None
         if self.lag:
             self.setpoint, self.setpoint_tick = setpoint, msg.sequence
-            if msg.sequence != max(self.tick - self.lag, 0) or self.answered >= self.tick:
+            if msg.sequence != self._due_tick() or self.answered >= self.tick:
                 return None  # for the next frame
         self.silent_since = None
         return self._answer(setpoint)
+
+    def _due_tick(self) -> int:
+        """The tick whose setpoint the current frame's torques apply (pipelined: the one before; tick 0: its own)."""
+        return max(self.tick - self.lag, 0)
 
     def _answer(self, setpoint: ArmSetpoint) -> np.ndarray:
         """Torques for the current frame from `setpoint` (eqs. 14-15); its grasp wrench is the one a hold keeps."""
