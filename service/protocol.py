@@ -109,6 +109,11 @@ for _kind, _fields in FIELDS.items():
 _BODY_AT = HEADER.size + ARM_PREFIX.size
 _FLOATS = {kind: sum(n for _, n in fields) for kind, fields in FIELDS.items()}
 _F8 = np.dtype("<f8")  # made once: a dtype given as a string is parsed at every call
+_SIZE_BY_CODE = {int(kind): size for kind, size in _SIZE.items()}
+_FLOATS_BY_CODE = {int(kind): n for kind, n in _FLOATS.items()}
+_STATUS = int(Kind.STATUS)
+_ARM_HEADER = struct.Struct(HEADER.format + ARM_PREFIX.format[1:])
+"""The header and the arm prefix, packed in one call."""
 
 
 def key(cell: str, kind: Kind, arm: str | None = None) -> str:
@@ -185,20 +190,24 @@ def encode(kind: Kind, sequence: int, sim_time: float, arm: int = 0, **values) -
 
 def encode_body(kind: Kind, sequence: int, sim_time: float, arm: int, body: np.ndarray) -> bytes:
     """Bytes of one message of an arm kind from its body's floats whole, in FIELDS order (as Message.body)."""
-    kind = _KINDS[int(kind)]
-    if kind == Kind.STATUS:
-        raise ProtocolError("status has no float body: encode it with encode()")
-    body = np.asarray(body, dtype="<f8")
-    if body.shape != (_FLOATS[kind],):
-        raise ProtocolError(f"{kind.name}: the body must be {_FLOATS[kind]} numbers, got shape {body.shape}")
+    code = int(kind)
+    n = _FLOATS_BY_CODE.get(code)
+    if n is None:
+        what = _KINDS[code].name.lower() if code in _KINDS else f"kind {code}"
+        raise ProtocolError(f"{what} has no float body: encode it with encode()")
+    if type(body) is not np.ndarray or body.dtype != _F8:
+        body = np.asarray(body, dtype=_F8)
+    if body.shape != (n,):
+        raise ProtocolError(f"{_KINDS[code].name}: the body must be {n} numbers, got shape {body.shape}")
     if not (_all_finite(body) and math.isfinite(sim_time)):
-        raise ProtocolError(f"{kind.name}: every number must be finite")
-    return HEADER.pack(MAGIC, VERSION, kind, sequence, sim_time) + ARM_PREFIX.pack(arm) + body.tobytes()
+        raise ProtocolError(f"{_KINDS[code].name}: every number must be finite")
+    return _ARM_HEADER.pack(MAGIC, VERSION, code, sequence, sim_time, arm) + body.tobytes()
 
 
 def _all_finite(values: np.ndarray) -> bool:
-    """True when no value is NaN or infinite (count_nonzero: 1.3 us less than .all() here, measured)."""
-    return np.count_nonzero(np.isfinite(values)) == values.size
+    """True when no value is NaN or infinite: no zero byte among isfinite's (1.05 us on 67 numbers, against 1.70
+    for count_nonzero and 2.91 for .all(), measured; a bytes needle instead of the int costs 0.5 us more)."""
+    return 0 not in np.isfinite(values).tobytes()
 
 
 class Decoder:
@@ -216,6 +225,8 @@ class Decoder:
 
     def decode(self, data: bytes) -> Message | None:
         """The message, or None (counted in `refused` by reason: size, magic, version, kind, nonfinite)."""
+        if type(data) is not bytes:  # the body is a view of data: it must not change after
+            data = bytes(data)
         if len(data) < HEADER.size:
             return self._refuse("size")
         magic, version, code, sequence, sim_time = HEADER.unpack_from(data)
@@ -226,11 +237,11 @@ class Decoder:
         kind = self._expected.get(code)
         if kind is None:
             return self._refuse("kind")
-        if len(data) != _SIZE[kind]:
+        if len(data) != _SIZE_BY_CODE[code]:  # int keys: an IntEnum's hash is a Python call
             return self._refuse("size")
         if not math.isfinite(sim_time):
             return self._refuse("nonfinite")
-        if kind == Kind.STATUS:
+        if code == _STATUS:
             phase, mode, solves, failures, fallbacks, pos, rot, internal = STATUS_BODY.unpack_from(data, HEADER.size)
             if phase >= len(PHASES) or mode >= len(MODES):
                 return self._refuse("kind")
@@ -242,7 +253,9 @@ class Decoder:
             self.accepted += 1
             return Message(kind, sequence, sim_time, 0, values)
         (arm,) = ARM_PREFIX.unpack_from(data, HEADER.size)
-        body = np.frombuffer(data, dtype=_F8, offset=_BODY_AT).copy()  # one copy; the fields are views of it
+        # a view of the message's bytes (immutable, so the body is read-only): positional arguments, since
+        # frombuffer's keywords cost 0.7 us here (measured)
+        body = np.frombuffer(data, _F8, _FLOATS_BY_CODE[code], _BODY_AT)
         if not _all_finite(body):
             return self._refuse("nonfinite")
         self.accepted += 1
