@@ -22,7 +22,7 @@ from service.distributor import FrictionSpec, LoadDistributor
 from service.force_estimation import make_estimator
 from service.hic import HybridImpedanceController
 from service.internal_force import InternalForceController
-from service.messages import ArmSetpoint, ArmState
+from service.messages import SETPOINT_WIRE_WRENCH, ArmSetpoint, ArmState
 from models.errors import ConfigError
 from service.planner import PathPlanner, rectangle_moves, waypoint_moves
 from service.stability import stable_cycle_ticks
@@ -334,7 +334,11 @@ class CoordinationService:
                                                         self._blend_from, weights, secondary=True, fast=fast)
                 wrenches = (1.0 - alpha) * old + alpha * wrenches
 
-        setpoints = [ArmSetpoint(m[:16].reshape(4, 4), m[16:22], m[22:28], w) for m, w in zip(motion, wrenches)]
+        # each setpoint with its message body (the graph's motion as it travels, then the wrench): a robot's
+        # graph reads that body, in process as over the network
+        wires = np.concatenate((out.setpoint_wires.reshape(self.n, SETPOINT_WIRE_WRENCH.start), wrenches), axis=1)
+        setpoints = [ArmSetpoint(m[:16].reshape(4, 4), m[16:22], m[22:28], w, None, b)
+                     for m, w, b in zip(motion, wrenches, wires)]
         self.last_errors = (pos_err, rot_err, internal_err)
         sup.watch(elapsed, pos_err, rot_err, internal_err)
         record = CycleRecord(

@@ -22,7 +22,7 @@ from service.decomposer import decompose_sx
 from service.fast_distribution import fast_distribution_sx
 from service.internal_force import measured_internal_sx
 from service.planner import path_sx, time_scaled_sx
-from service.messages import ARM_STATE_SIZE, ArmState
+from service.messages import ARM_STATE_SIZE, ArmState, pose_wire_sx
 from service.symbolic import Compiled, native, pose_sx, rotation_sx, rows_flat, so3_log
 from service.synthesizers import forces_sx, motion_sx
 from solvers.distribution import FAST_PATH_MARGIN
@@ -56,6 +56,7 @@ class CycleOutputs(NamedTuple):
     integral: np.ndarray  # the internal-force PI's
     estimator_state: np.ndarray
     setpoints: np.ndarray  # per arm: pose (16), twist, acceleration
+    setpoint_wires: np.ndarray  # the same as the setpoints travel, per arm: position, quaternion, twist, acceleration
     x: np.ndarray  # the fast path's grasp wrenches
     scalars: np.ndarray  # SCALAR_OUTPUTS
     ref_position: np.ndarray
@@ -138,7 +139,8 @@ class CycleGraph:
                              ca.mmax(ca.fabs(squeezes - squeeze_desired)), squeezes[0])
         outs = [rows_flat(pose), twist, object_wrench, env_estimate, rows_flat(pose_s), twist_s, wrench, error,
                 internal_target, integral, estimator_state,
-                ca.vertcat(*[ca.vertcat(rows_flat(p), t, a) for p, t, a in setpoints]), x, scalars,
+                ca.vertcat(*[ca.vertcat(rows_flat(p), t, a) for p, t, a in setpoints]),
+                ca.vertcat(*[ca.vertcat(pose_wire_sx(p), t, a) for p, t, a in setpoints]), x, scalars,
                 ref_position, rows_flat(ref_rotation), env_command]
         # one output vector: one copy per cycle, each output a view of it (taken in one call)
         bounds = np.cumsum([0, *(expression.numel() for expression in outs)])

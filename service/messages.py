@@ -30,7 +30,9 @@ class ArmState(NamedTuple):
     the claw's measured push on the object at the grasp point; torque_map (6x6)
     J^T, and torque_low/high [N m]: the joint torques left for a grasp wrench F
     are torque_low <= J^T F <= torque_high (the limits minus what the motion needs).
-    packed: the same as one vector (ARM_STATE_SIZE, `vector()`'s layout) when the fields are views of it.
+    packed: the same as one vector (ARM_STATE_SIZE, `vector()`'s layout) when the fields are views of it;
+    wire: the same as the ARM_STATE message's body, when it came with it (a robot controller's graph computes
+    both; a decoded state keeps its body).
     """
 
     pose: np.ndarray
@@ -40,12 +42,14 @@ class ArmState(NamedTuple):
     torque_low: np.ndarray
     torque_high: np.ndarray
     packed: np.ndarray | None = None
+    wire: np.ndarray | None = None
 
     @classmethod
-    def from_vector(cls, packed: np.ndarray) -> "ArmState":
-        """The state whose fields are views of `packed` (ARM_STATE_SIZE numbers in `vector()`'s layout)."""
+    def from_vector(cls, packed: np.ndarray, wire: np.ndarray | None = None) -> "ArmState":
+        """The state whose fields are views of `packed` (ARM_STATE_SIZE numbers in `vector()`'s layout);
+        wire: its message body, if the caller has it."""
         return cls(packed[:16].reshape(4, 4), packed[16:22], packed[22:28], packed[28:64].reshape(6, 6).T,
-                   packed[64:70], packed[70:76], packed)
+                   packed[64:70], packed[70:76], packed, wire)
 
     def vector(self) -> np.ndarray:
         """The state as one vector, as the service's cycle graph reads it: the pose row by row (16), twist,
@@ -57,18 +61,22 @@ class ArmState(NamedTuple):
 
     def wire_body(self) -> np.ndarray:
         """The ARM_STATE message's body (protocol FIELDS order: pose as position and quaternion, J^T row by row)."""
+        if self.wire is not None:
+            return self.wire
         return _codec("state_to_wire")(self.vector())
 
     @classmethod
     def from_wire_body(cls, body: np.ndarray) -> "ArmState":
-        """The state of an ARM_STATE message's body (Message.body)."""
-        return cls.from_vector(_codec("state_from_wire")(body))
+        """The state of an ARM_STATE message's body (Message.body), which it keeps as `wire`."""
+        return cls.from_vector(_codec("state_from_wire")(body), body)
 
 
 class ArmSetpoint(NamedTuple):
     """The service's command to one arm: grasp-frame pose (4x4), twist, acceleration, and grasp wrench F_Ci^d.
 
-    packed: the same as one vector (ARM_SETPOINT_SIZE, `vector()`'s layout) when the fields are views of it.
+    packed: the same as one vector (ARM_SETPOINT_SIZE, `vector()`'s layout) when the fields are views of it;
+    wire: the same as the ARM_SETPOINT message's body, the layout the robot controller's graph reads, when it
+    came with it (the service's cycle graph computes both; a decoded setpoint keeps its body).
     """
 
     pose: np.ndarray
@@ -76,6 +84,7 @@ class ArmSetpoint(NamedTuple):
     acceleration: np.ndarray
     wrench: np.ndarray
     packed: np.ndarray | None = None
+    wire: np.ndarray | None = None
 
     @classmethod
     def from_vector(cls, packed: np.ndarray) -> "ArmSetpoint":
@@ -91,19 +100,28 @@ class ArmSetpoint(NamedTuple):
 
     def wire_body(self) -> np.ndarray:
         """The ARM_SETPOINT message's body (protocol FIELDS order: pose as position and quaternion)."""
+        if self.wire is not None:
+            return self.wire
         return _codec("setpoint_to_wire")(self.vector())
 
     @classmethod
     def from_wire_body(cls, body: np.ndarray) -> "ArmSetpoint":
-        """The setpoint of an ARM_SETPOINT message's body (Message.body)."""
-        return cls.from_vector(_codec("setpoint_from_wire")(body))
+        """The setpoint of an ARM_SETPOINT message's body (Message.body), which it keeps as `wire`."""
+        packed = _codec("setpoint_from_wire")(body)
+        return cls(packed[:16].reshape(4, 4), packed[16:22], packed[22:28], packed[28:34], packed, body)
 
 
 ARM_SETPOINT_SIZE = 34
 """Numbers in `ArmSetpoint.vector()`."""
+ARM_STATE_WIRE_SIZE = 67
+ARM_SETPOINT_WIRE_SIZE = 25
+"""Numbers in the ARM_STATE and ARM_SETPOINT messages' bodies (service/protocol.py FIELDS)."""
+SETPOINT_WIRE_WRENCH = slice(19, 25)
+"""The grasp wrench F_Ci^d in an ARM_SETPOINT body."""
 
 
-def _pose_wire_sx(pose: SX) -> SX:
+def pose_wire_sx(pose: SX) -> SX:
+    """A pose (4x4) as it travels: position, then the unit quaternion [w, x, y, z]."""
     return ca.vertcat(pose[:3, 3], quaternion_sx(pose[:3, :3]))
 
 
@@ -112,20 +130,29 @@ def _pose_rows_sx(wire: SX) -> SX:
     return rows_flat(ca.vertcat(ca.horzcat(rotation, wire[:3]), ca.DM([[0.0, 0.0, 0.0, 1.0]])))
 
 
+def state_wire_sx(v: SX) -> SX:
+    """ArmState.vector() (ARM_STATE_SIZE) -> the ARM_STATE body, as a graph (J row by row in, J^T out)."""
+    return ca.vertcat(pose_wire_sx(pose_sx(v[:16])), v[16:28], rows_flat(rows_matrix(v[28:64], 6, 6).T), v[64:76])
+
+
+def setpoint_from_wire_sx(body: SX) -> SX:
+    """The ARM_SETPOINT body -> ArmSetpoint.vector() (ARM_SETPOINT_SIZE), as a graph."""
+    return ca.vertcat(_pose_rows_sx(body[:7]), body[7:25])
+
+
 def _codec_function(name: str) -> ca.Function:
     if name == "state_to_wire":
         v = SX.sym("state", ARM_STATE_SIZE)
-        jt_rows = rows_flat(rows_matrix(v[28:64], 6, 6).T)  # J row by row in, J^T row by row out
-        out = ca.vertcat(_pose_wire_sx(pose_sx(v[:16])), v[16:28], jt_rows, v[64:76])
+        out = state_wire_sx(v)
     elif name == "state_from_wire":
-        v = SX.sym("body", 67)
+        v = SX.sym("body", ARM_STATE_WIRE_SIZE)
         out = ca.vertcat(_pose_rows_sx(v[:7]), v[7:19], rows_flat(rows_matrix(v[19:55], 6, 6).T), v[55:67])
     elif name == "setpoint_to_wire":
         v = SX.sym("setpoint", ARM_SETPOINT_SIZE)
-        out = ca.vertcat(_pose_wire_sx(pose_sx(v[:16])), v[16:34])
+        out = ca.vertcat(pose_wire_sx(pose_sx(v[:16])), v[16:34])
     else:
-        v = SX.sym("body", 25)
-        out = ca.vertcat(_pose_rows_sx(v[:7]), v[7:25])
+        v = SX.sym("body", ARM_SETPOINT_WIRE_SIZE)
+        out = setpoint_from_wire_sx(v)
     return ca.Function(f"wire_{name}", [v], [out])
 
 

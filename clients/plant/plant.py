@@ -107,6 +107,7 @@ class Plant:
             self._wall_normal = np.array(self._wall.normal)
             self._wall_point = np.array(self._wall.point)
         self._substeps = self.config.substeps
+        self._truth_views = self._views_for_truth()
         self.sensors = SensorModel(self.config.sensors, self.n_arms, self.dof, raw_sign)
         self._native = None if self._wall is not None or not native else NativeStep.build(
             self.model, self.data, n, dof, self._substeps, self.sensors.noise, self.sensors.signed_inv_step,
@@ -230,9 +231,19 @@ class Plant:
 
     def truth_state_row(self) -> np.ndarray:
         """`truth_row` without its torques: for a caller that takes the state while it waits for them."""
+        return np.concatenate((*self._truth_views, (self._wall_force,)))
+
+    def _views_for_truth(self) -> tuple[np.ndarray, ...]:
+        """Views into MuJoCo's buffers of what `truth_state_row` reads, made once (each attribute of MjData
+        makes a new array: 9.7 -> 3.4 us a row, measured); the arms' joint positions as one slice where their
+        addresses run on (a fancy index copies)."""
         d, box, dof = self.data, self._box_body, self._box_dof
-        return np.concatenate((d.xpos[box], d.xmat[box], d.qvel[dof : dof + 6], d.qpos[self._q_flat],
-                               self._raw[:, 2 * self.dof :].ravel(), (self._wall_force,)))
+        adr = self._q_flat
+        if not np.all(np.diff(adr) == 1):
+            raise ModelError("the arms' joint positions must follow one another in qpos (the cell's MJCF order)")
+        q = d.qpos[adr[0] : adr[-1] + 1]
+        wrenches = tuple(row[2 * self.dof :] for row in self._raw)  # each arm's sensor row: a 1-d view
+        return (d.xpos[box], d.xmat[box], d.qvel[dof : dof + 6], q, *wrenches)
 
     def truth_columns(self, rows: np.ndarray) -> dict[str, np.ndarray]:
         """Rows of `truth_row` (ticks x width) as the log's columns: true_position [m], true_rotation (3x3),

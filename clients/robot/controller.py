@@ -23,12 +23,18 @@ import numpy as np
 from clients.plant.sensors import SensorFrame
 from clients.robot.arm_model import TERMS, TERMS_SIZE, ArmModel
 from clients.robot.pinocchio_graph import terms_function
-from service.messages import ARM_STATE_SIZE, ArmSetpoint, ArmState
+from service.messages import (ARM_SETPOINT_WIRE_SIZE, ARM_STATE_SIZE, ARM_STATE_WIRE_SIZE, ArmSetpoint, ArmState,
+                              setpoint_from_wire_sx, state_wire_sx)
 from service.symbolic import SX, Compiled, native, pose_sx, rows_flat, rows_matrix, so3_log
 
 
+_STATE_OUT = ARM_STATE_SIZE + ARM_STATE_WIRE_SIZE
+"""The state graph's output: the state vector, its message body, then (Pinocchio in the graph) the filtered
+joint velocities and the model's terms."""
+
+
 class RobotController:
-    """One arm: sensor frame -> ArmState for the service; ArmSetpoint -> joint torques [N m]."""
+    """One arm: sensor frame -> ArmState for the service; ArmSetpoint (or its message body) -> joint torques [N m]."""
 
     def __init__(self, index: int, model: ArmModel, period: float, kp: float, kv: float, ki: float,
                  integral_limit: float = 0.002, velocity_cutoff: float = 0.0, pinocchio_in_graph: bool = True):
@@ -74,15 +80,16 @@ class RobotController:
             # after reset() starts the filter (previous = dq)
             out = self._state.evaluate_parts([q, dq, dq if self._dq is None else self._dq, wrench_sensor,
                                               self._motion_torque])[0].copy()
-            self._dq = out[ARM_STATE_SIZE : ARM_STATE_SIZE + 6]
-            arm.take_terms(q, self._dq, out[ARM_STATE_SIZE + 6 :])
+            self._dq = out[_STATE_OUT : _STATE_OUT + 6]
+            arm.take_terms(q, self._dq, out[_STATE_OUT + 6 :])
         else:
             self._dq = (np.array(dq, dtype=float) if self._dq is None
                         else self._dq + self._velocity_gain * (dq - self._dq))
             arm.update(q, self._dq)
             out = self._state.evaluate_parts([arm.terms, self._dq, wrench_sensor, self._motion_torque])[0].copy()
-        # out is a fresh vector each cycle, so the state may hold views of it
-        state = ArmState.from_vector(out[:ARM_STATE_SIZE])  # the service's graph reads that vector whole
+        # out is a fresh vector each cycle, so the state may hold views of it: the vector the service's graph
+        # reads whole, and the message's body
+        state = ArmState.from_vector(out[:ARM_STATE_SIZE], out[ARM_STATE_SIZE:_STATE_OUT])
         self._twist = state.twist
         return state
 
@@ -99,8 +106,9 @@ class RobotController:
         packed = SX.sym("packed", TERMS_SIZE + 18)
         terms, dq, sensor, motion = (packed[:TERMS_SIZE], packed[TERMS_SIZE : TERMS_SIZE + 6],
                                      packed[TERMS_SIZE + 6 : TERMS_SIZE + 12], packed[TERMS_SIZE + 12 :])
-        outs = self.state_sx(terms, dq, sensor, motion)
-        return Compiled(native(ca.Function(f"robot_state_{self.model.spec.name}", [packed], [ca.vertcat(*outs)])))
+        state = ca.vertcat(*self.state_sx(terms, dq, sensor, motion))
+        return Compiled(native(ca.Function(f"robot_state_{self.model.spec.name}", [packed],
+                                           [ca.vertcat(state, state_wire_sx(state))])))
 
     def _compile_state_with_terms(self, terms_of: ca.Function) -> Compiled:
         """The state from the raw readings: (q, dq, the previous filtered dq, sensor, motion torques) -> the
@@ -109,9 +117,9 @@ class RobotController:
         q, dq, previous, sensor, motion = (packed[6 * k : 6 * k + 6] for k in range(5))
         filtered = previous + self._velocity_gain * (dq - previous)
         terms = terms_of(q, filtered)
-        outs = self.state_sx(terms, filtered, sensor, motion)
+        state = ca.vertcat(*self.state_sx(terms, filtered, sensor, motion))
         return Compiled(native(ca.Function(f"robot_state_pinocchio_{self.model.spec.name}", [packed],
-                                           [ca.vertcat(*outs, filtered, terms)])))
+                                           [ca.vertcat(state, state_wire_sx(state), filtered, terms)])))
 
     def command_sx(self, setpoint_pose, setpoint_twist, setpoint_acc, setpoint_wrench, pose, twist, jacobian, jdot_dq,
                    mass_matrix, bias, integral) -> tuple:
@@ -135,10 +143,13 @@ class RobotController:
         return clipped, motion, integral, ca.mmax(ca.fabs(clipped - tau)) > 0
 
     def _compile_command(self) -> Compiled:
-        packed = SX.sym("packed", 34 + TERMS_SIZE + 12)
-        sp_pose, sp_twist, sp_acc, sp_wrench = packed[:16], packed[16:22], packed[22:28], packed[28:34]
-        terms = packed[34 : 34 + TERMS_SIZE]
-        twist, integral = packed[34 + TERMS_SIZE : 40 + TERMS_SIZE], packed[40 + TERMS_SIZE :]
+        """Eqs. (14)-(15) from the setpoint as it travels (the ARM_SETPOINT body: the pose's quaternion turned
+        into its rotation in the graph), the model's terms, the twist and the integral."""
+        packed = SX.sym("packed", ARM_SETPOINT_WIRE_SIZE + TERMS_SIZE + 12)
+        setpoint = setpoint_from_wire_sx(packed[:ARM_SETPOINT_WIRE_SIZE])
+        sp_pose, sp_twist, sp_acc, sp_wrench = setpoint[:16], setpoint[16:22], setpoint[22:28], setpoint[28:34]
+        terms = packed[ARM_SETPOINT_WIRE_SIZE : ARM_SETPOINT_WIRE_SIZE + TERMS_SIZE]
+        twist, integral = packed[-12:-6], packed[-6:]
         outs = self.command_sx(pose_sx(sp_pose), sp_twist, sp_acc, sp_wrench, pose_sx(terms[TERMS["pose"]]), twist,
                                rows_matrix(terms[TERMS["jacobian"]], 6, 6), terms[TERMS["jdot_dq"]],
                                rows_matrix(terms[TERMS["mass_matrix"]], 6, 6), terms[TERMS["bias"]], integral)
@@ -146,8 +157,11 @@ class RobotController:
 
     def command(self, setpoint: ArmSetpoint) -> np.ndarray:
         """Joint torques for this cycle from eqs. (14)-(15); the model was updated by state()."""
-        out = self._command.evaluate_parts([setpoint.pose.ravel(), setpoint.twist, setpoint.acceleration,
-                                            setpoint.wrench, self.model.terms, self._twist, self.integral])[0].copy()
+        return self.command_wire(setpoint.wire_body())
+
+    def command_wire(self, setpoint: np.ndarray) -> np.ndarray:
+        """The same from a setpoint's message body (ARM_SETPOINT_WIRE_SIZE numbers), as it came."""
+        out = self._command.evaluate_parts([setpoint, self.model.terms, self._twist, self.integral])[0].copy()
         self._motion_torque, self.integral = out[6:12], out[12:18]
         self.saturated += int(out[18])
         return out[:6]

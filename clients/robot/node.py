@@ -27,7 +27,7 @@ import numpy as np
 
 from clients.runner import build_robot
 from models.cell import Cell, CellConfig
-from service.messages import ArmSetpoint, prepare_wire_codecs
+from service.messages import SETPOINT_WIRE_WRENCH, ArmSetpoint, prepare_wire_codecs
 from service.protocol import SETPOINT_LAG, CellMode, Decoder, Kind, encode_body, key, query_key
 from service.task import TaskConfig
 from service.transport import (
@@ -72,14 +72,14 @@ class RobotProcess:
         self.time = 0.0
         self.answered = -1  # the tick of the last torques sent
         self.silent_since: float | None = None  # wall time since which a setpoint is awaited
-        self.hold: ArmSetpoint | None = None
+        self.hold: ArmSetpoint | None = None  # its message body computed once (`wire`): the frames' answers read it
         self.hold_reason: str | None = None
         self.hold_tick: int | None = None  # the frame on which the hold began
         self.last_wrench = np.zeros(6)
         self.late = 0
         self.commands = 0
         self.lag = SETPOINT_LAG.get(config.mode, 0)  # [ticks] the setpoint a frame's torques apply: tick - lag
-        self.setpoint: ArmSetpoint | None = None  # realtime: the newest one; pipelined: the newest, for the next frame
+        self.setpoint: np.ndarray | None = None  # (its message body) realtime: the newest; pipelined: the newest, for the next frame
         self.setpoint_tick = -1
         self.setpoint_age = recent_samples()  # realtime: ticks between a setpoint and the frame it is applied to
         self.sensor_latency_us = recent_samples()  # plant -> this controller [us]
@@ -97,7 +97,7 @@ class RobotProcess:
         self.tick, self.time = msg.sequence, msg.sim_time
         state = self.controller.state_from(body[0:6], body[6:12], body[12:18])
         if self.hold is not None:
-            return state, self._answer(self.hold)
+            return state, self._answer(self.hold.wire)
         if self.config.mode == "realtime" and self.setpoint is not None:
             self.setpoint_age.append(self.tick - self.setpoint_tick)
             return state, self._answer(self.setpoint)
@@ -120,7 +120,7 @@ class RobotProcess:
             return None  # older than the one kept (each publisher's order is kept: not expected)
         if msg.sequence < self.tick - self.lag:
             self.late += 1  # real time: the setpoint of an older tick, applied to the newest state
-        setpoint = ArmSetpoint.from_wire_body(msg.body)
+        setpoint = msg.body  # read as it came: the controller's graph reads the message's body
         if self.config.mode == "realtime":
             self.setpoint, self.setpoint_tick = setpoint, msg.sequence
             self.silent_since = time.monotonic()  # the safe hold counts from the newest setpoint
@@ -136,23 +136,25 @@ class RobotProcess:
         """The tick whose setpoint the current frame's torques apply (pipelined: the one before; tick 0: its own)."""
         return max(self.tick - self.lag, 0)
 
-    def _answer(self, setpoint: ArmSetpoint) -> np.ndarray:
-        """Torques for the current frame from `setpoint` (eqs. 14-15); its grasp wrench is the one a hold keeps."""
+    def _answer(self, setpoint: np.ndarray) -> np.ndarray:
+        """Torques for the current frame from a setpoint's message body (eqs. 14-15); its grasp wrench is the
+        one a hold keeps."""
         self.answered = self.tick
-        self.last_wrench = setpoint.wrench
+        self.last_wrench = setpoint[SETPOINT_WIRE_WRENCH]
         self.commands += 1
         self.meter.tick()
-        return self.controller.command(setpoint)
+        return self.controller.command_wire(setpoint)
 
     def start_hold(self, reason: str) -> np.ndarray | None:
         """Enter the safe hold at the current pose; torques for the current frame if it is unanswered."""
         if self.hold is None:
             arm = self.controller.model
-            self.hold = ArmSetpoint(arm.pose.copy(), np.zeros(6), np.zeros(6), self.last_wrench.copy())
+            hold = ArmSetpoint(arm.pose.copy(), np.zeros(6), np.zeros(6), self.last_wrench.copy())
+            self.hold = hold._replace(wire=hold.wire_body())
             self.hold_reason, self.hold_tick = reason, self.tick
         self.silent_since = None
         if 0 <= self.tick and self.answered < self.tick:
-            return self._answer(self.hold)
+            return self._answer(self.hold.wire)
         return None
 
     def hold_due(self) -> bool:
