@@ -21,7 +21,7 @@ import numpy as np
 
 from models.cell import Cell, CellConfig
 from models.errors import ConfigError
-from service.coordinator import CoordinationService
+from service.coordinator import CoordinationService, CycleRecord
 from service.messages import ArmState, prepare_wire_codecs
 from service.protocol import CellMode, Decoder, Kind, encode, encode_body, key, query_key
 from service.run_log import RunLog
@@ -78,7 +78,7 @@ class ServiceProcess:
         self.last_tick = -1
         self.cycles = 0
         self.meter = LoopMeter()
-        self.log = RunLog()
+        self.records: list[tuple[int, float, CycleRecord]] = []  # (tick, sim time, CycleRecord): columns at exit
         self.events: list[str] = [] if note is None else [note]
         self.latency_us = recent_samples()  # robot -> service [us]
         self.status_sequence = 0
@@ -147,8 +147,8 @@ class ServiceProcess:
                               attachment=send_time())
         self.cycles += 1
         self.last_record = record
-        if self.config.record is not None:
-            self.log.add(**{"tick": tick, "t": t, **record.columns()})
+        if self.config.record is not None:  # kept whole: the columns are made once, at exit (9 us a cycle here)
+            self.records.append((tick, t, record))
 
     def status(self) -> dict:
         """What `tandem status` shows: task state, phase, errors, counters, rates."""
@@ -242,7 +242,10 @@ class ServiceProcess:
         if folder is None:
             return
         folder.mkdir(parents=True, exist_ok=True)
-        columns = self.log.arrays()
+        log = RunLog()
+        for tick, t, record in self.records:
+            log.add(tick=tick, t=t, **record.columns())
+        columns = log.arrays()
         np.savez(folder / "service.npz", **columns)
         c = self.service.distributor.counters
         sup = self.service.supervisor

@@ -199,9 +199,20 @@ def encode_body(kind: Kind, sequence: int, sim_time: float, arm: int, body: np.n
         body = np.asarray(body, dtype=_F8)
     if body.shape != (n,):
         raise ProtocolError(f"{_KINDS[code].name}: the body must be {n} numbers, got shape {body.shape}")
-    if not (_all_finite(body) and math.isfinite(sim_time)):
+    raw = body.tobytes()
+    if not (_finite_bytes(raw, 0) and math.isfinite(sim_time)):
         raise ProtocolError(f"{_KINDS[code].name}: every number must be finite")
-    return _ARM_HEADER.pack(MAGIC, VERSION, code, sequence, sim_time, arm) + body.tobytes()
+    return _ARM_HEADER.pack(MAGIC, VERSION, code, sequence, sim_time, arm) + raw
+
+
+def _finite_bytes(raw: bytes, start: int) -> bool:
+    """True when no float64 of raw[start:] is NaN or infinite, 0.35 us for 67 numbers. A non-finite float64
+    has every exponent bit set, so its last byte (little-endian) is 0x7F or 0xFF; only when some number's is
+    (a finite one's too from 2**1009 up) are the numbers checked as numbers."""
+    last = raw[start + 7 :: 8]
+    if 0x7F not in last and 0xFF not in last:
+        return True
+    return _all_finite(np.frombuffer(raw, _F8, -1, start))
 
 
 def _all_finite(values: np.ndarray) -> bool:
@@ -252,11 +263,11 @@ class Decoder:
                       "internal_force_error": internal}
             self.accepted += 1
             return Message(kind, sequence, sim_time, 0, values)
+        if not _finite_bytes(data, _BODY_AT):
+            return self._refuse("nonfinite")
         (arm,) = ARM_PREFIX.unpack_from(data, HEADER.size)
         # a view of the message's bytes (immutable, so the body is read-only): positional arguments, since
         # frombuffer's keywords cost 0.7 us here (measured)
         body = np.frombuffer(data, _F8, _FLOATS_BY_CODE[code], _BODY_AT)
-        if not _all_finite(body):
-            return self._refuse("nonfinite")
         self.accepted += 1
         return Message(kind, sequence, sim_time, arm, body=body)

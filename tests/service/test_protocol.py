@@ -96,6 +96,26 @@ def test_nonfinite_in_every_field_is_refused(kind, bad):
     assert decoder.decode(bytes(time_bad)) is None
     assert decoder.refused["nonfinite"] == n_values + 1 and decoder.accepted == 0
 
+@pytest.mark.parametrize("huge", [2.0**1010, -(2.0**1015), np.finfo(float).max, -np.finfo(float).max])
+def test_a_huge_finite_number_is_kept_where_a_nonfinite_one_is_refused(huge):
+    """The finiteness check reads each number's last byte first; a finite number from 2**1009 up has the
+    same last byte as infinity and NaN, and must pass the exact check behind it, both ways."""
+    from service.protocol import encode_body
+
+    body = np.zeros(6)
+    body[2] = huge
+    data = encode_body(Kind.TORQUE_COMMAND, 3, 0.003, 1, body)
+    msg = Decoder().decode(data)
+    assert msg is not None and msg.body[2] == huge
+    body[4] = np.nan
+    with pytest.raises(ProtocolError, match="finite"):
+        encode_body(Kind.TORQUE_COMMAND, 3, 0.003, 1, body)
+    wrong = bytearray(data)
+    struct.pack_into("<d", wrong, HEADER.size + 8 + 8 * 4, np.inf)
+    decoder = Decoder()
+    assert decoder.decode(bytes(wrong)) is None and decoder.refused["nonfinite"] == 1
+
+
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf])
 def test_status_with_a_nonfinite_error_is_refused(bad):
