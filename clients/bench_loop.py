@@ -100,7 +100,7 @@ def node_work(task: TaskConfig = SHORT) -> dict:
             for k, robot in enumerate(robots):
                 a = clock()
                 state, _ = robot.on_sensors(frames[k].sent.pop(), None)
-                states.append(encode_body(Kind.ARM_STATE, robot.tick, robot.time, k, state.wire_body()))
+                states.append(encode_body(Kind.ARM_STATE, robot.tick, robot.time, k, state))
                 t_robot.append(clock() - a)
             a = clock()
             for message in states:

@@ -66,7 +66,7 @@ class PlantProcess:
         self.overruns = 0  # realtime: ticks the plant itself started late
         self.latency_us = recent_samples()  # torque message latency (send to receive)
         self.cycle_us = recent_samples()  # realtime: wall time from publishing tick k to its last torques [us]
-        self.log = RunLog()
+        self.records: list[tuple[int, np.ndarray, np.ndarray]] = []  # (tick, truth_state_row, torques applied)
         self.frame = self.plant.reset()
         self.meter = LoopMeter()
         self._frame_body = np.zeros(message_floats(Kind.SENSOR_FRAME))
@@ -105,7 +105,7 @@ class PlantProcess:
     def step(self) -> None:
         """Record the row of this tick (true state, torques applied) and step one period."""
         if self.config.record is not None:  # the state taken when this tick's frame went out, and its torques
-            self.log.add(tick=self.frame.tick, truth=self.plant.truth_row(self.torques, self._truth))
+            self.records.append((self.frame.tick, self._truth, self.torques.copy()))  # rows made at exit
         self.meter.tick()
         self.frame = self.plant.step(self.torques)
 
@@ -124,7 +124,10 @@ class PlantProcess:
         if folder is None:
             return
         folder.mkdir(parents=True, exist_ok=True)
-        columns = self.plant.expand_truth(self.log.arrays())
+        log = RunLog()
+        for tick, truth, torques in self.records:
+            log.add(tick=tick, truth=self.plant.truth_row(torques, truth))
+        columns = self.plant.expand_truth(log.arrays())
         np.savez(folder / "plant.npz", **columns, latency_us=np.array(self.latency_us),
                  cycle_us=np.array(self.cycle_us))
         (folder / "plant.json").write_text(json.dumps(self.status()))

@@ -74,6 +74,17 @@ class RobotController:
 
     def state_from(self, q: np.ndarray, dq: np.ndarray, wrench_sensor: np.ndarray) -> ArmState:
         """The same from this arm's own readings: q [rad], dq [rad/s], the wrist sensor's wrench [N; N m]."""
+        out = self._update(q, dq, wrench_sensor)
+        # out is a fresh vector each cycle, so the state may hold views of it: the vector the service's graph
+        # reads whole, and the message's body
+        return ArmState.from_vector(out[:ARM_STATE_SIZE], out[ARM_STATE_SIZE:_STATE_OUT])
+
+    def state_body_from(self, q: np.ndarray, dq: np.ndarray, wrench_sensor: np.ndarray) -> np.ndarray:
+        """The same state as the ARM_STATE message's body, all a robot controller process sends (no ArmState)."""
+        return self._update(q, dq, wrench_sensor)[ARM_STATE_SIZE:_STATE_OUT]
+
+    def _update(self, q: np.ndarray, dq: np.ndarray, wrench_sensor: np.ndarray) -> np.ndarray:
+        """The model and the filter updated from the readings; the state graph's output (_STATE_OUT), fresh."""
         arm = self.model
         if self.pinocchio_in_graph:
             # the filter, Pinocchio's terms and the state's arithmetic in one compiled call; the first reading
@@ -87,11 +98,8 @@ class RobotController:
                         else self._dq + self._velocity_gain * (dq - self._dq))
             arm.update(q, self._dq)
             out = self._state.evaluate_parts([arm.terms, self._dq, wrench_sensor, self._motion_torque])[0].copy()
-        # out is a fresh vector each cycle, so the state may hold views of it: the vector the service's graph
-        # reads whole, and the message's body
-        state = ArmState.from_vector(out[:ARM_STATE_SIZE], out[ARM_STATE_SIZE:_STATE_OUT])
-        self._twist = state.twist
-        return state
+        self._twist = out[16:22]  # the grasp frame's twist (ArmState.vector()'s layout), for the command
+        return out
 
     def state_sx(self, terms: SX, dq: SX, wrench_sensor: SX, motion: SX) -> tuple:
         """The state's arithmetic as a graph, in ArmState.vector()'s layout: (pose row by row, twist J dq, the

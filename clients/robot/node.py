@@ -87,7 +87,8 @@ class RobotProcess:
         self.meter = LoopMeter()
 
     def on_sensors(self, payload: bytes, sent_ns: int | None):
-        """The arm state to publish and the torques to send at once (or None), or (None, None) if refused."""
+        """The arm state's message body to publish and the torques to send at once (or None), or (None, None)
+        if refused."""
         msg = self.sensors.decode(payload)
         if msg is None or msg.arm != self.index:
             return None, None
@@ -95,7 +96,7 @@ class RobotProcess:
             self.sensor_latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
         body = msg.body  # q, dq, wrench_sensor, contact_force (protocol FIELDS)
         self.tick, self.time = msg.sequence, msg.sim_time
-        state = self.controller.state_from(body[0:6], body[6:12], body[12:18])
+        state = self.controller.state_body_from(body[0:6], body[6:12], body[12:18])
         if self.hold is not None:
             return state, self._answer(self.hold.wire)
         if self.config.mode == "realtime" and self.setpoint is not None:
@@ -201,7 +202,7 @@ def main(config: RobotNodeConfig) -> int:
             if torques is not None:  # first: the plant's tick waits for them, the service does not
                 send_torques(torques)
             if state is not None:
-                state_pub.put(encode_body(Kind.ARM_STATE, proc.tick, proc.time, k, state.wire_body()),
+                state_pub.put(encode_body(Kind.ARM_STATE, proc.tick, proc.time, k, state),
                               attachment=send_time())
 
         def on_setpoint(payload: bytes, sent: int | None) -> None:

@@ -115,3 +115,18 @@ def test_compiled_state_is_the_arm_models_quantities():
         np.testing.assert_allclose(state.torque_high, arm.torque_limits - motion, rtol=1e-15)
         controller.command(ArmSetpoint(state.pose, state.twist, rng.normal(size=6), rng.normal(size=6)))
         assert np.any(controller._motion_torque != 0.0)  # the next state's headroom is not the bare limits
+
+
+def test_the_state_graphs_message_body_is_the_states_wire_conversion():
+    """The state graph gives the ARM_STATE body beside the state (all a controller process sends): the numbers
+    the state's own conversion gives, and they decode back to the state."""
+    from service.messages import ArmState
+
+    rng = np.random.default_rng(8)
+    controller = _controller(35.0)
+    for _ in range(10):
+        q, dq, sensor = rng.uniform(-0.8, 0.8, 6), rng.normal(scale=0.1, size=6), rng.normal(size=6)
+        state = controller.state_from(q, dq, sensor)
+        converted = ArmState.from_vector(state.vector()).wire_body()  # no body given: converted
+        np.testing.assert_allclose(state.wire, converted, rtol=0.0, atol=1e-15)
+        np.testing.assert_allclose(ArmState.from_wire_body(state.wire).vector(), state.vector(), rtol=0.0, atol=1e-14)

@@ -6,7 +6,7 @@ import pytest
 from models.cell import Cell, CellConfig
 from models.errors import ConfigError
 from service.coordinator import CoordinationService
-from service.messages import ArmState
+from service.messages import ArmSetpoint, ArmState
 from service.planner import PathPlanner, rectangle_moves, time_scaled
 from service.supervisor import PAUSE_TIME, TaskClock
 from service.task import TaskConfig, builtin_task
@@ -91,6 +91,19 @@ def test_commands_follow_the_task_state():
     assert service.supervisor.stop_reason.startswith("operator stop")
     with pytest.raises(ConfigError, match="cannot stop: the task is stopped"):
         service.command("stop")
+
+
+def test_each_setpoint_carries_its_message_body():
+    """The cycle graph gives each arm's motion as it travels; with the distributor's wrench that is the
+    setpoint's ARM_SETPOINT body (what the robots' graphs read): the numbers converting the setpoint gives."""
+    service, states = _service()
+    service.start(states, running=True)
+    for _ in range(30):
+        setpoints, _ = service.cycle(states)
+    for setpoint in setpoints:
+        converted = ArmSetpoint(setpoint.pose, setpoint.twist, setpoint.acceleration, setpoint.wrench).wire_body()
+        np.testing.assert_allclose(setpoint.wire, converted, rtol=0.0, atol=1e-15)
+        np.testing.assert_array_equal(setpoint.wire[19:], setpoint.wrench)
 
 
 def test_settings_change_is_validated_and_all_or_nothing():
