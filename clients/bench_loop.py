@@ -182,7 +182,8 @@ def bare_ring(cycles: int = 5000, lag: int = 0) -> dict:
     endpoints = {r: f"tcp/127.0.0.1:{p}" for r, p in zip(roles, free_ports(len(roles)))}
     with tempfile.TemporaryDirectory() as folder:
         out = Path(folder) / "ring.json"
-        procs = [subprocess.Popen([sys.executable, "-m", "clients.bench_ring", r, f"ring{int(time.time())}",
+        cell = f"ring{time.time_ns()}"  # once: named per process, a second boundary between launches split the ring
+        procs = [subprocess.Popen([sys.executable, "-m", "clients.bench_ring", r, cell,
                                    str(cycles), str(lag), str(out), endpoints[r], *(endpoints[o] for o in roles if o != r)])
                  for r in roles]
         try:

@@ -10,6 +10,7 @@ joints: it sees arm states and sends setpoints, all in task space.
 from __future__ import annotations
 
 import operator
+from itertools import repeat
 from dataclasses import dataclass
 
 import numpy as np
@@ -336,9 +337,10 @@ class CoordinationService:
 
         # each setpoint with its message body (the graph's motion as it travels, then the wrench): a robot's
         # graph reads that body, in process as over the network
-        wires = np.concatenate((out.setpoint_wires.reshape(self.n, SETPOINT_WIRE_WRENCH.start), wrenches), axis=1)
-        setpoints = [ArmSetpoint(m[:16].reshape(4, 4), m[16:22], m[22:28], w, None, b)
-                     for m, w, b in zip(motion, wrenches, wires)]
+        n = self.n
+        wires = np.concatenate((out.setpoint_wires.reshape(n, SETPOINT_WIRE_WRENCH.start), wrenches), axis=1)
+        setpoints = list(map(ArmSetpoint, motion[:, :16].reshape(n, 4, 4), motion[:, 16:22], motion[:, 22:28],
+                             wrenches, repeat(None), wires))  # each field a view (rows of the arrays)
         self.last_errors = (pos_err, rot_err, internal_err)
         sup.watch(elapsed, pos_err, rot_err, internal_err)
         record = CycleRecord(
@@ -346,7 +348,7 @@ class CoordinationService:
             object_position=pose[:3, 3], object_rotation=pose[:3, :3],
             object_twist=twist, object_wrench=object_wrench,
             env_estimate=env_estimate, env_command=env_command, wrench_command=hic_wrench,
-            grasp_command=wrenches, grasp_measured=np.array([s.wrench for s in states]),
+            grasp_command=wrenches, grasp_measured=out.grasp_measured.reshape(n, 6),
             squeeze_desired=squeeze_desired, squeeze_measured=squeeze_measured,
             qp_status=result.status if result is not None else "error",
             qp_iterations=result.iterations if result is not None else 0,

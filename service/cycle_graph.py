@@ -58,6 +58,7 @@ class CycleOutputs(NamedTuple):
     setpoints: np.ndarray  # per arm: pose (16), twist, acceleration
     setpoint_wires: np.ndarray  # the same as the setpoints travel, per arm: position, quaternion, twist, acceleration
     x: np.ndarray  # the fast path's grasp wrenches
+    grasp_measured: np.ndarray  # the arms' measured grasp wrenches, as they came (n x 6 row by row)
     scalars: np.ndarray  # SCALAR_OUTPUTS
     ref_position: np.ndarray
     ref_rotation: np.ndarray  # (9)
@@ -140,7 +141,8 @@ class CycleGraph:
         outs = [rows_flat(pose), twist, object_wrench, env_estimate, rows_flat(pose_s), twist_s, wrench, error,
                 internal_target, integral, estimator_state,
                 ca.vertcat(*[ca.vertcat(rows_flat(p), t, a) for p, t, a in setpoints]),
-                ca.vertcat(*[ca.vertcat(pose_wire_sx(p), t, a) for p, t, a in setpoints]), x, scalars,
+                ca.vertcat(*[ca.vertcat(pose_wire_sx(p), t, a) for p, t, a in setpoints]), x, ca.vertcat(*wrenches),
+                scalars,
                 ref_position, rows_flat(ref_rotation), env_command]
         # one output vector: one copy per cycle, each output a view of it (taken in one call)
         bounds = np.cumsum([0, *(expression.numel() for expression in outs)])
