@@ -270,6 +270,19 @@ class CoordinationService:
         return self.mode
 
     def cycle(self, states: list[ArmState], ticks: int = 1) -> tuple[list[ArmSetpoint], CycleRecord]:
+        """One control cycle (`cycle_bodies`): the arms' setpoints, each carrying its message body."""
+        bodies, motion, wrenches, record = self._cycle(states, ticks)
+        n = self.n
+        return list(map(ArmSetpoint, motion[:, :16].reshape(n, 4, 4), motion[:, 16:22], motion[:, 22:28],
+                        wrenches, repeat(None), bodies)), record  # each field a view (rows of the arrays)
+
+    def cycle_bodies(self, states: list[ArmState], ticks: int = 1) -> tuple[np.ndarray, CycleRecord]:
+        """The same cycle, its setpoints as their ARM_SETPOINT message bodies (n x 25, row by arm): all a
+        service process sends (making the ArmSetpoints cost it 14 us a cycle, measured)."""
+        bodies, _, _, record = self._cycle(states, ticks)
+        return bodies, record
+
+    def _cycle(self, states: list[ArmState], ticks: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, CycleRecord]:
         """One control cycle, `ticks` periods T after the last (more than one when a real-time service skipped
         ticks): the task clock counts them, the service needs no time of its own.
 
@@ -279,6 +292,8 @@ class CoordinationService:
         (service.cycle_graph.SCALAR_INPUTS says why). The arithmetic is one
         evaluation of the fused cycle graph (service.cycle_graph); what stays here is the task's logic: phase,
         reference, priority mode, the QP when the fast path does not hold, and the blend between modes.
+        Returns the setpoints' message bodies (n x 25), their motion (n x 28: pose row by row, twist,
+        acceleration), their grasp wrenches (n x 6) and the record.
         """
         sampled = ticks  # the states' own spacing, for the estimate
         if ticks != 1:
@@ -335,12 +350,10 @@ class CoordinationService:
                                                         self._blend_from, weights, secondary=True, fast=fast)
                 wrenches = (1.0 - alpha) * old + alpha * wrenches
 
-        # each setpoint with its message body (the graph's motion as it travels, then the wrench): a robot's
-        # graph reads that body, in process as over the network
+        # each setpoint's message body (the graph's motion as it travels, then the wrench): a robot's graph
+        # reads that body, in process as over the network
         n = self.n
-        wires = np.concatenate((out.setpoint_wires.reshape(n, SETPOINT_WIRE_WRENCH.start), wrenches), axis=1)
-        setpoints = list(map(ArmSetpoint, motion[:, :16].reshape(n, 4, 4), motion[:, 16:22], motion[:, 22:28],
-                             wrenches, repeat(None), wires))  # each field a view (rows of the arrays)
+        bodies = np.concatenate((out.setpoint_wires.reshape(n, SETPOINT_WIRE_WRENCH.start), wrenches), axis=1)
         self.last_errors = (pos_err, rot_err, internal_err)
         sup.watch(elapsed, pos_err, rot_err, internal_err)
         record = CycleRecord(
@@ -356,4 +369,4 @@ class CoordinationService:
             fallback=fallback,
         )
         self.clock.advance(self.period)
-        return setpoints, record
+        return bodies, motion, wrenches, record

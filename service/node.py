@@ -141,9 +141,9 @@ class ServiceProcess:
         if service.done:
             return
         self.meter.tick()
-        setpoints, record = service.cycle(states, ticks)
+        bodies, record = service.cycle_bodies(states, ticks)
         for k in live:
-            publishers[k].put(encode_body(Kind.ARM_SETPOINT, tick, t, k, setpoints[k].wire_body()),
+            publishers[k].put(encode_body(Kind.ARM_SETPOINT, tick, t, k, bodies[k]),
                               attachment=send_time())
         self.cycles += 1
         self.last_record = record
