@@ -238,9 +238,13 @@ class Decoder:
         """The message, or None (counted in `refused` by reason: size, magic, version, kind, nonfinite)."""
         if type(data) is not bytes:  # the body is a view of data: it must not change after
             data = bytes(data)
-        if len(data) < HEADER.size:
+        size = len(data)
+        if size >= _ARM_HEADER.size:  # the arm prefix read with the header (one call; status ignores it)
+            magic, version, code, sequence, sim_time, arm = _ARM_HEADER.unpack_from(data)
+        elif size >= HEADER.size:
+            magic, version, code, sequence, sim_time = HEADER.unpack_from(data)
+        else:
             return self._refuse("size")
-        magic, version, code, sequence, sim_time = HEADER.unpack_from(data)
         if magic != MAGIC:
             return self._refuse("magic")
         if version != VERSION:
@@ -248,7 +252,7 @@ class Decoder:
         kind = self._expected.get(code)
         if kind is None:
             return self._refuse("kind")
-        if len(data) != _SIZE_BY_CODE[code]:  # int keys: an IntEnum's hash is a Python call
+        if size != _SIZE_BY_CODE[code]:  # int keys: an IntEnum's hash is a Python call
             return self._refuse("size")
         if not math.isfinite(sim_time):
             return self._refuse("nonfinite")
@@ -265,9 +269,8 @@ class Decoder:
             return Message(kind, sequence, sim_time, 0, values)
         if not _finite_bytes(data, _BODY_AT):
             return self._refuse("nonfinite")
-        (arm,) = ARM_PREFIX.unpack_from(data, HEADER.size)
         # a view of the message's bytes (immutable, so the body is read-only): positional arguments, since
         # frombuffer's keywords cost 0.7 us here (measured)
         body = np.frombuffer(data, _F8, _FLOATS_BY_CODE[code], _BODY_AT)
         self.accepted += 1
-        return Message(kind, sequence, sim_time, arm, body=body)
+        return Message(kind, sequence, sim_time, arm, None, body)

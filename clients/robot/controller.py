@@ -74,30 +74,32 @@ class RobotController:
 
     def state_from(self, q: np.ndarray, dq: np.ndarray, wrench_sensor: np.ndarray) -> ArmState:
         """The same from this arm's own readings: q [rad], dq [rad/s], the wrist sensor's wrench [N; N m]."""
-        out = self._update(q, dq, wrench_sensor)
+        out = self._update(np.concatenate((q, dq, wrench_sensor)))
         # out is a fresh vector each cycle, so the state may hold views of it: the vector the service's graph
         # reads whole, and the message's body
         return ArmState.from_vector(out[:ARM_STATE_SIZE], out[ARM_STATE_SIZE:_STATE_OUT])
 
-    def state_body_from(self, q: np.ndarray, dq: np.ndarray, wrench_sensor: np.ndarray) -> np.ndarray:
-        """The same state as the ARM_STATE message's body, all a robot controller process sends (no ArmState)."""
-        return self._update(q, dq, wrench_sensor)[ARM_STATE_SIZE:_STATE_OUT]
+    def state_body_from(self, readings: np.ndarray) -> np.ndarray:
+        """The same state as the ARM_STATE message's body, all a robot controller process sends (no ArmState),
+        from the readings q, dq, wrench_sensor laid end to end (18 numbers, a sensor frame's body begins so)."""
+        return self._update(readings)[ARM_STATE_SIZE:_STATE_OUT]
 
-    def _update(self, q: np.ndarray, dq: np.ndarray, wrench_sensor: np.ndarray) -> np.ndarray:
-        """The model and the filter updated from the readings; the state graph's output (_STATE_OUT), fresh."""
+    def _update(self, readings: np.ndarray) -> np.ndarray:
+        """The model and the filter updated from q, dq, wrench_sensor (18); the state graph's output, fresh."""
         arm = self.model
         if self.pinocchio_in_graph:
             # the filter, Pinocchio's terms and the state's arithmetic in one compiled call; the first reading
             # after reset() starts the filter (previous = dq)
-            out = self._state.evaluate_parts([q, dq, dq if self._dq is None else self._dq, wrench_sensor,
+            out = self._state.evaluate_parts([readings, readings[6:12] if self._dq is None else self._dq,
                                               self._motion_torque])[0].copy()
             self._dq = out[_STATE_OUT : _STATE_OUT + 6]
-            arm.take_terms(q, self._dq, out[_STATE_OUT + 6 :])
+            arm.take_terms(readings[:6], self._dq, out[_STATE_OUT + 6 :])
         else:
+            dq = readings[6:12]
             self._dq = (np.array(dq, dtype=float) if self._dq is None
                         else self._dq + self._velocity_gain * (dq - self._dq))
-            arm.update(q, self._dq)
-            out = self._state.evaluate_parts([arm.terms, self._dq, wrench_sensor, self._motion_torque])[0].copy()
+            arm.update(readings[:6], self._dq)
+            out = self._state.evaluate_parts([arm.terms, self._dq, readings[12:18], self._motion_torque])[0].copy()
         self._twist = out[16:22]  # the grasp frame's twist (ArmState.vector()'s layout), for the command
         return out
 
@@ -119,10 +121,10 @@ class RobotController:
                                            [ca.vertcat(state, state_wire_sx(state))])))
 
     def _compile_state_with_terms(self, terms_of: ca.Function) -> Compiled:
-        """The state from the raw readings: (q, dq, the previous filtered dq, sensor, motion torques) -> the
+        """The state from the raw readings: (q, dq, sensor, the previous filtered dq, motion torques) -> the
         state graph's outputs, the filtered dq and the arm model's terms (Pinocchio's, as a graph)."""
         packed = SX.sym("packed", 30)
-        q, dq, previous, sensor, motion = (packed[6 * k : 6 * k + 6] for k in range(5))
+        q, dq, sensor, previous, motion = (packed[6 * k : 6 * k + 6] for k in range(5))
         filtered = previous + self._velocity_gain * (dq - previous)
         terms = terms_of(q, filtered)
         state = ca.vertcat(*self.state_sx(terms, filtered, sensor, motion))

@@ -96,7 +96,7 @@ class RobotProcess:
             self.sensor_latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
         body = msg.body  # q, dq, wrench_sensor, contact_force (protocol FIELDS)
         self.tick, self.time = msg.sequence, msg.sim_time
-        state = self.controller.state_body_from(body[0:6], body[6:12], body[12:18])
+        state = self.controller.state_body_from(body[:18])
         if self.hold is not None:
             return state, self._answer(self.hold.wire)
         if self.config.mode == "realtime" and self.setpoint is not None:
