@@ -10,6 +10,7 @@ joints: it sees arm states and sends setpoints, all in task space.
 from __future__ import annotations
 
 import operator
+from collections.abc import Sequence
 from itertools import repeat
 from dataclasses import dataclass
 
@@ -23,7 +24,7 @@ from service.distributor import FrictionSpec, LoadDistributor
 from service.force_estimation import make_estimator
 from service.hic import HybridImpedanceController
 from service.internal_force import InternalForceController
-from service.messages import SETPOINT_WIRE_WRENCH, ArmSetpoint, ArmState
+from service.messages import SETPOINT_WIRE_WRENCH, ArmSetpoint, ArmState, StatesOfBodies
 from models.errors import ConfigError
 from service.planner import PathPlanner, rectangle_moves, waypoint_moves
 from service.stability import stable_cycle_ticks
@@ -238,7 +239,7 @@ class CoordinationService:
     def done(self) -> bool:
         return self.supervisor is not None and self.supervisor.phase(self._elapsed) == "done"
 
-    def _choose_mode(self, states: list[ArmState], squeeze_desired: float, elapsed: float) -> str:
+    def _choose_mode(self, states: Sequence[ArmState], squeeze_desired: float, elapsed: float) -> str:
         """The priority mode this cycle; for 'switched' the supervisor's choice from the grasp state.
 
         A frictional grasp near slip (a pad's tangential/normal force past SLIP_ON of the friction
@@ -271,18 +272,21 @@ class CoordinationService:
 
     def cycle(self, states: list[ArmState], ticks: int = 1) -> tuple[list[ArmSetpoint], CycleRecord]:
         """One control cycle (`cycle_bodies`): the arms' setpoints, each carrying its message body."""
-        bodies, motion, wrenches, record = self._cycle(states, ticks)
+        bodies, motion, wrenches, record = self._cycle([s.wire_body() for s in states], states, ticks)
         n = self.n
         return list(map(ArmSetpoint, motion[:, :16].reshape(n, 4, 4), motion[:, 16:22], motion[:, 22:28],
                         wrenches, repeat(None), bodies)), record  # each field a view (rows of the arrays)
 
-    def cycle_bodies(self, states: list[ArmState], ticks: int = 1) -> tuple[np.ndarray, CycleRecord]:
-        """The same cycle, its setpoints as their ARM_SETPOINT message bodies (n x 25, row by arm): all a
-        service process sends (making the ArmSetpoints cost it 14 us a cycle, measured)."""
-        bodies, _, _, record = self._cycle(states, ticks)
-        return bodies, record
+    def cycle_bodies(self, bodies: list[np.ndarray], ticks: int = 1) -> tuple[np.ndarray, CycleRecord]:
+        """The same cycle on the arms' ARM_STATE message bodies, its setpoints as their ARM_SETPOINT bodies
+        (n x 25, row by arm): what a service process receives and sends. The ArmStates are made only when the
+        cycle needs more than its fused graph (a QP, a blend, a stop, a frictional switched task): making
+        them and the ArmSetpoints cost the process some 20 us a cycle (measured)."""
+        setpoints, _, _, record = self._cycle(bodies, StatesOfBodies(bodies), ticks)
+        return setpoints, record
 
-    def _cycle(self, states: list[ArmState], ticks: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, CycleRecord]:
+    def _cycle(self, bodies: list[np.ndarray], states: Sequence[ArmState], ticks: int
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, CycleRecord]:
         """One control cycle, `ticks` periods T after the last (more than one when a real-time service skipped
         ticks): the task clock counts them, the service needs no time of its own.
 
@@ -292,6 +296,7 @@ class CoordinationService:
         (service.cycle_graph.SCALAR_INPUTS says why). The arithmetic is one
         evaluation of the fused cycle graph (service.cycle_graph); what stays here is the task's logic: phase,
         reference, priority mode, the QP when the fast path does not hold, and the blend between modes.
+        bodies: the arms' ARM_STATE bodies; states: the same as ArmStates, read only off the fast path.
         Returns the setpoints' message bodies (n x 25), their motion (n x 28: pose row by row, twist,
         acceleration), their grasp wrenches (n x 6) and the record.
         """
@@ -322,7 +327,7 @@ class CoordinationService:
         scalars = [sup.path_time(elapsed), rate, rate_dot, ramp, float(phase == "stopped"), squeeze_desired,
                    float(limited), self.internal.kp, self.internal.ki, gains.relative_damping,
                    ticks * self.period, sampled * self.period]  # SCALAR_INPUTS
-        out = self.graph.evaluate(states, scalars, self._hold_pose if self._hold_pose is not None else _NO_HOLD,
+        out = self.graph.evaluate(bodies, scalars, self._hold_pose if self._hold_pose is not None else _NO_HOLD,
                                   self.planner.origin, self.planner.rotation, self.hic.pose_s, self.hic.twist_s,
                                   self.estimator.state, self.internal.integral)
         env_command = out.env_command

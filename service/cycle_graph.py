@@ -22,7 +22,7 @@ from service.decomposer import decompose_sx
 from service.fast_distribution import fast_distribution_sx
 from service.internal_force import measured_internal_sx
 from service.planner import path_sx, time_scaled_sx
-from service.messages import ARM_STATE_SIZE, ArmState, pose_wire_sx
+from service.messages import ARM_STATE_WIRE_SIZE, pose_wire_sx, state_from_wire_sx
 from service.symbolic import Compiled, native, pose_sx, rotation_sx, rows_flat, so3_log
 from service.synthesizers import forces_sx, motion_sx
 from solvers.distribution import FAST_PATH_MARGIN
@@ -81,7 +81,7 @@ class CycleGraph:
         self.n = n
         self.estimator_size = service.estimator.state_size
         k = 4 * (n - 1)
-        layout = [("arms", ARM_STATE_SIZE * n), ("scalars", len(SCALAR_INPUTS)), ("hold_pose", 16), ("plan_origin", 3),
+        layout = [("arms", ARM_STATE_WIRE_SIZE * n), ("scalars", len(SCALAR_INPUTS)), ("hold_pose", 16), ("plan_origin", 3),
                   ("plan_rotation", 9), ("pose_s", 16), ("twist_s", 6), ("estimator_state", self.estimator_size),
                   ("integral", k)]
         self.size = sum(size for _, size in layout)
@@ -90,7 +90,9 @@ class CycleGraph:
         for name, size in layout:
             parts[name] = packed[at : at + size]
             at += size
-        arms = [parts["arms"][ARM_STATE_SIZE * i : ARM_STATE_SIZE * (i + 1)] for i in range(n)]
+        # each arm's state as it travels (the ARM_STATE body), in ArmState.vector()'s layout from here on
+        arms = [state_from_wire_sx(parts["arms"][ARM_STATE_WIRE_SIZE * i : ARM_STATE_WIRE_SIZE * (i + 1)])
+                for i in range(n)]
         grasp_poses = [pose_sx(a[0:16]) for a in arms]
         grasp_twists = [a[16:22] for a in arms]
         wrenches = [a[22:28] for a in arms]
@@ -149,15 +151,16 @@ class CycleGraph:
         self._views = operator.itemgetter(*(slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])))
         self.compiled = Compiled(native(ca.Function("coordination_cycle", [packed], [ca.vertcat(*outs)])))
 
-    def evaluate(self, states: list[ArmState], scalars: list[float], hold_pose: np.ndarray, plan_origin: np.ndarray,
+    def evaluate(self, bodies: list[np.ndarray], scalars: list[float], hold_pose: np.ndarray, plan_origin: np.ndarray,
                  plan_rotation: np.ndarray, pose_s: np.ndarray, twist_s: np.ndarray, estimator_state: np.ndarray,
                  integral: np.ndarray) -> CycleOutputs:
         """One cycle's outputs: views of one fresh vector, the caller's to keep.
 
-        scalars: the SCALAR_INPUTS' values; hold_pose: the stopped task's (4x4).
+        bodies: the arms' states as ARM_STATE message bodies (ArmState.wire_body(); a robot controller's state
+        carries its own, and a service process receives them so); scalars: the SCALAR_INPUTS' values;
+        hold_pose: the stopped task's (4x4).
         """
-        # each arm one part: a controller's state is already one vector (ArmState.packed)
-        flat = self.compiled.evaluate_parts([*[s.vector() for s in states], np.array(scalars), hold_pose.ravel(),
+        flat = self.compiled.evaluate_parts([*bodies, np.array(scalars), hold_pose.ravel(),
                                              plan_origin, plan_rotation.ravel(), pose_s.ravel(), twist_s,
                                              estimator_state, integral])[0].copy()
         return CycleOutputs._make(self._views(flat))

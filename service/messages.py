@@ -10,6 +10,7 @@ tuples, not frozen dataclasses: as immutable, and built in a quarter of the time
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from functools import lru_cache
 from typing import NamedTuple
 
@@ -69,6 +70,26 @@ class ArmState(NamedTuple):
     def from_wire_body(cls, body: np.ndarray) -> "ArmState":
         """The state of an ARM_STATE message's body (Message.body), which it keeps as `wire`."""
         return cls.from_vector(_codec("state_from_wire")(body), body)
+
+
+class StatesOfBodies(Sequence):
+    """The ArmStates of ARM_STATE message bodies, each made when first read: a service process's cycle on the
+    fast path reads the bodies only (its fused graph takes them as they came), so it makes none."""
+
+    def __init__(self, bodies: Sequence[np.ndarray]):
+        self.bodies = bodies
+        self._states: list[ArmState | None] = [None] * len(bodies)
+
+    def __len__(self) -> int:
+        return len(self.bodies)
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return [self[i] for i in range(*k.indices(len(self)))]
+        state = self._states[k]
+        if state is None:
+            state = self._states[k] = ArmState.from_wire_body(self.bodies[k])
+        return state
 
 
 class ArmSetpoint(NamedTuple):
@@ -135,6 +156,11 @@ def state_wire_sx(v: SX) -> SX:
     return ca.vertcat(pose_wire_sx(pose_sx(v[:16])), v[16:28], rows_flat(rows_matrix(v[28:64], 6, 6).T), v[64:76])
 
 
+def state_from_wire_sx(body: SX) -> SX:
+    """The ARM_STATE body -> ArmState.vector() (ARM_STATE_SIZE), as a graph (J^T row by row in, J out)."""
+    return ca.vertcat(_pose_rows_sx(body[:7]), body[7:19], rows_flat(rows_matrix(body[19:55], 6, 6).T), body[55:67])
+
+
 def setpoint_from_wire_sx(body: SX) -> SX:
     """The ARM_SETPOINT body -> ArmSetpoint.vector() (ARM_SETPOINT_SIZE), as a graph."""
     return ca.vertcat(_pose_rows_sx(body[:7]), body[7:25])
@@ -146,7 +172,7 @@ def _codec_function(name: str) -> ca.Function:
         out = state_wire_sx(v)
     elif name == "state_from_wire":
         v = SX.sym("body", ARM_STATE_WIRE_SIZE)
-        out = ca.vertcat(_pose_rows_sx(v[:7]), v[7:19], rows_flat(rows_matrix(v[19:55], 6, 6).T), v[55:67])
+        out = state_from_wire_sx(v)
     elif name == "setpoint_to_wire":
         v = SX.sym("setpoint", ARM_SETPOINT_SIZE)
         out = ca.vertcat(pose_wire_sx(pose_sx(v[:16])), v[16:34])

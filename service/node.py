@@ -68,10 +68,10 @@ class ServiceProcess:
         self.service = CoordinationService.for_cell(task, cell, config.period)
         self.decoder = Decoder(Kind.ARM_STATE)
         prepare_wire_codecs()  # before the cell can see this process: the first cycle must not wait for a compiler
-        # per arm: the states of ticks newer than the last cycle, tick -> (sim time, wire body), converted only
-        # when cycled on; and the state each arm was last cycled with (a lost arm's stands in for it)
+        # per arm: the states of ticks newer than the last cycle, tick -> (sim time, wire body), and the body
+        # each arm was last cycled with (a lost arm's stands in for it); the cycle reads the bodies as they came
         self.pending: list[dict[int, tuple[float, np.ndarray]]] = [{} for _ in self.arms]
-        self.current: list[ArmState | None] = [None] * len(self.arms)
+        self.current: list[np.ndarray | None] = [None] * len(self.arms)
         self._tick: int | None = None  # the tick ready() found for the next cycle
         self.dropped_states = 0  # states dropped unused: one arm more than PENDING_TICKS ahead of another
         self.lost: set[int] = set()
@@ -124,26 +124,26 @@ class ServiceProcess:
         t = self.pending[live[0]][tick][0]
         for k, pending in enumerate(self.pending):
             if tick in pending:
-                self.current[k] = ArmState.from_wire_body(pending[tick][1])
+                self.current[k] = pending[tick][1]
             elif self.current[k] is None:  # a lost arm that was never cycled on: its newest state stands in
-                self.current[k] = ArmState.from_wire_body(pending[max(pending)][1])
+                self.current[k] = pending[max(pending)][1]
         for pending in self.pending:
             for old in [s for s in pending if s <= tick]:
                 del pending[old]
-        states = list(self.current)
+        bodies = list(self.current)
         ticks = tick - self.last_tick if self.last_tick >= 0 else 1  # real time: more than one after a skip
         self.last_tick = tick
         service = self.service
         if service.supervisor is None:
-            service.start(states, running=self.config.autostart)
+            service.start([ArmState.from_wire_body(b) for b in bodies], running=self.config.autostart)
             for k in sorted(self.lost):  # lost before the task began: it stops at once
                 service.supervisor.stop(service._elapsed, f"lost the {self.arms[k]} robot controller")
         if service.done:
             return
         self.meter.tick()
-        bodies, record = service.cycle_bodies(states, ticks)
+        setpoints, record = service.cycle_bodies(bodies, ticks)
         for k in live:
-            publishers[k].put(encode_body(Kind.ARM_SETPOINT, tick, t, k, bodies[k]),
+            publishers[k].put(encode_body(Kind.ARM_SETPOINT, tick, t, k, setpoints[k]),
                               attachment=send_time())
         self.cycles += 1
         self.last_record = record

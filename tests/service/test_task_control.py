@@ -6,7 +6,7 @@ import pytest
 from models.cell import Cell, CellConfig
 from models.errors import ConfigError
 from service.coordinator import CoordinationService
-from service.messages import ArmSetpoint, ArmState
+from service.messages import ArmSetpoint, ArmState, StatesOfBodies
 from service.planner import PathPlanner, rectangle_moves, time_scaled
 from service.supervisor import PAUSE_TIME, TaskClock
 from service.task import TaskConfig, builtin_task
@@ -104,6 +104,34 @@ def test_each_setpoint_carries_its_message_body():
         converted = ArmSetpoint(setpoint.pose, setpoint.twist, setpoint.acceleration, setpoint.wrench).wire_body()
         np.testing.assert_allclose(setpoint.wire, converted, rtol=0.0, atol=1e-15)
         np.testing.assert_array_equal(setpoint.wire[19:], setpoint.wrench)
+
+
+def test_a_cycle_on_message_bodies_is_the_cycle_on_states_and_makes_no_state_on_the_fast_path(monkeypatch):
+    """What a service process runs (cycle_bodies: ARM_STATE bodies in, ARM_SETPOINT bodies out) equals the
+    in-process cycle, and converts no body to an ArmState while the fast path holds."""
+    on_states, states = _service()
+    on_bodies, _ = _service()
+    on_states.start(states, running=True)
+    on_bodies.start(states, running=True)
+    bodies = [s.wire_body() for s in states]
+    made = []
+    real = ArmState.from_wire_body.__func__
+    monkeypatch.setattr(ArmState, "from_wire_body", classmethod(lambda cls, body: made.append(1) or real(cls, body)))
+    for _ in range(40):
+        setpoints, record = on_states.cycle(states)
+        sent, record_of_bodies = on_bodies.cycle_bodies(bodies)
+        np.testing.assert_array_equal(sent, np.array([sp.wire for sp in setpoints]))
+        np.testing.assert_array_equal(record_of_bodies.grasp_command, record.grasp_command)
+    assert on_bodies.distributor.counters.fast == 40 and not made
+
+
+def test_states_of_bodies_are_made_when_first_read():
+    _, states = _service()
+    lazy = StatesOfBodies([s.wire_body() for s in states])
+    assert len(lazy) == len(states) and lazy._states == [None] * len(states)
+    np.testing.assert_allclose(lazy[1].pose, states[1].pose, rtol=0.0, atol=1e-15)
+    assert lazy._states[0] is None and lazy[1] is lazy[1]
+    assert [s.torque_map.shape for s in lazy] == [(6, 6)] * len(states) and len(lazy[:1]) == 1
 
 
 def test_settings_change_is_validated_and_all_or_nothing():
