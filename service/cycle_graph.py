@@ -56,7 +56,8 @@ class CycleOutputs(NamedTuple):
     integral: np.ndarray  # the internal-force PI's
     estimator_state: np.ndarray
     setpoints: np.ndarray  # per arm: pose (16), twist, acceleration
-    setpoint_wires: np.ndarray  # the same as the setpoints travel, per arm: position, quaternion, twist, acceleration
+    setpoint_bodies: np.ndarray  # the ARM_SETPOINT bodies, per arm: position, quaternion, twist, acceleration, and
+    # the fast path's grasp wrench (the caller writes the one it distributes)
     x: np.ndarray  # the fast path's grasp wrenches
     grasp_measured: np.ndarray  # the arms' measured grasp wrenches, as they came (n x 6 row by row)
     scalars: np.ndarray  # SCALAR_OUTPUTS
@@ -143,7 +144,9 @@ class CycleGraph:
         outs = [rows_flat(pose), twist, object_wrench, env_estimate, rows_flat(pose_s), twist_s, wrench, error,
                 internal_target, integral, estimator_state,
                 ca.vertcat(*[ca.vertcat(rows_flat(p), t, a) for p, t, a in setpoints]),
-                ca.vertcat(*[ca.vertcat(pose_wire_sx(p), t, a) for p, t, a in setpoints]), x, ca.vertcat(*wrenches),
+                ca.vertcat(*[ca.vertcat(pose_wire_sx(p), t, a, x[6 * i : 6 * i + 6])
+                             for i, (p, t, a) in enumerate(setpoints)]),
+                x, ca.vertcat(*wrenches),
                 scalars,
                 ref_position, rows_flat(ref_rotation), env_command]
         # one output vector: one copy per cycle, each output a view of it (taken in one call)

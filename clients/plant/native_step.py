@@ -26,7 +26,8 @@ class _PlantStep(ctypes.Structure):
         ("model", ctypes.c_void_p), ("data", ctypes.c_void_p), ("torques", ctypes.c_void_p),
         ("n_torques", ctypes.c_int), ("substeps", ctypes.c_int), ("noise", ctypes.c_void_p),
         ("signed_inv_step", ctypes.c_void_p), ("step", ctypes.c_void_p), ("sign", ctypes.c_void_p),
-        ("n_raw", ctypes.c_int), ("reading", ctypes.c_void_p),
+        ("n_raw", ctypes.c_int), ("reading", ctypes.c_void_p), ("truth_of", ctypes.c_void_p),
+        ("n_truth", ctypes.c_int), ("truth", ctypes.c_void_p),
     ]
 
 
@@ -61,11 +62,14 @@ class NativeStep:
     """One control period in C for a plant without a wall (the wall's force is Python, applied every substep).
 
     torques: the input buffer (n_arms, dof) the caller fills; step(noise_row) -> False when a torque is not
-    finite (nothing applied); reading: the sensors' raw blocks (n_arms, 2*dof + 6) after a step.
+    finite (nothing applied); reading: the sensors' raw blocks (n_arms, 2*dof + 6) after a step; truth: the
+    numbers of `truth_views` (views into `data`, laid end to end) after a step, 3.4 -> 0.4 us a tick where
+    the plant concatenated them (measured).
     """
 
     def __init__(self, function, model: mujoco.MjModel, data: mujoco.MjData, n_arms: int, dof: int, substeps: int,
-                 noise: np.ndarray, signed_inv_step: np.ndarray, step: np.ndarray, sign: np.ndarray):
+                 noise: np.ndarray, signed_inv_step: np.ndarray, step: np.ndarray, sign: np.ndarray,
+                 truth_views: tuple[np.ndarray, ...] = ()):
         width = 2 * dof + 6
         self._function = function
         self.torques = np.zeros((n_arms, dof))
@@ -75,8 +79,13 @@ class NativeStep:
         self._noise = noise  # kept alive: the struct holds its address
         self._keep = (model, data)
         sis, stp, sgn = (_address(c) for c in self._constants)
+        # each number's address (a view may be strided)
+        self._truth_of = np.array([_address(v) + i * v.strides[0] for v in truth_views for i in range(len(v))],
+                                  dtype=np.uintp)
+        self.truth = np.zeros(len(self._truth_of))
         self._struct = _PlantStep(model._address, data._address, _address(self.torques), n_arms * dof, substeps,
-                                  _address(noise), sis, stp, sgn, n_arms * width, _address(self.reading))
+                                  _address(noise), sis, stp, sgn, n_arms * width, _address(self.reading),
+                                  _address(self._truth_of), len(self._truth_of), _address(self.truth))
         self._pointer = ctypes.byref(self._struct)
 
     @classmethod

@@ -69,18 +69,18 @@ class PlantProcess:
         self.records: list[tuple[int, np.ndarray, np.ndarray]] = []  # (tick, truth_state_row, torques applied)
         self.frame = self.plant.reset()
         self.meter = LoopMeter()
-        self._frame_body = np.zeros(message_floats(Kind.SENSOR_FRAME))
+        self._frame_bodies = np.zeros((len(self.arms), message_floats(Kind.SENSOR_FRAME)))
         self._truth = self.plant.truth_state_row()  # the true state when the current frame went out (record)
         # whole ticks: simulated time summed in floats would give one tick too many or too few
         self.max_ticks = int(round(config.max_seconds / self.plant.config.control_period))
 
     def publish_frame(self, publishers: list) -> None:
         f = self.frame
-        body = self._frame_body
+        bodies = self._frame_bodies  # each arm's: its row of readings (q, dq, wrench_sensor), the contact force
+        bodies[:, :-1] = f.readings
+        bodies[:, -1] = f.contact_force
         for k, pub in enumerate(publishers):
-            # the body is the arm's row of readings (q, dq, wrench_sensor) and the contact force
-            body[:-1], body[-1] = f.readings[k], f.contact_force
-            pub.put(encode_body(Kind.SENSOR_FRAME, f.tick, f.time, k, body), attachment=send_time())
+            pub.put(encode_body(Kind.SENSOR_FRAME, f.tick, f.time, k, bodies[k]), attachment=send_time())
         if self.config.record is not None:  # the true state now, while the arms compute (12 us off the loop)
             self._truth = self.plant.truth_state_row()
 

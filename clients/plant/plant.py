@@ -111,7 +111,7 @@ class Plant:
         self.sensors = SensorModel(self.config.sensors, self.n_arms, self.dof, raw_sign)
         self._native = None if self._wall is not None or not native else NativeStep.build(
             self.model, self.data, n, dof, self._substeps, self.sensors.noise, self.sensors.signed_inv_step,
-            self.sensors.step, self.sensors.sign)
+            self.sensors.step, self.sensors.sign, (*self._truth_views, np.zeros(1)))  # no wall: its force is 0
         self.tick = 0
         self._wall_force = 0.0
         self.reset()
@@ -132,6 +132,8 @@ class Plant:
         mujoco.mj_forward(self.model, self.data)
         self.tick = 0
         self._wall_force = 0.0
+        if self._native is not None:  # the C step gathers it after each step; here, before the first
+            self._native.truth[:] = np.concatenate((*self._truth_views, (0.0,)))
         self.sensors.reset()
         return self._read()
 
@@ -230,7 +232,10 @@ class Plant:
         return np.concatenate((self.truth_state_row() if state_row is None else state_row, np.ravel(torques)))
 
     def truth_state_row(self) -> np.ndarray:
-        """`truth_row` without its torques: for a caller that takes the state while it waits for them."""
+        """`truth_row` without its torques: for a caller that takes the state while it waits for them (the C
+        step gathers it as it steps: a plant there has no wall, whose force is the row's last number)."""
+        if self._native is not None:
+            return self._native.truth.copy()
         return np.concatenate((*self._truth_views, (self._wall_force,)))
 
     def _views_for_truth(self) -> tuple[np.ndarray, ...]:

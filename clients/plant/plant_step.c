@@ -1,5 +1,6 @@
 /* One control period of the cell without a wall, in one call from Python: the torques checked and
- * applied, the physics substeps (mj_step2 then mj_step1, as Plant.step), the sensors read.
+ * applied, the physics substeps (mj_step2 then mj_step1, as Plant.step), the sensors read, and the
+ * true state a run's log keeps gathered from MuJoCo's data (Plant.truth_state_row).
  *
  * The reading is the numpy sensor model's, operation for operation (clients/plant/sensors.py):
  * y = rint((raw + noise) * sign / step) * step, or y = raw * sign with the sensors off. Built with
@@ -19,6 +20,9 @@ typedef struct {
   const double* sign;            /* n_raw */
   int n_raw;                     /* n_arms * (2 dof + 6): MuJoCo's first sensor values, arm by arm */
   double* reading;               /* n_raw, the output */
+  const double* const* truth_of; /* n_truth addresses in MuJoCo's data */
+  int n_truth;
+  double* truth;                 /* n_truth, the output */
 } PlantStep;
 
 /* 0 after one period; 1 when a torque is not finite (then nothing is applied and no time passes).
@@ -44,5 +48,6 @@ int tandem_plant_step(const PlantStep* s, int noise_row) {
       s->reading[i] = y * s->step[i];
     }
   }
+  for (int i = 0; i < s->n_truth; ++i) s->truth[i] = *s->truth_of[i];
   return 0;
 }

@@ -42,11 +42,13 @@ def test_the_c_step_equals_the_python_step_bit_for_bit(sensors, timestep):
     assert not python.steps_natively
     hold, rng = GravityHold(python), np.random.default_rng(7)
     a, b = compiled.reset(), python.reset()
+    np.testing.assert_array_equal(compiled.truth_state_row(), python.truth_state_row())  # the log's true state
     for _ in range(600):  # more than two noise batches
         tau = hold.torques(b) + rng.normal(0.0, 3.0, (2, 6))
         a, b = compiled.step(tau), python.step(tau)
         for x, y in zip(a, b):
             np.testing.assert_array_equal(x, y)
+        np.testing.assert_array_equal(compiled.truth_state_row(), python.truth_state_row())
     np.testing.assert_array_equal(compiled.data.qpos, python.data.qpos)
 
 
