@@ -79,7 +79,8 @@ class NativeStep:
         self._noise = noise  # kept alive: the struct holds its address
         self._keep = (model, data)
         sis, stp, sgn = (_address(c) for c in self._constants)
-        # each number's address (a view may be strided)
+        # each number's address (a view may be strided); the views kept alive with them
+        self._truth_views = truth_views
         self._truth_of = np.array([_address(v) + i * v.strides[0] for v in truth_views for i in range(len(v))],
                                   dtype=np.uintp)
         self.truth = np.zeros(len(self._truth_of))
