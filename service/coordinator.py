@@ -59,27 +59,35 @@ section, the fields of it that may change (None: all of them). The rest is fixed
 
 @dataclass
 class CycleRecord:
-    """What one cycle decided and measured, for logs (world frame, SI units)."""
+    """What one cycle decided and measured, for logs (world frame, SI units).
+
+    logged: the cycle graph's LOGGED output, whose parts (object_twist, object_wrench: W F_C from the sensors,
+    env_estimate, ref_position, ref_rotation, env_command, grasp_measured (n, 6)) are views made when read: a
+    service process reads them only when it writes its log.
+    """
 
     phase: str
     mode: str
-    ref_position: np.ndarray
-    ref_rotation: np.ndarray
-    object_position: np.ndarray
-    object_rotation: np.ndarray
-    object_twist: np.ndarray
-    object_wrench: np.ndarray  # W F_C from the sensors
-    env_estimate: np.ndarray
-    env_command: np.ndarray
+    object_pose: np.ndarray  # 4x4, synthesized from the arms' states
     wrench_command: np.ndarray  # F_o^d
     grasp_command: np.ndarray  # (n, 6) F_Ci^d
-    grasp_measured: np.ndarray  # (n, 6)
+    logged: np.ndarray
     squeeze_desired: float
     squeeze_measured: float
     qp_status: str
     qp_iterations: int
     qp_time_us: float
     fallback: bool
+
+    object_position = property(lambda self: self.object_pose[:3, 3])
+    object_rotation = property(lambda self: self.object_pose[:3, :3])
+    object_twist = property(lambda self: self.logged[0:6])
+    object_wrench = property(lambda self: self.logged[6:12])
+    env_estimate = property(lambda self: self.logged[12:18])
+    ref_position = property(lambda self: self.logged[18:21])
+    ref_rotation = property(lambda self: self.logged[21:30].reshape(3, 3))
+    env_command = property(lambda self: self.logged[30:36])
+    grasp_measured = property(lambda self: self.logged[36:].reshape(-1, 6))
 
     def columns(self) -> dict:
         """The record as the run log's named columns (one row per cycle)."""
@@ -330,16 +338,13 @@ class CoordinationService:
         out = self.graph.evaluate(bodies, scalars, self._hold_pose if self._hold_pose is not None else _NO_HOLD,
                                   self.planner.origin, self.planner.rotation, self.hic.pose_s, self.hic.twist_s,
                                   self.estimator.state, self.internal.integral)
-        env_command = out.env_command
         pose = out.pose.reshape(4, 4)
-        twist, env_estimate, hic_wrench = out.twist, out.env_estimate, out.wrench_command
-        internal_target = out.internal_target
+        hic_wrench, internal_target = out.wrench_command, out.internal_target
         self.hic.commit(out.pose_s.reshape(4, 4), out.twist_s, out.error)
         self.estimator.state = out.estimator_state
         self.internal.integral = out.integral
         fits, r_hic, r_int, pos_err, rot_err, internal_err, squeeze_measured = out.scalars.tolist()  # SCALAR_OUTPUTS
         fast = (out.x, fits >= 1.0, r_hic, r_int)
-        object_wrench = out.object_wrench
         motion = out.setpoints.reshape(self.n, 28)
 
         mode = self._choose_mode(states, squeeze_desired, elapsed)
@@ -362,17 +367,9 @@ class CoordinationService:
         bodies[:, SETPOINT_WIRE_WRENCH] = wrenches  # the fast path's own where it held (2.4 us less than concatenate)
         self.last_errors = (pos_err, rot_err, internal_err)
         sup.watch(elapsed, pos_err, rot_err, internal_err)
-        record = CycleRecord(
-            phase=phase, mode=mode, ref_position=out.ref_position, ref_rotation=out.ref_rotation.reshape(3, 3),
-            object_position=pose[:3, 3], object_rotation=pose[:3, :3],
-            object_twist=twist, object_wrench=object_wrench,
-            env_estimate=env_estimate, env_command=env_command, wrench_command=hic_wrench,
-            grasp_command=wrenches, grasp_measured=out.grasp_measured.reshape(n, 6),
-            squeeze_desired=squeeze_desired, squeeze_measured=squeeze_measured,
-            qp_status=result.status if result is not None else "error",
-            qp_iterations=result.iterations if result is not None else 0,
-            qp_time_us=result.solve_time_us if result is not None else 0.0,
-            fallback=fallback,
-        )
+        record = CycleRecord(  # positional, in the fields' order: the cheapest call
+            phase, mode, pose, hic_wrench, wrenches, out.logged, squeeze_desired, squeeze_measured,
+            result.status if result is not None else "error", result.iterations if result is not None else 0,
+            result.solve_time_us if result is not None else 0.0, fallback)
         self.clock.advance(self.period)
         return bodies, motion, wrenches, record

@@ -45,9 +45,6 @@ class CycleOutputs(NamedTuple):
     """One cycle's outputs, in the fused function's order: views of one vector (matrices row by row)."""
 
     pose: np.ndarray  # the object's synthesized pose (16)
-    twist: np.ndarray
-    object_wrench: np.ndarray
-    env_estimate: np.ndarray
     pose_s: np.ndarray  # the HIC's expected motion: pose (16), twist
     twist_s: np.ndarray
     wrench_command: np.ndarray  # F_o^d
@@ -59,14 +56,16 @@ class CycleOutputs(NamedTuple):
     setpoint_bodies: np.ndarray  # the ARM_SETPOINT bodies, per arm: position, quaternion, twist, acceleration, and
     # the fast path's grasp wrench (the caller writes the one it distributes)
     x: np.ndarray  # the fast path's grasp wrenches
-    grasp_measured: np.ndarray  # the arms' measured grasp wrenches, as they came (n x 6 row by row)
     scalars: np.ndarray  # SCALAR_OUTPUTS
-    ref_position: np.ndarray
-    ref_rotation: np.ndarray  # (9)
-    env_command: np.ndarray
-
+    logged: np.ndarray  # LOGGED: what only the run's log reads, one view (fewer views made a cycle)
 
 OUTPUTS = CycleOutputs._fields
+
+LOGGED = (("object_twist", 6), ("object_wrench", 6), ("env_estimate", 6), ("ref_position", 3), ("ref_rotation", 9),
+          ("env_command", 6), ("grasp_measured", None))
+"""The "logged" output, in order: the object's synthesized twist, W F_C from the sensors, F_e's estimate, the
+reference position and rotation (row by row), the environment command, and the arms' measured grasp wrenches
+as they came (n x 6 row by row, to the end)."""
 
 SCALAR_OUTPUTS = ("fits", "hic_residual", "internal_residual", "position_error", "orientation_error",
                   "internal_error", "squeeze")
@@ -141,14 +140,13 @@ class CycleGraph:
         selected = ca.DM(np.asarray(service.task.selection, dtype=float)) * error  # position directions only
         scalars = ca.vertcat(fits, r_hic, r_int, ca.norm_2(selected[:3]), ca.norm_2(selected[3:]),
                              ca.mmax(ca.fabs(squeezes - squeeze_desired)), squeezes[0])
-        outs = [rows_flat(pose), twist, object_wrench, env_estimate, rows_flat(pose_s), twist_s, wrench, error,
-                internal_target, integral, estimator_state,
+        logged = ca.vertcat(twist, object_wrench, env_estimate, ref_position, rows_flat(ref_rotation), env_command,
+                            *wrenches)  # LOGGED
+        outs = [rows_flat(pose), rows_flat(pose_s), twist_s, wrench, error, internal_target, integral, estimator_state,
                 ca.vertcat(*[ca.vertcat(rows_flat(p), t, a) for p, t, a in setpoints]),
                 ca.vertcat(*[ca.vertcat(pose_wire_sx(p), t, a, x[6 * i : 6 * i + 6])
                              for i, (p, t, a) in enumerate(setpoints)]),
-                x, ca.vertcat(*wrenches),
-                scalars,
-                ref_position, rows_flat(ref_rotation), env_command]
+                x, scalars, logged]
         # one output vector: one copy per cycle, each output a view of it (taken in one call)
         bounds = np.cumsum([0, *(expression.numel() for expression in outs)])
         self._views = operator.itemgetter(*(slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])))

@@ -125,6 +125,24 @@ def test_a_cycle_on_message_bodies_is_the_cycle_on_states_and_makes_no_state_on_
     assert on_bodies.distributor.counters.fast == 40 and not made
 
 
+def test_the_records_logged_parts_are_what_they_name():
+    """The record's log-only parts are views into one output of the cycle graph (LOGGED): each where its name says."""
+    from service.synthesizers import synthesize_motion
+
+    service, states = _service()
+    service.start(states, running=True)
+    states = [ArmState(s.pose, s.twist + 0.01 * k, s.wrench + k, s.torque_map, s.torque_low, s.torque_high)
+              for k, s in enumerate(states, start=1)]
+    _, record = service.cycle(states)
+    pose, twist = synthesize_motion([s.pose for s in states], service.box_T_grasps, [s.twist for s in states],
+                                    service._grasp_T_boxes)
+    np.testing.assert_array_equal(record.grasp_measured, [s.wrench for s in states])
+    np.testing.assert_allclose(record.object_twist, twist, atol=1e-12)
+    np.testing.assert_allclose(record.object_position, pose[:3, 3], atol=1e-12)
+    np.testing.assert_allclose(record.ref_rotation @ record.ref_rotation.T, np.eye(3), atol=1e-12)
+    assert record.logged.size == 36 + 6 * len(states) and record.columns()["env_command"].shape == (6,)
+
+
 def test_states_of_bodies_are_made_when_first_read():
     _, states = _service()
     lazy = StatesOfBodies([s.wire_body() for s in states])
