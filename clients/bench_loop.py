@@ -8,7 +8,9 @@
 - distributed (lockstep, then pipelined): the real cell on four processes,
   cycles per second at the plant and each process's CPU time per cycle,
   each beside the bare ring of its pattern (clients/bench_ring.py: the same
-  processes, keys and message sizes, no computation) run just before it, and
+  processes, keys and message sizes, no computation) run just before it, in
+  several such pairs (the host's load moves the ring by 5-10 % between runs:
+  the pair of the median ratio is the mode's figure, every pair is kept), and
   the processes' own work (node_work: their message handling in one process,
   no Zenoh);
 - real time: the cell stepping at 1 kHz of wall time for a given time: the
@@ -300,9 +302,19 @@ def _duration(task: TaskConfig) -> float:
     return Supervisor(task, planner.duration).total
 
 
+def median_pair(runs: list[dict]) -> dict:
+    """The (ring, cell) pair of the median ring / cell ratio; of an even number, the higher of the middle two."""
+    if not runs:
+        raise ValueError("median_pair needs at least one (ring, cell) run")
+    return sorted(runs, key=lambda r: r["ring_over_cell"])[len(runs) // 2]
+
+
 def bench_loop(distributed: bool = False, realtime_seconds: float = 0.0, ring_cycles: int = 5000,
-               progress=None, rt_priority: int | None = None) -> dict:
-    """The loop benchmark's report (see the module's docstring); every figure measured in this one call."""
+               progress=None, rt_priority: int | None = None, pairs: int = 3) -> dict:
+    """The loop benchmark's report (see the module's docstring); every figure measured in this one call.
+    pairs: (bare ring, cell) runs back to back per clocked mode; the median ratio's pair is the mode's figure."""
+    if pairs < 1:
+        raise ValueError(f"pairs must be a whole number >= 1, got {pairs!r}")
     say = progress or (lambda _msg: None)
     say("in-process loop")
     report = {"benchmark": "loop", "goals": GOALS, "in_process": in_process_rate()}
@@ -319,14 +331,20 @@ def bench_loop(distributed: bool = False, realtime_seconds: float = 0.0, ring_cy
         report["node_work"] = node_work()
         report["distributed"] = {}
         for mode in CLOCKED_MODES:  # each beside its own ring, back to back: the host's load moves across a run
-            say(f"bare Zenoh ring, {mode}")
-            ring = bare_ring(ring_cycles, lag=SETPOINT_LAG[mode])
-            say(f"{mode} on four processes")
-            cell = distributed_rate(mode=mode, progress=lambda t, phase, m=mode: say(f"{m}: t = {t:.2f} s, {phase}"))
-            ratio = ring["cycles_per_s"] / cell["cycles_per_s"]
-            report["distributed"][mode] = {**cell, "ring": ring, "ring_over_cell": ratio}
-            met[f"{mode}_cycles_per_s"] = cell["cycles_per_s"] >= GOALS["distributed_cycles_per_s"]
-            met[f"{mode}_ring_ratio_max"] = ratio <= GOALS["ring_ratio_max"]
+            runs = []
+            for k in range(1, pairs + 1):
+                say(f"bare Zenoh ring, {mode} ({k} of {pairs})")
+                ring = bare_ring(ring_cycles, lag=SETPOINT_LAG[mode])
+                say(f"{mode} on four processes ({k} of {pairs})")
+                cell = distributed_rate(mode=mode, progress=lambda t, phase, m=mode: say(f"{m}: t = {t:.2f} s, {phase}"))
+                runs.append({**cell, "ring": ring, "ring_over_cell": ring["cycles_per_s"] / cell["cycles_per_s"]})
+            median = median_pair(runs)
+            report["distributed"][mode] = {**median, "pairs": [
+                {"cycles_per_s": r["cycles_per_s"], "ring_cycles_per_s": r["ring"]["cycles_per_s"],
+                 "ring_over_cell": r["ring_over_cell"], "cpu_us_per_cycle": sum(r["cpu_us_per_cycle"].values())}
+                for r in runs]}
+            met[f"{mode}_cycles_per_s"] = median["cycles_per_s"] >= GOALS["distributed_cycles_per_s"]
+            met[f"{mode}_ring_ratio_max"] = median["ring_over_cell"] <= GOALS["ring_ratio_max"]
     if realtime_seconds > 0:
         say(f"real time for {realtime_seconds:g} s")
         report["realtime"] = realtime_run(realtime_seconds, progress=say, rt_priority=rt_priority)

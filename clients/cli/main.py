@@ -332,6 +332,8 @@ def bench_loop_cmd(
     realtime: Annotated[float, typer.Option(help="also real time at 1 kHz for this long [s] (0: not)", min=0.0,
                                             max=600.0)] = 0.0,
     rt_priority: rt_priority_option("the plant and robot controllers in the real-time run") = None,
+    pairs: Annotated[int, typer.Option(help="(bare ring, cell) runs back to back per mode; the median ratio's "
+                                            "pair is the mode's figure", min=1, max=20)] = 3,
 ) -> None:
     """The closed loop's rate: in process, the service for N arms, and over Zenoh (lockstep, pipelined, real
     time)."""
@@ -345,7 +347,7 @@ def bench_loop_cmd(
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
     with console.status("in-process loop...") as status:
-        report = bench_loop(distributed, realtime, progress=status.update, rt_priority=rt_priority)
+        report = bench_loop(distributed, realtime, progress=status.update, rt_priority=rt_priority, pairs=pairs)
     (folder / "loop.json").write_text(json.dumps(report, indent=2))
     plot_loop(report, str(folder / "loop.png"))
     if as_json:
@@ -368,6 +370,11 @@ def bench_loop_cmd(
         table.add_row(f"bare ring, {mode}'s pattern [cycles/s]", f"{d['ring']['cycles_per_s']:.0f}",
                       f"ring / cell <= {goals['ring_ratio_max']:g} (is {d['ring_over_cell']:.2f})",
                       str(met[f"{mode}_ring_ratio_max"]))
+        pairs_of_mode = d.get("pairs", [])
+        if len(pairs_of_mode) > 1:
+            table.add_row(f"{mode}: every pair, ring / cell", ", ".join(
+                f"{p['ring_cycles_per_s']:.0f} / {p['cycles_per_s']:.0f} = {p['ring_over_cell']:.2f}"
+                for p in pairs_of_mode), "median taken", "")
         for role, cpu in d["cpu_us_per_cycle"].items():
             table.add_row(f"{mode}: CPU per cycle, {role} [us]", f"{cpu:.0f} (own work alone: {own[role]:.0f})",
                           "", "")

@@ -2,7 +2,7 @@
 
 import pytest
 
-from clients.bench_loop import _ring_grasps, bare_ring, in_process_rate, node_work, service_scaling
+from clients.bench_loop import _ring_grasps, bare_ring, in_process_rate, median_pair, node_work, service_scaling
 from models.box import BoxSpec
 from models.grasp import grasp_matrix
 from service.task import Phases, RectanglePath, TaskConfig
@@ -42,3 +42,12 @@ def test_node_work_runs_the_whole_task_through_the_nodes_messages():
 def test_bare_ring_completes_its_cycles(lag):
     report = bare_ring(cycles=300, lag=lag)
     assert report["cycles"] == 300 and report["cycles_per_s"] > 0.0
+
+
+def test_the_median_pair_is_the_middle_ratio_and_the_higher_of_two():
+    runs = [{"ring_over_cell": r, "k": k} for k, r in enumerate([2.3, 1.9, 2.1])]
+    assert median_pair(runs)["k"] == 2
+    assert median_pair(runs[:2])["ring_over_cell"] == 2.3  # an even count: not the kinder of the middle two
+    assert median_pair(runs[1:2])["k"] == 1
+    with pytest.raises(ValueError, match="at least one"):
+        median_pair([])
