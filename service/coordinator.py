@@ -12,6 +12,7 @@ from __future__ import annotations
 import operator
 from collections.abc import Sequence
 from itertools import repeat
+from typing import NamedTuple
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,9 +58,11 @@ CHANGEABLE = {
 section, the fields of it that may change (None: all of them). The rest is fixed for the task's life."""
 
 
-@dataclass
-class CycleRecord:
-    """What one cycle decided and measured, for logs (world frame, SI units).
+class CycleRecord(NamedTuple):
+    """What one cycle decided and measured, for logs (world frame, SI units). A tuple: a process that keeps one
+    a cycle for its log keeps it as a plain tuple of its fields (`(*record,)`), which holds no object the
+    garbage collector tracks, so it is never traversed again (a full collection over 60000 records kept as
+    objects took 34-37 ms, measured: a stall of the service's loop).
 
     logged: the cycle graph's LOGGED output, whose parts (object_twist, object_wrench: W F_C from the sensors,
     env_estimate, ref_position, ref_rotation, env_command, grasp_measured (n, 6)) are views made when read: a

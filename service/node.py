@@ -27,7 +27,7 @@ from service.protocol import CellMode, Decoder, Kind, encode, encode_body, key, 
 from service.run_log import RunLog
 from service.task import REALTIME_INTERNAL_KI, TaskConfig, task_for_mode
 from service.transport import (
-    Endpoints, Inbox, LoopMeter, Presence, TransportError, latency_stats, alive_key, linked_peers, open_session, recent_samples, reply_json, send_time, stop_on_signals,
+    Endpoints, Inbox, LoopMeter, freeze_startup_objects, Presence, TransportError, latency_stats, alive_key, linked_peers, open_session, recent_samples, reply_json, send_time, stop_on_signals,
 )
 
 STATUS_EVERY = 50
@@ -78,7 +78,7 @@ class ServiceProcess:
         self.last_tick = -1
         self.cycles = 0
         self.meter = LoopMeter()
-        self.records: list[tuple[int, float, CycleRecord]] = []  # (tick, sim time, CycleRecord): columns at exit
+        self.records: list[tuple] = []  # (tick, sim time, the CycleRecord's fields) a cycle: the columns at exit
         self.events: list[str] = [] if note is None else [note]
         self.latency_us = recent_samples()  # robot -> service [us]
         self.status_sequence = 0
@@ -148,7 +148,7 @@ class ServiceProcess:
         self.cycles += 1
         self.last_record = record
         if self.config.record is not None:  # kept whole: the columns are made once, at exit (9 us a cycle here)
-            self.records.append((tick, t, record))
+            self.records.append((tick, t, *record))  # a plain tuple: untracked by the garbage collector
 
     def status(self) -> dict:
         """What `tandem status` shows: task state, phase, errors, counters, rates."""
@@ -243,8 +243,8 @@ class ServiceProcess:
             return
         folder.mkdir(parents=True, exist_ok=True)
         log = RunLog()
-        for tick, t, record in self.records:
-            log.add(tick=tick, t=t, **record.columns())
+        for tick, t, *fields in self.records:
+            log.add(tick=tick, t=t, **CycleRecord._make(fields).columns())
         columns = log.arrays()
         np.savez(folder / "service.npz", **columns)
         c = self.service.distributor.counters
@@ -286,6 +286,7 @@ def check_owner(session, cell: str, links: int, timeout: float) -> None:
 def main(config: ServeConfig) -> int:
     """Run the service until SIGTERM/SIGINT; 0 on a clean stop."""
     proc = ServiceProcess(config)
+    freeze_startup_objects()
     inbox = Inbox()
     stop = stop_on_signals(inbox)
     cell = config.cell

@@ -13,6 +13,7 @@ under tandem/<cell>/alive/.
 from __future__ import annotations
 
 import collections
+import gc
 import json
 import os
 import struct
@@ -190,6 +191,14 @@ class Inbox:
                     return items.popleft() if items else None
             if items:  # else the lock was freed for an item taken already: wait again
                 return items.popleft()
+
+
+def freeze_startup_objects() -> None:
+    """Take every object made so far (the imports', the models', the compiled graphs') out of the garbage
+    collector's later passes: a full collection over them took 21 ms in a service process (68000 objects,
+    measured), a stall of whichever loop it falls in; what the loop makes is collected as before."""
+    gc.collect()
+    gc.freeze()
 
 
 def realtime_priority(priority: int | None) -> None:

@@ -26,7 +26,7 @@ from service.protocol import CellMode, Decoder, Kind, encode_body, key, message_
 from service.run_log import RunLog
 from service.task import TaskConfig
 from service.transport import (
-    Endpoints, Inbox, LoopMeter, Presence, alive_key, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_time,
+    Endpoints, Inbox, LoopMeter, freeze_startup_objects, Presence, alive_key, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_time,
     stop_on_signals, wait_for_subscribers,
 )
 
@@ -136,6 +136,7 @@ class PlantProcess:
 def main(config: PlantNodeConfig) -> int:
     """Run the plant until SIGTERM/SIGINT or max_seconds of simulated time; 0 on a clean stop."""
     proc = PlantProcess(config)
+    freeze_startup_objects()
     realtime_priority(config.rt_priority)
     inbox = Inbox()
     stop = stop_on_signals(inbox)

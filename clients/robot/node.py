@@ -31,7 +31,7 @@ from service.messages import SETPOINT_WIRE_WRENCH, ArmSetpoint, prepare_wire_cod
 from service.protocol import SETPOINT_LAG, CellMode, Decoder, Kind, encode_body, key, query_key
 from service.task import TaskConfig
 from service.transport import (
-    Endpoints, Inbox, LoopMeter, alive_key, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_time, stop_on_signals,
+    Endpoints, Inbox, LoopMeter, freeze_startup_objects, alive_key, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_time, stop_on_signals,
     subscribed,
 )
 
@@ -186,6 +186,7 @@ class RobotProcess:
 def main(config: RobotNodeConfig) -> int:
     """Run one robot controller until SIGTERM/SIGINT (then a short safe hold); 0 on a clean stop."""
     proc = RobotProcess(config)
+    freeze_startup_objects()
     realtime_priority(config.rt_priority)
     inbox = Inbox()
     stop = stop_on_signals(inbox)

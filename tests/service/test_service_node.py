@@ -96,3 +96,25 @@ def test_with_the_plant_as_clock_the_service_cycles_on_every_tick_in_order(mode)
         proc.cycle(publishers)
         assert proc.last_tick == tick and [sequences.decode(p.sent[-1]).sequence for p in publishers] == [tick, tick]
     assert not proc.ready() and proc.cycles == 2
+
+
+def test_the_kept_records_hold_nothing_the_garbage_collector_tracks(tmp_path):
+    """A service process keeps a record a cycle for its log; kept as objects, each full collection went over
+    all of them (34-37 ms for 60000: a real-time run's setpoints 63 ticks old once). Plain tuples of arrays,
+    floats and strings drop out of the collector's lists at its first pass; the log they make is whole."""
+    import gc
+
+    task = builtin_task("rectangle")
+    proc = ServiceProcess(ServeConfig(task=task, autostart=True, record=tmp_path))
+    cell = Cell(CellConfig(grasp=task.grasp, wall=task.wall))
+    publishers = [_Captured(), _Captured()]
+    for tick in range(30):
+        for arm in (0, 1):
+            proc.on_state(_state_message(cell, arm, tick), None)
+        assert proc.ready()
+        proc.cycle(publishers)
+    gc.collect()
+    assert len(proc.records) == 30 and not any(gc.is_tracked(r) for r in proc.records)
+    proc.write_record()
+    log = np.load(tmp_path / "service.npz")
+    assert log["grasp_measured"].shape == (30, 2, 6) and list(log["tick"]) == list(range(30))
