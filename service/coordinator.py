@@ -20,7 +20,7 @@ import numpy as np
 from models.box import BoxSpec
 from models.cell import Cell
 from models.so3 import inverse_transform
-from service.cycle_graph import CycleGraph
+from service.cycle_graph import LOGGED, CycleGraph
 from service.distributor import FrictionSpec, LoadDistributor
 from service.force_estimation import make_estimator
 from service.hic import HybridImpedanceController
@@ -58,6 +58,18 @@ CHANGEABLE = {
 section, the fields of it that may change (None: all of them). The rest is fixed for the task's life."""
 
 
+def _logged_slices() -> dict[str, slice]:
+    """Each part of the cycle graph's LOGGED output: its slice (the last runs to the end)."""
+    out, at = {}, 0
+    for name, size in LOGGED:
+        out[name] = slice(at, None if size is None else at + size)
+        at += 0 if size is None else size
+    return out
+
+
+_LOGGED = _logged_slices()
+
+
 class CycleRecord(NamedTuple):
     """What one cycle decided and measured, for logs (world frame, SI units). A tuple: a process that keeps one
     a cycle for its log keeps it as a plain tuple of its fields (`(*record,)`), which holds no object the
@@ -84,13 +96,13 @@ class CycleRecord(NamedTuple):
 
     object_position = property(lambda self: self.object_pose[:3, 3])
     object_rotation = property(lambda self: self.object_pose[:3, :3])
-    object_twist = property(lambda self: self.logged[0:6])
-    object_wrench = property(lambda self: self.logged[6:12])
-    env_estimate = property(lambda self: self.logged[12:18])
-    ref_position = property(lambda self: self.logged[18:21])
-    ref_rotation = property(lambda self: self.logged[21:30].reshape(3, 3))
-    env_command = property(lambda self: self.logged[30:36])
-    grasp_measured = property(lambda self: self.logged[36:].reshape(-1, 6))
+    object_twist = property(lambda self: self.logged[_LOGGED["object_twist"]])
+    object_wrench = property(lambda self: self.logged[_LOGGED["object_wrench"]])
+    env_estimate = property(lambda self: self.logged[_LOGGED["env_estimate"]])
+    ref_position = property(lambda self: self.logged[_LOGGED["ref_position"]])
+    ref_rotation = property(lambda self: self.logged[_LOGGED["ref_rotation"]].reshape(3, 3))
+    env_command = property(lambda self: self.logged[_LOGGED["env_command"]])
+    grasp_measured = property(lambda self: self.logged[_LOGGED["grasp_measured"]].reshape(-1, 6))
 
     def columns(self) -> dict:
         """The record as the run log's named columns (one row per cycle)."""
@@ -366,8 +378,8 @@ class CoordinationService:
         # each setpoint's message body (the graph's motion as it travels, then the wrench): a robot's graph
         # reads that body, in process as over the network
         n = self.n
-        bodies = out.setpoint_bodies.reshape(n, ARM_SETPOINT_WIRE_SIZE)  # fresh each cycle: ours to write
-        bodies[:, SETPOINT_WIRE_WRENCH] = wrenches  # the fast path's own where it held (2.4 us less than concatenate)
+        setpoint_bodies = out.setpoint_bodies.reshape(n, ARM_SETPOINT_WIRE_SIZE)  # fresh each cycle: ours to write
+        setpoint_bodies[:, SETPOINT_WIRE_WRENCH] = wrenches  # the fast path's where it held (2.4 us under concatenate)
         self.last_errors = (pos_err, rot_err, internal_err)
         sup.watch(elapsed, pos_err, rot_err, internal_err)
         record = CycleRecord(  # positional, in the fields' order: the cheapest call
@@ -375,4 +387,4 @@ class CoordinationService:
             result.status if result is not None else "error", result.iterations if result is not None else 0,
             result.solve_time_us if result is not None else 0.0, fallback)
         self.clock.advance(self.period)
-        return bodies, motion, wrenches, record
+        return setpoint_bodies, motion, wrenches, record

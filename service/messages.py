@@ -1,11 +1,14 @@
 """What crosses the service's boundary each cycle: arm states in, arm setpoints out (world frame, SI units).
 
-Each is also one vector (`vector()`, `from_vector()`): the layout the compiled graphs read. On the wire
-(service/protocol.py) poses travel as position and a unit quaternion [w, x, y, z]: `wire_body()` and
-`from_wire_body()` convert between the vector and the message's body in one compiled call each (the
-quaternion both ways, J^T's order), 2-3 us where the numpy conversion cost 27-29 us a message; the
-values equal models.so3's conversions (a -0.0 may come out as 0.0; the rotation to 4.4e-16). Named
-tuples, not frozen dataclasses: as immutable, and built in a quarter of the time (0.5 against 1.9 us).
+Each is also one vector (`vector()`, `from_vector()`: poses as 4x4 matrices, row by row) and its message
+body (`wire_body()`, `from_wire_body()`; service/protocol.py): poses as position and a unit quaternion
+[w, x, y, z], the layout the compiled graphs read (the service's cycle graph the states', a robot's command
+graph the setpoint's; each turns the quaternion in the graph). A value a graph made carries its body
+(`wire`); otherwise one compiled call converts (the quaternion both ways, J^T's order), 2-3 us where the
+numpy conversion cost 27-29 us a message; the values equal models.so3's conversions (a -0.0 may come out
+as 0.0; the rotation to 4.4e-16). Named tuples, not frozen dataclasses: as immutable, and built in a
+quarter of the time (0.5 against 1.9 us). A state or setpoint changed with `_replace` keeps its `wire`:
+give `wire=None` with the change, or the graphs read the old numbers.
 """
 
 from __future__ import annotations
@@ -53,7 +56,7 @@ class ArmState(NamedTuple):
                    packed[64:70], packed[70:76], packed, wire)
 
     def vector(self) -> np.ndarray:
-        """The state as one vector, as the service's cycle graph reads it: the pose row by row (16), twist,
+        """The state as one vector (what the fast path reads, called on its own): the pose row by row (16), twist,
         wrench, J^T column by column (36: J row by row), torque_low, torque_high."""
         if self.packed is not None:
             return self.packed
@@ -113,7 +116,7 @@ class ArmSetpoint(NamedTuple):
         return cls(packed[:16].reshape(4, 4), packed[16:22], packed[22:28], packed[28:34], packed)
 
     def vector(self) -> np.ndarray:
-        """The setpoint as one vector, as the robot controller's graph reads it: the pose row by row (16),
+        """The setpoint as one vector: the pose row by row (16),
         twist, acceleration, wrench."""
         if self.packed is not None:
             return self.packed

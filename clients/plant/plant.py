@@ -232,8 +232,9 @@ class Plant:
         return np.concatenate((self.truth_state_row() if state_row is None else state_row, np.ravel(torques)))
 
     def truth_state_row(self) -> np.ndarray:
-        """`truth_row` without its torques: for a caller that takes the state while it waits for them (the C
-        step gathers it as it steps: a plant there has no wall, whose force is the row's last number)."""
+        """`truth_row` without its torques: for a caller that takes the state while it waits for them. The C
+        step gathers it as it steps (a plant there has no wall, whose force is the row's last number): the
+        state as of the last step or reset, which is the state now unless `data` was changed by hand since."""
         if self._native is not None:
             return self._native.truth.copy()
         return np.concatenate((*self._truth_views, (self._wall_force,)))

@@ -75,8 +75,8 @@ class RobotController:
     def state_from(self, q: np.ndarray, dq: np.ndarray, wrench_sensor: np.ndarray) -> ArmState:
         """The same from this arm's own readings: q [rad], dq [rad/s], the wrist sensor's wrench [N; N m]."""
         out = self._update(np.concatenate((q, dq, wrench_sensor)))
-        # out is a fresh vector each cycle, so the state may hold views of it: the vector the service's graph
-        # reads whole, and the message's body
+        # out is a fresh vector each cycle, so the state may hold views of it: the state's vector, and its
+        # message body (what the service's cycle graph reads)
         return ArmState.from_vector(out[:ARM_STATE_SIZE], out[ARM_STATE_SIZE:_STATE_OUT])
 
     def state_body_from(self, readings: np.ndarray) -> np.ndarray:

@@ -103,7 +103,6 @@ def test_each_setpoint_carries_its_message_body():
     for setpoint in setpoints:
         converted = ArmSetpoint(setpoint.pose, setpoint.twist, setpoint.acceleration, setpoint.wrench).wire_body()
         np.testing.assert_allclose(setpoint.wire, converted, rtol=0.0, atol=1e-15)
-        np.testing.assert_array_equal(setpoint.wire[19:], setpoint.wrench)
 
 
 def test_a_cycle_on_message_bodies_is_the_cycle_on_states_and_makes_no_state_on_the_fast_path(monkeypatch):
@@ -126,21 +125,52 @@ def test_a_cycle_on_message_bodies_is_the_cycle_on_states_and_makes_no_state_on_
 
 
 def test_the_records_logged_parts_are_what_they_name():
-    """The record's log-only parts are views into one output of the cycle graph (LOGGED): each where its name says."""
-    from service.synthesizers import synthesize_motion
+    """The record's log-only parts are views into one output of the cycle graph (LOGGED): each where its name
+    says, against the blocks' numpy twins (the wall task, so that the environment command is not zero)."""
+    from service.synthesizers import synthesize_forces, synthesize_motion
 
-    service, states = _service()
+    service, states = _service(builtin_task("wall"))
     service.start(states, running=True)
-    states = [ArmState(s.pose, s.twist + 0.01 * k, s.wrench + k, s.torque_map, s.torque_low, s.torque_high)
-              for k, s in enumerate(states, start=1)]
+    for _ in range(150):  # into the squeeze: the environment command ramps up
+        service.cycle(states)
+    states = [ArmState(s.pose, s.twist + 0.01 * k, s.wrench + np.arange(6) * k, s.torque_map, s.torque_low,
+                       s.torque_high) for k, s in enumerate(states, start=1)]
     _, record = service.cycle(states)
     pose, twist = synthesize_motion([s.pose for s in states], service.box_T_grasps, [s.twist for s in states],
                                     service._grasp_T_boxes)
+    object_wrench = synthesize_forces(np.array([s.pose[:3, 3] for s in states]), pose[:3, 3],
+                                      np.array([s.wrench for s in states]))[0]
+    ramp = service.supervisor.ramp(service._elapsed)
     np.testing.assert_array_equal(record.grasp_measured, [s.wrench for s in states])
     np.testing.assert_allclose(record.object_twist, twist, atol=1e-12)
     np.testing.assert_allclose(record.object_position, pose[:3, 3], atol=1e-12)
-    np.testing.assert_allclose(record.ref_rotation @ record.ref_rotation.T, np.eye(3), atol=1e-12)
-    assert record.logged.size == 36 + 6 * len(states) and record.columns()["env_command"].shape == (6,)
+    np.testing.assert_allclose(record.object_wrench, object_wrench, atol=1e-10)
+    assert np.any(record.env_command != 0.0)
+    np.testing.assert_allclose(record.env_command, ramp * np.asarray(service.task.env_force), atol=1e-12)
+    np.testing.assert_allclose(record.ref_position, service.planner.reference(0.0).position, atol=1e-12)
+    np.testing.assert_allclose(record.ref_rotation, service.planner.rotation, atol=1e-12)
+    assert np.any(record.env_estimate != record.object_wrench)
+    assert record.logged.size == 36 + 6 * len(states)
+
+
+def test_a_cycle_on_bodies_equals_the_cycle_on_states_through_qps_and_a_stop():
+    """Off the fast path the service process's cycle reads ArmStates made from the bodies (StatesOfBodies):
+    the same setpoints as the in-process cycle through QPs (torque limits that bind) and a stop."""
+    on_states, states = _service()
+    on_bodies, _ = _service()
+    tight = [ArmState(s.pose, s.twist, s.wrench, s.torque_map, -np.full(6, 4.0), np.full(6, 4.0)) for s in states]
+    for service in (on_states, on_bodies):
+        service.start(tight, running=True)
+    for k in range(120):
+        if k == 60:
+            for service in (on_states, on_bodies):
+                service.command("stop")
+        setpoints, record = on_states.cycle(tight)
+        sent, record_of_bodies = on_bodies.cycle_bodies([s.wire_body() for s in tight])
+        np.testing.assert_allclose(sent, np.array([sp.wire for sp in setpoints]), rtol=0.0, atol=1e-12)
+        assert record_of_bodies.qp_status == record.qp_status and record_of_bodies.mode == record.mode
+    solved = on_bodies.distributor.counters
+    assert solved.solves - solved.fast > 0 and on_bodies.supervisor.stop_reason is not None
 
 
 def test_states_of_bodies_are_made_when_first_read():
