@@ -13,14 +13,13 @@ import operator
 from collections.abc import Sequence
 from itertools import repeat
 from typing import NamedTuple
-from dataclasses import dataclass
 
 import numpy as np
 
 from models.box import BoxSpec
 from models.cell import Cell
 from models.so3 import inverse_transform
-from service.cycle_graph import LOGGED, CycleGraph
+from service.cycle_graph import LOGGED_SLICES, CycleGraph
 from service.distributor import FrictionSpec, LoadDistributor
 from service.force_estimation import make_estimator
 from service.hic import HybridImpedanceController
@@ -58,18 +57,6 @@ CHANGEABLE = {
 section, the fields of it that may change (None: all of them). The rest is fixed for the task's life."""
 
 
-def _logged_slices() -> dict[str, slice]:
-    """Each part of the cycle graph's LOGGED output: its slice (the last runs to the end)."""
-    out, at = {}, 0
-    for name, size in LOGGED:
-        out[name] = slice(at, None if size is None else at + size)
-        at += 0 if size is None else size
-    return out
-
-
-_LOGGED = _logged_slices()
-
-
 class CycleRecord(NamedTuple):
     """What one cycle decided and measured, for logs (world frame, SI units). A tuple: a process that keeps one
     a cycle for its log keeps it as a plain tuple of its fields (`(*record,)`), which holds no object the
@@ -96,13 +83,13 @@ class CycleRecord(NamedTuple):
 
     object_position = property(lambda self: self.object_pose[:3, 3])
     object_rotation = property(lambda self: self.object_pose[:3, :3])
-    object_twist = property(lambda self: self.logged[_LOGGED["object_twist"]])
-    object_wrench = property(lambda self: self.logged[_LOGGED["object_wrench"]])
-    env_estimate = property(lambda self: self.logged[_LOGGED["env_estimate"]])
-    ref_position = property(lambda self: self.logged[_LOGGED["ref_position"]])
-    ref_rotation = property(lambda self: self.logged[_LOGGED["ref_rotation"]].reshape(3, 3))
-    env_command = property(lambda self: self.logged[_LOGGED["env_command"]])
-    grasp_measured = property(lambda self: self.logged[_LOGGED["grasp_measured"]].reshape(-1, 6))
+    object_twist = property(lambda self: self.logged[LOGGED_SLICES["object_twist"]])
+    object_wrench = property(lambda self: self.logged[LOGGED_SLICES["object_wrench"]])
+    env_estimate = property(lambda self: self.logged[LOGGED_SLICES["env_estimate"]])
+    ref_position = property(lambda self: self.logged[LOGGED_SLICES["ref_position"]])
+    ref_rotation = property(lambda self: self.logged[LOGGED_SLICES["ref_rotation"]].reshape(3, 3))
+    env_command = property(lambda self: self.logged[LOGGED_SLICES["env_command"]])
+    grasp_measured = property(lambda self: self.logged[LOGGED_SLICES["grasp_measured"]].reshape(-1, 6))
 
     def columns(self) -> dict:
         """The record as the run log's named columns (one row per cycle)."""

@@ -67,6 +67,18 @@ LOGGED = (("object_twist", 6), ("object_wrench", 6), ("env_estimate", 6), ("ref_
 reference position and rotation (row by row), the environment command, and the arms' measured grasp wrenches
 as they came (n x 6 row by row, to the end)."""
 
+
+def _logged_slices() -> dict[str, slice]:
+    out, at = {}, 0
+    for name, size in LOGGED:
+        out[name] = slice(at, None if size is None else at + size)
+        at += size or 0
+    return out
+
+
+LOGGED_SLICES = _logged_slices()
+"""Each part of the "logged" output: its slice (the last runs to the end)."""
+
 SCALAR_OUTPUTS = ("fits", "hic_residual", "internal_residual", "position_error", "orientation_error",
                   "internal_error", "squeeze")
 """The "scalars" output, in order: the fast path's verdict (0 or 1) and residuals [N, N m], the errors the

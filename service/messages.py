@@ -20,6 +20,7 @@ from typing import NamedTuple
 import casadi as ca
 import numpy as np
 
+from service.protocol import Kind, field_slice, message_floats
 from service.symbolic import (SX, Compiled, native, pose_sx, quaternion_sx, rotation_from_quaternion_sx, rows_flat,
                               rows_matrix)
 
@@ -111,9 +112,10 @@ class ArmSetpoint(NamedTuple):
     wire: np.ndarray | None = None
 
     @classmethod
-    def from_vector(cls, packed: np.ndarray) -> "ArmSetpoint":
-        """The setpoint whose fields are views of `packed` (ARM_SETPOINT_SIZE numbers in `vector()`'s layout)."""
-        return cls(packed[:16].reshape(4, 4), packed[16:22], packed[22:28], packed[28:34], packed)
+    def from_vector(cls, packed: np.ndarray, wire: np.ndarray | None = None) -> "ArmSetpoint":
+        """The setpoint whose fields are views of `packed` (ARM_SETPOINT_SIZE numbers in `vector()`'s layout);
+        wire: its message body, if the caller has it."""
+        return cls(packed[:16].reshape(4, 4), packed[16:22], packed[22:28], packed[28:34], packed, wire)
 
     def vector(self) -> np.ndarray:
         """The setpoint as one vector: the pose row by row (16),
@@ -131,16 +133,15 @@ class ArmSetpoint(NamedTuple):
     @classmethod
     def from_wire_body(cls, body: np.ndarray) -> "ArmSetpoint":
         """The setpoint of an ARM_SETPOINT message's body (Message.body), which it keeps as `wire`."""
-        packed = _codec("setpoint_from_wire")(body)
-        return cls(packed[:16].reshape(4, 4), packed[16:22], packed[22:28], packed[28:34], packed, body)
+        return cls.from_vector(_codec("setpoint_from_wire")(body), body)
 
 
 ARM_SETPOINT_SIZE = 34
 """Numbers in `ArmSetpoint.vector()`."""
-ARM_STATE_WIRE_SIZE = 67
-ARM_SETPOINT_WIRE_SIZE = 25
+ARM_STATE_WIRE_SIZE = message_floats(Kind.ARM_STATE)
+ARM_SETPOINT_WIRE_SIZE = message_floats(Kind.ARM_SETPOINT)
 """Numbers in the ARM_STATE and ARM_SETPOINT messages' bodies (service/protocol.py FIELDS)."""
-SETPOINT_WIRE_WRENCH = slice(19, 25)
+SETPOINT_WIRE_WRENCH = field_slice(Kind.ARM_SETPOINT, "wrench")
 """The grasp wrench F_Ci^d in an ARM_SETPOINT body."""
 
 

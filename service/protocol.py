@@ -96,6 +96,14 @@ def message_floats(kind: Kind) -> int:
     return _FLOATS[kind]
 
 
+def field_slice(kind: Kind, name: str) -> slice:
+    """Where field `name` lies in the body of an arm kind (its floats, FIELDS order)."""
+    for field, at, n in _LAYOUT[kind]:
+        if field == name:
+            return slice(at, at + n)
+    raise ValueError(f"{Kind(kind).name} has no field {name!r}")
+
+
 _SIZE = {kind: HEADER.size + body_size(kind) for kind in Kind}
 _KINDS = {kind.value: kind for kind in Kind}
 _LAYOUT: dict[Kind, tuple[tuple[str, int, int], ...]] = {}

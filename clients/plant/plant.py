@@ -133,7 +133,7 @@ class Plant:
         self.tick = 0
         self._wall_force = 0.0
         if self._native is not None:  # the C step gathers it after each step; here, before the first
-            self._native.truth[:] = np.concatenate((*self._truth_views, (0.0,)))
+            self._native.truth[:] = self._gathered_truth()
         self.sensors.reset()
         return self._read()
 
@@ -237,6 +237,9 @@ class Plant:
         state as of the last step or reset, which is the state now unless `data` was changed by hand since."""
         if self._native is not None:
             return self._native.truth.copy()
+        return self._gathered_truth()
+
+    def _gathered_truth(self) -> np.ndarray:
         return np.concatenate((*self._truth_views, (self._wall_force,)))
 
     def _views_for_truth(self) -> tuple[np.ndarray, ...]:
