@@ -33,6 +33,11 @@ from service.transport import (
 STATUS_EVERY = 50
 """Cycles between two status messages (and at every phase change)."""
 
+LINKS_TIMEOUT = 5.0
+"""[s] at most that a starting service waits for its named peers' links before it asks who owns the cell."""
+ASK_TIMEOUT = 0.5
+"""[s] at least that it waits for the answer."""
+
 PENDING_TICKS = 64
 """States kept per arm for ticks not cycled on yet (real time: one arm's may arrive before the other's)."""
 
@@ -263,14 +268,18 @@ def check_owner(session, cell: str, links: int, timeout: float) -> None:
     cell running on two cores: a second service's links came up 0.5 s after its session opened, and it went
     on to drive the cell). So the answer waits, at most `timeout` [s], for a service's token to show or for
     the session to be linked to its `links` peers, then asks those peers. With no links to wait for (peers
-    found by scouting) it watches for the whole timeout: a service starts that much later.
+    found by scouting) it watches for the whole timeout: a service starts that much later. With links, it
+    waits for them up to LINKS_TIMEOUT (it goes on as soon as they are up), and the question gets at least
+    ASK_TIMEOUT. The old bounds (1 s for both, the question at least 50 ms) are the likely way a second
+    service on a loaded machine went on to serve the cell: the owner test timed out waiting for it to be
+    refused, in one of this session's full test runs (and probably in one earlier failure not captured).
     """
     presence = Presence(session, cell)
     try:
-        deadline = time.monotonic() + timeout
+        deadline = time.monotonic() + (max(timeout, LINKS_TIMEOUT) if links else timeout)
         while not (owned := "service" in presence.alive):
             if links and linked_peers(session) >= links:
-                left = max(0.05, deadline - time.monotonic())
+                left = max(ASK_TIMEOUT, deadline - time.monotonic())
                 owned = any(r.ok is not None for r in session.liveliness().get(alive_key(cell, "service"), timeout=left))
                 break
             if time.monotonic() >= deadline:
