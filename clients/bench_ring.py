@@ -4,7 +4,8 @@ Per cycle, as in the real loop: the plant publishes one sensor frame per
 arm; each robot answers with its arm state; the service, once it has every
 state, publishes one setpoint per arm; each robot answers with torques; the
 plant, once it has every arm's torques, starts the next cycle. Same keys
-(under another cell), same sizes, the same Inbox and publishers (the robots
+(under another cell), same sizes, the send-time attachment on the same ticks
+(transport.send_stamp), the same Inbox and publishers (the robots
 answering on Zenoh's thread, as the robot controllers do); payloads are
 zeros, nothing is encoded, decoded or computed. With LAG 1 (the pipelined
 mode's pattern) each robot answers frame k with torques once it has the
@@ -23,7 +24,7 @@ import time
 from pathlib import Path
 
 from service.protocol import Kind, key, message_size
-from service.transport import Endpoints, Inbox, Presence, open_session, wait_for_subscribers
+from service.transport import Endpoints, Inbox, Presence, open_session, send_stamp, wait_for_subscribers
 
 ARMS = ("sv3x", "up6")
 
@@ -50,13 +51,13 @@ def ring_process(role: str, cell: str, cycles: int, out: Path, endpoints: Endpoi
                 frames = counts["frames"]
                 if counts["answered"] < frames and counts["setpoints"] >= max(frames - lag, 1):
                     counts["answered"] = frames
-                    torque.put(payload[Kind.TORQUE_COMMAND])
+                    torque.put(payload[Kind.TORQUE_COMMAND], attachment=send_stamp(frames - 1))
 
             def on_frame(_payload, _sent):
                 heard[0] = time.monotonic()
                 counts["frames"] += 1
                 answer_if_due()
-                state.put(payload[Kind.ARM_STATE])
+                state.put(payload[Kind.ARM_STATE], attachment=send_stamp(counts["frames"] - 1))
 
             def on_setpoint(_payload, _sent):
                 counts["setpoints"] += 1
@@ -74,9 +75,9 @@ def ring_process(role: str, cell: str, cycles: int, out: Path, endpoints: Endpoi
                 presence.wait_for(["service", *(f"robot/{a}" for a in ARMS)], 60.0, never)
                 wait_for_subscribers(pubs, 60.0, never)
                 start = time.perf_counter()
-                for _ in range(cycles):
+                for tick in range(cycles):
                     for p in pubs:
-                        p.put(payload[Kind.SENSOR_FRAME])
+                        p.put(payload[Kind.SENSOR_FRAME], attachment=send_stamp(tick))
                     for _ in ARMS:
                         inbox.get(timeout=10.0)
                 wall = time.perf_counter() - start
@@ -88,7 +89,7 @@ def ring_process(role: str, cell: str, cycles: int, out: Path, endpoints: Endpoi
                     if item is not None and item[0] == "error":
                         raise item[1]
                 return
-            first = True
+            first, tick = True, 0
             while True:
                 item = inbox.get(timeout=120.0 if first else 5.0)  # the plant may start last, on a loaded machine
                 first = False
@@ -98,7 +99,8 @@ def ring_process(role: str, cell: str, cycles: int, out: Path, endpoints: Endpoi
                 if second is None:
                     return
                 for p in pubs:
-                    p.put(payload[Kind.ARM_SETPOINT])
+                    p.put(payload[Kind.ARM_SETPOINT], attachment=send_stamp(tick))
+                tick += 1
         finally:
             inbox.close()
             token.undeclare()

@@ -27,7 +27,7 @@ from service.protocol import CellMode, Decoder, Kind, encode, encode_body, key, 
 from service.run_log import RunLog
 from service.task import REALTIME_INTERNAL_KI, TaskConfig, task_for_mode
 from service.transport import (
-    Endpoints, Inbox, LoopMeter, freeze_startup_objects, Presence, TransportError, latency_stats, alive_key, linked_peers, open_session, recent_samples, reply_json, send_time, stop_on_signals,
+    Endpoints, Inbox, LoopMeter, freeze_startup_objects, Presence, TransportError, latency_stats, alive_key, linked_peers, open_session, recent_samples, reply_json, send_stamp, stop_on_signals,
 )
 
 STATUS_EVERY = 50
@@ -149,7 +149,7 @@ class ServiceProcess:
         setpoints, record = service.cycle_bodies(bodies, ticks)
         for k in live:
             publishers[k].put(encode_body(Kind.ARM_SETPOINT, tick, t, k, setpoints[k]),
-                              attachment=send_time())
+                              attachment=send_stamp(tick))
         self.cycles += 1
         self.last_record = record
         if self.config.record is not None:  # kept whole: the columns are made once, at exit (9 us a cycle here)

@@ -224,14 +224,22 @@ def realtime_priority(priority: int | None) -> None:
 
 
 def _send_ns(sample: zenoh.Sample) -> int | None:
-    """The send time a sample's attachment carries (send_time), or None."""
+    """The send time a sample's attachment carries (send_stamp), or None."""
     attachment = sample.attachment
     return SEND_TIME.unpack(attachment.to_bytes())[0] if attachment is not None else None
 
 
-def send_time() -> bytes:
-    """The attachment stamping a message with now (CLOCK_MONOTONIC [ns])."""
-    return SEND_TIME.pack(time.monotonic_ns())
+STAMP_EVERY = 8
+"""Ticks between two stamped ticks: the control messages of ticks k with k % STAMP_EVERY == 0 carry their send
+time (send_stamp), the others none. Per-hop latency is then a sample of one tick in 8 (7500 per hop in a
+60 s real-time run); stamping every message cost the cell 2-3 % of its CPU a cycle and the bare ring 6-14 %
+of its rate (measured, pipelined)."""
+
+
+def send_stamp(tick: int) -> bytes | None:
+    """The attachment of a control message of plant tick `tick`: now (CLOCK_MONOTONIC [ns]) on every
+    STAMP_EVERY-th tick, else None (no attachment)."""
+    return SEND_TIME.pack(time.monotonic_ns()) if tick % STAMP_EVERY == 0 else None
 
 
 def alive_key(cell: str, role: str) -> str:

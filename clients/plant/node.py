@@ -26,7 +26,7 @@ from service.protocol import CellMode, Decoder, Kind, encode_body, key, message_
 from service.run_log import RunLog
 from service.task import TaskConfig
 from service.transport import (
-    Endpoints, Inbox, LoopMeter, freeze_startup_objects, Presence, alive_key, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_time,
+    Endpoints, Inbox, LoopMeter, freeze_startup_objects, Presence, alive_key, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_stamp,
     stop_on_signals, wait_for_subscribers,
 )
 
@@ -80,7 +80,7 @@ class PlantProcess:
         bodies[:, :-1] = f.readings
         bodies[:, -1] = f.contact_force
         for k, pub in enumerate(publishers):
-            pub.put(encode_body(Kind.SENSOR_FRAME, f.tick, f.time, k, bodies[k]), attachment=send_time())
+            pub.put(encode_body(Kind.SENSOR_FRAME, f.tick, f.time, k, bodies[k]), attachment=send_stamp(f.tick))
         if self.config.record is not None:  # the true state now, while the arms compute (12 us off the loop)
             self._truth = self.plant.truth_state_row()
 

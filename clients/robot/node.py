@@ -31,7 +31,7 @@ from service.messages import SETPOINT_WIRE_WRENCH, ArmSetpoint, prepare_wire_cod
 from service.protocol import SETPOINT_LAG, CellMode, Decoder, Kind, encode_body, key, query_key
 from service.task import TaskConfig
 from service.transport import (
-    Endpoints, Inbox, LoopMeter, freeze_startup_objects, alive_key, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_time, stop_on_signals,
+    Endpoints, Inbox, LoopMeter, freeze_startup_objects, alive_key, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_stamp, stop_on_signals,
     subscribed,
 )
 
@@ -196,7 +196,7 @@ def main(config: RobotNodeConfig) -> int:
         torque_pub = session.declare_publisher(key(cell, Kind.TORQUE_COMMAND, arm), express=True)
 
         def send_torques(torques: np.ndarray) -> None:
-            torque_pub.put(encode_body(Kind.TORQUE_COMMAND, proc.tick, proc.time, k, torques), attachment=send_time())
+            torque_pub.put(encode_body(Kind.TORQUE_COMMAND, proc.tick, proc.time, k, torques), attachment=send_stamp(proc.tick))
 
         def on_sensors(payload: bytes, sent: int | None) -> None:
             state, torques = proc.on_sensors(payload, sent)
@@ -204,7 +204,7 @@ def main(config: RobotNodeConfig) -> int:
                 send_torques(torques)
             if state is not None:
                 state_pub.put(encode_body(Kind.ARM_STATE, proc.tick, proc.time, k, state),
-                              attachment=send_time())
+                              attachment=send_stamp(proc.tick))
 
         def on_setpoint(payload: bytes, sent: int | None) -> None:
             torques = proc.on_setpoint(payload, sent)

@@ -18,7 +18,7 @@ from clients.report import summarize
 from clients.runner import InProcessCell, plant_config_for
 from service.protocol import SETPOINT_LAG
 from service.task import Phases, RectanglePath, TaskConfig, builtin_task, task_for_mode
-from service.transport import query
+from service.transport import STAMP_EVERY, query
 
 pytestmark = pytest.mark.multiprocess
 
@@ -67,6 +67,9 @@ def _compare_with_in_process(task: TaskConfig, folder: Path, mode: str = "lockst
         robot = json.loads((folder / f"robot-{arm}.json").read_text())
         assert robot["late_setpoints"] == 0, arm
         assert robot["hold_tick"] is None or robot["hold_tick"] >= distributed.cycles - 1, (arm, robot["hold_reason"])
+        # latency from the stamped ticks only (every STAMP_EVERY-th): frames of ticks 0..tick, setpoints of the cycles
+        assert robot["sensor_latency_us"]["count"] == robot["tick"] // STAMP_EVERY + 1, arm
+        assert robot["setpoint_latency_us"]["count"] == -(-distributed.cycles // STAMP_EVERY), arm
     task = task_for_mode(task, mode)[0]
     local = InProcessCell(task, plant_config_for(task), setpoint_delay=SETPOINT_LAG[mode]).run()
     assert distributed.cycles == local.cycles

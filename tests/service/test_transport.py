@@ -244,3 +244,17 @@ def test_waiting_for_subscribers_and_queryables_waits_until_one_is_there():
         assert wait_for_queryable(session, "tandem/test/matching/query", 5.0)
         for entity in (publisher, subscriber, queryable):
             entity.undeclare()
+
+
+def test_only_every_stamp_every_th_tick_carries_its_send_time():
+    import struct
+    import time
+
+    from service.transport import STAMP_EVERY, send_stamp
+
+    before = time.monotonic_ns()
+    stamped = [send_stamp(tick) for tick in range(3 * STAMP_EVERY + 1)]
+    after = time.monotonic_ns()
+    assert [t for t, s in enumerate(stamped) if s is not None] == [0, STAMP_EVERY, 2 * STAMP_EVERY, 3 * STAMP_EVERY]
+    for s in filter(None, stamped):
+        assert before <= struct.unpack("<q", s)[0] <= after
