@@ -85,7 +85,6 @@ def node_work(task: TaskConfig = SHORT) -> dict:
     from clients.plant.node import PlantNodeConfig, PlantProcess
     from clients.robot.node import RobotNodeConfig, RobotProcess
     from service.node import ServeConfig, ServiceProcess
-    from service.protocol import Kind, encode_body
 
     with tempfile.TemporaryDirectory() as folder:
         plant = PlantProcess(PlantNodeConfig(task=task, record=Path(folder)))
@@ -102,7 +101,7 @@ def node_work(task: TaskConfig = SHORT) -> dict:
             for k, robot in enumerate(robots):
                 a = clock()
                 state, _ = robot.on_sensors(frames[k].sent.pop(), None)
-                states.append(encode_body(Kind.ARM_STATE, robot.tick, robot.time, k, state))
+                states.append(state)
                 t_robot.append(clock() - a)
             a = clock()
             for message in states:
@@ -115,8 +114,7 @@ def node_work(task: TaskConfig = SHORT) -> dict:
                 break
             for k, robot in enumerate(robots):
                 a = clock()
-                tau = robot.on_setpoint(setpoints[k].sent.pop(), None)
-                torques.append(encode_body(Kind.TORQUE_COMMAND, robot.tick, robot.time, k, tau))
+                torques.append(robot.on_setpoint(setpoints[k].sent.pop(), None))
                 t_robot[k] += clock() - a
             a = clock()
             for message in torques:

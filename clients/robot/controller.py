@@ -53,6 +53,8 @@ class RobotController:
         self._velocity_gain = 1.0 - np.exp(-2.0 * np.pi * velocity_cutoff * period) if velocity_cutoff > 0.0 else 1.0
         self._dq: np.ndarray | None = None  # the filtered joint velocities [rad/s]
         self._twist = np.zeros(6)  # the grasp frame's, from the last state
+        self.state_function: ca.Function | None = None  # the state graph from the raw readings (Pinocchio in it)
+        self.command_function: ca.Function | None = None  # (clients/robot/native_frames.py compiles both as one)
         self._command = self._compile_command()
         # Pinocchio's terms inside the state graph (clients/robot/pinocchio_graph.py) where they can be built:
         # the whole state is then one compiled call; else Pinocchio is called from Python first
@@ -128,8 +130,9 @@ class RobotController:
         filtered = previous + self._velocity_gain * (dq - previous)
         terms = terms_of(q, filtered)
         state = ca.vertcat(*self.state_sx(terms, filtered, sensor, motion))
-        return Compiled(native(ca.Function(f"robot_state_pinocchio_{self.model.spec.name}", [packed],
-                                           [ca.vertcat(state, state_wire_sx(state), filtered, terms)])))
+        self.state_function = ca.Function(f"robot_state_pinocchio_{self.model.spec.name}", [packed],
+                                          [ca.vertcat(state, state_wire_sx(state), filtered, terms)])
+        return Compiled(native(self.state_function))
 
     def command_sx(self, setpoint_pose, setpoint_twist, setpoint_acc, setpoint_wrench, pose, twist, jacobian, jdot_dq,
                    mass_matrix, bias, integral) -> tuple:
@@ -163,7 +166,8 @@ class RobotController:
         outs = self.command_sx(pose_sx(sp_pose), sp_twist, sp_acc, sp_wrench, pose_sx(terms[TERMS["pose"]]), twist,
                                rows_matrix(terms[TERMS["jacobian"]], 6, 6), terms[TERMS["jdot_dq"]],
                                rows_matrix(terms[TERMS["mass_matrix"]], 6, 6), terms[TERMS["bias"]], integral)
-        return Compiled(native(ca.Function(f"robot_command_{self.model.spec.name}", [packed], [ca.vertcat(*outs)])))
+        self.command_function = ca.Function(f"robot_command_{self.model.spec.name}", [packed], [ca.vertcat(*outs)])
+        return Compiled(native(self.command_function))
 
     def command(self, setpoint: ArmSetpoint) -> np.ndarray:
         """Joint torques for this cycle from eqs. (14)-(15); the model was updated by state()."""

@@ -25,10 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
+from clients.robot.native_frames import OTHER_ARM, OUT_NONFINITE, REFUSED, SATURATED, NativeFrames
 from clients.runner import build_robot
 from models.cell import Cell, CellConfig
 from service.messages import SETPOINT_WIRE_WRENCH, ArmSetpoint, prepare_wire_codecs
-from service.protocol import SETPOINT_LAG, CellMode, Decoder, Kind, encode_body, key, query_key
+from service.protocol import SETPOINT_LAG, CellMode, Decoder, Kind, ProtocolError, encode_body, key, query_key
 from service.task import TaskConfig
 from service.transport import (
     Endpoints, Inbox, LoopMeter, freeze_startup_objects, alive_key, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_stamp, stop_on_signals,
@@ -54,10 +55,39 @@ class RobotNodeConfig:
     rt_priority: int | None = None  # SCHED_FIFO priority of the process (realtime_priority), None: ordinary
 
 
-class RobotProcess:
-    """The controller and its bookkeeping between messages."""
+def _taken(decoder: Decoder, code: int, sending: str) -> bool:
+    """Whether the C path took a message (code 0), counting a refusal where the decoder would; a valid
+    message of another arm is neither; a state or torque that is not a number raises, as encode_body does."""
+    if code == 0:
+        decoder.accepted += 1
+        return True
+    if code in REFUSED:
+        decoder.refused[REFUSED[code]] += 1
+        return False
+    if code == OTHER_ARM:
+        decoder.accepted += 1
+        return False
+    if code == OUT_NONFINITE:  # the message was good: what the controller made of it is not
+        decoder.accepted += 1
+        raise ProtocolError(f"{sending}: every number must be finite")
+    raise ProtocolError(f"the controller's compiled graph failed (code {code})")
 
-    def __init__(self, config: RobotNodeConfig):
+
+def _setpoint_body(setpoint: np.ndarray | bytes) -> np.ndarray:
+    """A kept setpoint's message body (RobotProcess.setpoint_form's inverse)."""
+    if isinstance(setpoint, np.ndarray):
+        return setpoint
+    return Decoder(Kind.ARM_SETPOINT).decode(setpoint).body
+
+
+class RobotProcess:
+    """The controller and its bookkeeping between messages: what comes in as message bytes, what goes out too.
+
+    native: the frames, setpoints and torques through the controller's C path (NativeFrames) where it
+    builds, else (and with native False) through the Python codec and the compiled graphs: same bytes.
+    """
+
+    def __init__(self, config: RobotNodeConfig, native: bool = True):
         cell = Cell(CellConfig(grasp=config.task.grasp, wall=config.task.wall))
         names = [s.name for s in cell.specs]
         if config.arm not in names:
@@ -68,37 +98,57 @@ class RobotProcess:
         self.sensors = Decoder(Kind.SENSOR_FRAME)
         self.setpoints = Decoder(Kind.ARM_SETPOINT)
         prepare_wire_codecs()  # before the cell can see this process: the first cycle must not wait for a compiler
+        self.native = NativeFrames.build(self.controller, self.index) if native else None
         self.tick = -1  # of the last sensor frame
         self.time = 0.0
         self.answered = -1  # the tick of the last torques sent
         self.silent_since: float | None = None  # wall time since which a setpoint is awaited
-        self.hold: ArmSetpoint | None = None  # its message body computed once (`wire`): the frames' answers read it
+        self.hold: ArmSetpoint | None = None
         self.hold_reason: str | None = None
         self.hold_tick: int | None = None  # the frame on which the hold began
-        self.last_wrench = np.zeros(6)
+        self._hold_setpoint = None  # the hold as _answer takes it (setpoint_form)
+        self._last_setpoint = None  # the last one answered with: its grasp wrench is the one a hold keeps
         self.late = 0
         self.commands = 0
         self.lag = SETPOINT_LAG.get(config.mode, 0)  # [ticks] the setpoint a frame's torques apply: tick - lag
-        self.setpoint: np.ndarray | None = None  # (its message body) realtime: the newest; pipelined: the newest, for the next frame
+        # (in setpoint_form) realtime: the newest; pipelined: the newest, for the next frame
+        self.setpoint: np.ndarray | bytes | None = None
         self.setpoint_tick = -1
         self.setpoint_age = recent_samples()  # realtime: ticks between a setpoint and the frame it is applied to
         self.sensor_latency_us = recent_samples()  # plant -> this controller [us]
         self.setpoint_latency_us = recent_samples()  # service -> this controller [us]
         self.meter = LoopMeter()
 
-    def on_sensors(self, payload: bytes, sent_ns: int | None):
-        """The arm state's message body to publish and the torques to send at once (or None), or (None, None)
-        if refused."""
-        msg = self.sensors.decode(payload)
-        if msg is None or msg.arm != self.index:
-            return None, None
+    def setpoint_form(self, body: np.ndarray) -> np.ndarray | bytes:
+        """A setpoint's message body as this process keeps setpoints: the body itself, or (the C path) its
+        whole message."""
+        if self.native is None:
+            return body
+        return encode_body(Kind.ARM_SETPOINT, 0, 0.0, self.index, body)
+
+    def on_sensors(self, payload: bytes, sent_ns: int | None) -> tuple[bytes | None, bytes | None]:
+        """The arm state's message to publish and the torques' message to send at once (or None), or
+        (None, None) if refused or another arm's."""
+        native = self.native
+        if native is None:
+            msg = self.sensors.decode(payload)
+            if msg is None or msg.arm != self.index:
+                return None, None
+            self.tick, self.time = msg.sequence, msg.sim_time
+            # the frame's body begins with q, dq, wrench_sensor (protocol FIELDS)
+            state = encode_body(Kind.ARM_STATE, self.tick, self.time, self.index,
+                                self.controller.state_body_from(msg.body[:18]))
+        else:
+            code = native.frame(payload)
+            if code == 0 or code == OUT_NONFINITE:  # the frame taken (as the Python path takes it before encoding)
+                self.tick, self.time = native.tick, native.time
+            if not _taken(self.sensors, code, "ARM_STATE"):
+                return None, None
+            state = native.state_message
         if sent_ns is not None:
             self.sensor_latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
-        body = msg.body  # q, dq, wrench_sensor, contact_force (protocol FIELDS)
-        self.tick, self.time = msg.sequence, msg.sim_time
-        state = self.controller.state_body_from(body[:18])
         if self.hold is not None:
-            return state, self._answer(self.hold.wire)
+            return state, self._answer(self._hold_setpoint)
         if self.config.mode == "realtime" and self.setpoint is not None:
             self.setpoint_age.append(self.tick - self.setpoint_tick)
             return state, self._answer(self.setpoint)
@@ -109,26 +159,34 @@ class RobotProcess:
             self.silent_since = time.monotonic()
         return state, None
 
-    def on_setpoint(self, payload: bytes, sent_ns: int | None):
-        """Torques to send for a setpoint, or None (refused, holding, no frame yet, the frame answered, or,
-        pipelined, kept for the next frame)."""
-        msg = self.setpoints.decode(payload)
-        if msg is None or msg.arm != self.index or self.hold is not None or self.tick < 0:
+    def on_setpoint(self, payload: bytes, sent_ns: int | None) -> bytes | None:
+        """The torques' message to send for a setpoint, or None (refused, holding, no frame yet, the frame
+        answered, or, pipelined, kept for the next frame)."""
+        native = self.native
+        if native is None:
+            msg = self.setpoints.decode(payload)
+            if msg is None or msg.arm != self.index:
+                return None
+            sequence, setpoint = msg.sequence, msg.body  # read as it came: the command graph reads the body
+        else:
+            if not _taken(self.setpoints, native.setpoint(payload), "ARM_SETPOINT"):
+                return None
+            sequence, setpoint = native.sequence, payload
+        if self.hold is not None or self.tick < 0:
             return None
         if sent_ns is not None:
             self.setpoint_latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
-        if msg.sequence < self.setpoint_tick:
+        if sequence < self.setpoint_tick:
             return None  # older than the one kept (each publisher's order is kept: not expected)
-        if msg.sequence < self.tick - self.lag:
+        if sequence < self.tick - self.lag:
             self.late += 1  # real time: the setpoint of an older tick, applied to the newest state
-        setpoint = msg.body  # read as it came: the controller's graph reads the message's body
         if self.config.mode == "realtime":
-            self.setpoint, self.setpoint_tick = setpoint, msg.sequence
+            self.setpoint, self.setpoint_tick = setpoint, sequence
             self.silent_since = time.monotonic()  # the safe hold counts from the newest setpoint
             return self._answer(setpoint) if self.answered < self.tick else None
         if self.lag:
-            self.setpoint, self.setpoint_tick = setpoint, msg.sequence
-            if msg.sequence != self._due_tick() or self.answered >= self.tick:
+            self.setpoint, self.setpoint_tick = setpoint, sequence
+            if sequence != self._due_tick() or self.answered >= self.tick:
                 return None  # for the next frame
         self.silent_since = None
         return self._answer(setpoint)
@@ -137,25 +195,39 @@ class RobotProcess:
         """The tick whose setpoint the current frame's torques apply (pipelined: the one before; tick 0: its own)."""
         return max(self.tick - self.lag, 0)
 
-    def _answer(self, setpoint: np.ndarray) -> np.ndarray:
-        """Torques for the current frame from a setpoint's message body (eqs. 14-15); its grasp wrench is the
-        one a hold keeps."""
+    def _answer(self, setpoint: np.ndarray | bytes) -> bytes:
+        """The torques' message for the current frame from a setpoint (setpoint_form), eqs. (14)-(15)."""
         self.answered = self.tick
-        self.last_wrench = setpoint[SETPOINT_WIRE_WRENCH]
+        self._last_setpoint = setpoint
         self.commands += 1
         self.meter.tick()
-        return self.controller.command_wire(setpoint)
+        native = self.native
+        if native is None:
+            return encode_body(Kind.TORQUE_COMMAND, self.tick, self.time, self.index,
+                               self.controller.command_wire(setpoint))
+        code = native.command(setpoint)
+        if code == SATURATED:
+            self.controller.saturated += 1
+        elif code:
+            raise ProtocolError("TORQUE_COMMAND: every number must be finite" if code == OUT_NONFINITE
+                                else f"the command's compiled graph failed (code {code})")
+        return native.torque_message
 
-    def start_hold(self, reason: str) -> np.ndarray | None:
-        """Enter the safe hold at the current pose; torques for the current frame if it is unanswered."""
+    def start_hold(self, reason: str) -> bytes | None:
+        """Enter the safe hold at the current pose, keeping the last commanded grasp wrench; the torques'
+        message for the current frame if it is unanswered."""
         if self.hold is None:
             arm = self.controller.model
-            hold = ArmSetpoint(arm.pose.copy(), np.zeros(6), np.zeros(6), self.last_wrench.copy())
+            last = self._last_setpoint
+            wrench = (np.zeros(6) if last is None else
+                      np.array(_setpoint_body(last)[SETPOINT_WIRE_WRENCH]))
+            hold = ArmSetpoint(arm.pose.copy(), np.zeros(6), np.zeros(6), wrench)
             self.hold = hold._replace(wire=hold.wire_body())
+            self._hold_setpoint = self.setpoint_form(self.hold.wire)
             self.hold_reason, self.hold_tick = reason, self.tick
         self.silent_since = None
         if 0 <= self.tick and self.answered < self.tick:
-            return self._answer(self.hold.wire)
+            return self._answer(self._hold_setpoint)
         return None
 
     def hold_due(self) -> bool:
@@ -195,16 +267,15 @@ def main(config: RobotNodeConfig) -> int:
         state_pub = session.declare_publisher(key(cell, Kind.ARM_STATE, arm), express=True)
         torque_pub = session.declare_publisher(key(cell, Kind.TORQUE_COMMAND, arm), express=True)
 
-        def send_torques(torques: np.ndarray) -> None:
-            torque_pub.put(encode_body(Kind.TORQUE_COMMAND, proc.tick, proc.time, k, torques), attachment=send_stamp(proc.tick))
+        def send_torques(message: bytes) -> None:
+            torque_pub.put(message, attachment=send_stamp(proc.tick))
 
         def on_sensors(payload: bytes, sent: int | None) -> None:
             state, torques = proc.on_sensors(payload, sent)
             if torques is not None:  # first: the plant's tick waits for them, the service does not
                 send_torques(torques)
             if state is not None:
-                state_pub.put(encode_body(Kind.ARM_STATE, proc.tick, proc.time, k, state),
-                              attachment=send_stamp(proc.tick))
+                state_pub.put(state, attachment=send_stamp(proc.tick))
 
         def on_setpoint(payload: bytes, sent: int | None) -> None:
             torques = proc.on_setpoint(payload, sent)

@@ -1,5 +1,5 @@
 """The robot controller process's bookkeeping between messages (no network): which setpoint a frame's
-torques apply, in lockstep and pipelined."""
+torques apply, in lockstep and pipelined, on the C path and on the Python path."""
 
 import numpy as np
 import pytest
@@ -8,7 +8,7 @@ from clients.bench_loop import _Captured
 from clients.plant.node import PlantNodeConfig, PlantProcess
 from clients.robot.node import RobotNodeConfig, RobotProcess
 from service.messages import ArmSetpoint
-from service.protocol import Kind, encode_body
+from service.protocol import Decoder, Kind, encode_body
 from service.task import builtin_task
 
 TASK = builtin_task("rectangle")
@@ -24,13 +24,19 @@ def _setpoint(tick: int, proc: RobotProcess) -> tuple[bytes, ArmSetpoint]:
     return encode_body(Kind.ARM_SETPOINT, tick, tick * 1e-3, proc.index, body), ArmSetpoint.from_wire_body(body)
 
 
+def _torques(message: bytes | None) -> np.ndarray | None:
+    """The torques a TORQUE_COMMAND message carries (None for no message)."""
+    return None if message is None else Decoder(Kind.TORQUE_COMMAND).decode(message).body
+
+
 class _Cell:
     """A plant process, the arm's controller process in `mode`, and a twin controller applied by hand."""
 
-    def __init__(self, mode: str):
+    def __init__(self, mode: str, native: bool):
         self.plant = PlantProcess(PlantNodeConfig(task=TASK))
-        self.robot = RobotProcess(RobotNodeConfig(task=TASK, arm="sv3x", mode=mode))
-        self.twin = RobotProcess(RobotNodeConfig(task=TASK, arm="sv3x")).controller
+        self.robot = RobotProcess(RobotNodeConfig(task=TASK, arm="sv3x", mode=mode), native=native)
+        assert (self.robot.native is not None) == native
+        self.twin = RobotProcess(RobotNodeConfig(task=TASK, arm="sv3x"), native=False).controller
         self.frames = [_Captured(), _Captured()]
 
     def frame(self):
@@ -39,7 +45,7 @@ class _Cell:
         message = self.frames[self.robot.index].sent[-1]
         body = self.plant.frame.readings[self.robot.index]
         self.twin.state_from(body[0:6], body[6:12], body[12:18])
-        return self.robot.on_sensors(message, None)[1]
+        return _torques(self.robot.on_sensors(message, None)[1])
 
     def step(self, torques: np.ndarray) -> None:
         self.plant.torques[:] = 0.0
@@ -47,20 +53,24 @@ class _Cell:
         self.plant.step()
 
 
-def test_pipelined_torques_of_tick_k_apply_the_setpoint_of_tick_k_minus_one_whichever_comes_first():
-    cell = _Cell("pipelined")
+NATIVE = pytest.mark.parametrize("native", [True, False], ids=["c", "python"])
+
+
+@NATIVE
+def test_pipelined_torques_of_tick_k_apply_the_setpoint_of_tick_k_minus_one_whichever_comes_first(native):
+    cell = _Cell("pipelined", native)
     robot = cell.robot
     setpoints = {}
     assert cell.frame() is None, "tick 0 waits for its own setpoint"
     message, setpoints[0] = _setpoint(0, robot)
-    torques = robot.on_setpoint(message, None)
+    torques = _torques(robot.on_setpoint(message, None))
     np.testing.assert_array_equal(torques, cell.twin.command(setpoints[0]))
     cell.step(torques)
     # tick 1: its setpoint (tick 0's) is in: answered with the frame
     torques = cell.frame()
     np.testing.assert_array_equal(torques, cell.twin.command(setpoints[0]))
     message, setpoints[1] = _setpoint(1, robot)
-    assert robot.on_setpoint(message, None) is None, "tick 1's setpoint is for tick 2"
+    assert _torques(robot.on_setpoint(message, None)) is None, "tick 1's setpoint is for tick 2"
     cell.step(torques)
     torques = cell.frame()
     np.testing.assert_array_equal(torques, cell.twin.command(setpoints[1]))
@@ -68,7 +78,7 @@ def test_pipelined_torques_of_tick_k_apply_the_setpoint_of_tick_k_minus_one_whic
     # tick 3 before tick 2's setpoint: answered when it comes
     assert cell.frame() is None and robot.silent_since is not None
     message, setpoints[2] = _setpoint(2, robot)
-    torques = robot.on_setpoint(message, None)
+    torques = _torques(robot.on_setpoint(message, None))
     np.testing.assert_array_equal(torques, cell.twin.command(setpoints[2]))
     assert robot.silent_since is None and robot.late == 0 and robot.commands == 4
     cell.step(torques)
@@ -77,30 +87,32 @@ def test_pipelined_torques_of_tick_k_apply_the_setpoint_of_tick_k_minus_one_whic
     # keeps a pipelined run deterministic whatever the timeouts)
     assert cell.frame() is None
     message, setpoints[4] = _setpoint(4, robot)
-    assert robot.on_setpoint(message, None) is None
+    assert _torques(robot.on_setpoint(message, None)) is None
     cell.step(torques)  # the plant's deadline passed: the last torques again
     np.testing.assert_array_equal(cell.frame(), cell.twin.command(setpoints[4]))
 
 
-def test_lockstep_torques_of_tick_k_apply_the_setpoint_of_tick_k():
-    cell = _Cell("lockstep")
+@NATIVE
+def test_lockstep_torques_of_tick_k_apply_the_setpoint_of_tick_k(native):
+    cell = _Cell("lockstep", native)
     robot = cell.robot
     for tick in range(3):
         assert cell.frame() is None
         message, setpoint = _setpoint(tick, robot)
-        torques = robot.on_setpoint(message, None)
+        torques = _torques(robot.on_setpoint(message, None))
         np.testing.assert_array_equal(torques, cell.twin.command(setpoint))
         cell.step(torques)
     assert robot.late == 0 and robot.commands == 3
 
 
+@NATIVE
 @pytest.mark.parametrize("mode", ["pipelined", "lockstep"])
-def test_a_frame_whose_setpoint_never_comes_starts_the_hold_clock(mode):
-    cell = _Cell(mode)
+def test_a_frame_whose_setpoint_never_comes_starts_the_hold_clock(mode, native):
+    cell = _Cell(mode, native)
     robot = cell.robot
     assert cell.frame() is None
     message, _ = _setpoint(0, robot)
-    cell.step(robot.on_setpoint(message, None))
+    cell.step(_torques(robot.on_setpoint(message, None)))
     if mode == "pipelined":
         cell.step(cell.frame())  # tick 1 applies tick 0's setpoint
     assert cell.frame() is None and robot.silent_since is not None

@@ -1,0 +1,181 @@
+"""A robot controller's messages in C (clients/robot/robot_frames.c): frame in, state message out; setpoint
+checked; torques' message out. One call per message instead of the Python codec and two graph calls.
+
+In a running cell each process's own work is paid about 2.3 times over (caches evicted between messages,
+docs/performance.md); a robot controller's was some 45 us a cycle, most of it Python around the decode,
+the two compiled graphs and the two encodes. The C is the arm's two CasADi graphs as generated code with
+the codec around them, built once per machine like the service's graphs (service/native_code.py); where
+it cannot be built (no compiler, TANDEM_NATIVE=0, Pinocchio not in the state graph, a big-endian machine)
+the controller keeps its Python path, with the same numbers.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from clients.robot.arm_model import TERMS_SIZE
+from service.messages import ARM_SETPOINT_WIRE_SIZE, ARM_STATE_SIZE, ARM_STATE_WIRE_SIZE
+from service.native_code import native_enabled, shared_library
+from service.protocol import VERSION, Kind, message_floats, message_size
+
+SOURCE = Path(__file__).with_name("robot_frames.c")
+
+REFUSED = {1: "size", 2: "magic", 3: "version", 4: "kind", 5: "nonfinite"}
+"""The C checks' codes: protocol.Decoder's reasons."""
+OTHER_ARM = 6
+"""A valid message of another arm's: taken by no one here, refused by no one."""
+OUT_NONFINITE = 7
+"""A state or torque that is not a number: nothing sent (the Python path's encode_body raises)."""
+SATURATED = 8
+"""A command whose torques were clipped to the limits (its message written)."""
+GRAPH_FAILED = 9
+"""A graph's generated code returned an error (not expected: CasADi's SX code has none to give)."""
+
+_HEADER_AT = 32  # the header and the arm prefix (protocol._ARM_HEADER)
+_FILTERED_AT = ARM_STATE_SIZE + ARM_STATE_WIRE_SIZE  # the state graph's outputs: state, body, filtered dq, terms
+_TERMS_AT = _FILTERED_AT + 6
+_TWIST_AT = 16  # in ArmState.vector()'s layout
+_COMMAND_TERMS_AT = ARM_SETPOINT_WIRE_SIZE  # the command graph's input: setpoint body, terms, twist, integral
+_COMMAND_TWIST_AT = _COMMAND_TERMS_AT + TERMS_SIZE
+_COMMAND_INTEGRAL_AT = _COMMAND_TWIST_AT + 6
+
+
+class _Struct(ctypes.Structure):
+    _fields_ = [
+        ("state_in", ctypes.c_void_p), ("state_out", ctypes.c_void_p), ("command_in", ctypes.c_void_p),
+        ("command_out", ctypes.c_void_p), ("iw", ctypes.c_void_p), ("w", ctypes.c_void_p),
+        ("state_msg", ctypes.c_void_p), ("torque_msg", ctypes.c_void_p), ("tick", ctypes.c_int64),
+        ("time", ctypes.c_double), ("arm", ctypes.c_int32), ("started", ctypes.c_int32),
+        ("sequence", ctypes.c_int64),
+    ]
+
+
+def _address(array: np.ndarray) -> int:
+    return array.__array_interface__["data"][0]
+
+
+def _source(state: ca.Function, command: ca.Function) -> str:
+    """The two graphs' generated C, the layouts as #defines, then robot_frames.c."""
+    with tempfile.TemporaryDirectory(prefix="tandem_frames_") as tmp:
+        generator = ca.CodeGenerator("robot_frames_graphs.c")
+        generator.add(state)
+        generator.add(command)
+        graphs = Path(generator.generate(tmp + os.sep)).read_text()
+    defines = {
+        "STATE_FN": state.name(), "COMMAND_FN": command.name(), "PROTOCOL_VERSION": VERSION,
+        "HEADER_AT": _HEADER_AT, "FRAME_N": message_floats(Kind.SENSOR_FRAME),
+        "SETPOINT_N": ARM_SETPOINT_WIRE_SIZE, "STATE_WIRE_N": ARM_STATE_WIRE_SIZE,
+        "STATE_WIRE_AT": ARM_STATE_SIZE, "FILTERED_AT": _FILTERED_AT, "TERMS_AT": _TERMS_AT, "TERMS_N": TERMS_SIZE,
+        "TWIST_AT": _TWIST_AT, "COMMAND_TERMS_AT": _COMMAND_TERMS_AT, "COMMAND_TWIST_AT": _COMMAND_TWIST_AT,
+        "COMMAND_INTEGRAL_AT": _COMMAND_INTEGRAL_AT, "WORK_ARGS": max(state.sz_arg(), command.sz_arg()),
+        "WORK_RES": max(state.sz_res(), command.sz_res()),
+        **{f"{k.name}_KIND": int(k) for k in (Kind.SENSOR_FRAME, Kind.ARM_STATE, Kind.ARM_SETPOINT,
+                                              Kind.TORQUE_COMMAND)},
+    }
+    return graphs + "\n" + "".join(f"#define {k} {v}\n" for k, v in defines.items()) + SOURCE.read_text()
+
+
+class NativeFrames:
+    """The C path of one arm's controller, sharing its state: the controller's filtered velocities, twist,
+    integral, motion torques and the arm model's terms become views of the buffers the C writes, so what
+    Python reads of them (the safe hold's pose, say) is current after every call. A controller given a
+    NativeFrames is driven through it only (its Python path would start its filter from these buffers).
+
+    frame(payload) -> code (0: the state message is in `state_message`; OUT_NONFINITE: the frame taken, the
+    state not a number), setpoint(payload) -> code (0: its
+    sequence number in `sequence`), command(setpoint message) -> code (0 or SATURATED: the torques'
+    message in `torque_message`); codes REFUSED, OTHER_ARM, OUT_NONFINITE.
+    """
+
+    def __init__(self, library: Path, controller, arm: int):
+        lib = ctypes.CDLL(str(library))
+        pointer, text, size = ctypes.POINTER(_Struct), ctypes.c_char_p, ctypes.c_long
+        self._frame, self._setpoint, self._command = lib.tandem_robot_frame, lib.tandem_robot_setpoint, lib.tandem_robot_command
+        for f, args in ((self._frame, [pointer, text, size]), (self._setpoint, [pointer, text, size]),
+                        (self._command, [pointer, text])):
+            f.argtypes, f.restype = args, ctypes.c_int
+        state, command = controller.state_function, controller.command_function
+        self.state_in = np.zeros(state.nnz_in(0))
+        self.state_out = np.zeros(state.nnz_out(0))
+        self.command_in = np.zeros(command.nnz_in(0))
+        self.command_out = np.zeros(command.nnz_out(0))
+        self._iw = np.zeros(max(state.sz_iw(), command.sz_iw(), 1), dtype=np.int64)
+        self._w = np.zeros(max(state.sz_w(), command.sz_w(), 1))
+        self._state_msg = np.zeros(message_size(Kind.ARM_STATE), dtype=np.uint8)
+        self._torque_msg = np.zeros(message_size(Kind.TORQUE_COMMAND), dtype=np.uint8)
+        started = controller._dq is not None
+        if started:
+            self.state_out[_FILTERED_AT : _FILTERED_AT + 6] = controller._dq
+        self.state_in[24:30] = controller._motion_torque
+        self.command_in[_COMMAND_INTEGRAL_AT:] = controller.integral
+        self.command_in[_COMMAND_TERMS_AT:_COMMAND_TWIST_AT] = controller.model.terms
+        self.command_in[_COMMAND_TWIST_AT:_COMMAND_INTEGRAL_AT] = controller._twist
+        self._struct = _Struct(*(_address(a) for a in (self.state_in, self.state_out, self.command_in,
+                                                       self.command_out, self._iw, self._w, self._state_msg,
+                                                       self._torque_msg)), -1, 0.0, arm, int(started), -1)
+        self._pointer = ctypes.byref(self._struct)
+        self._controller = controller
+        # the controller's state as views of the buffers (the arm model's terms: once the first frame is in)
+        controller._dq = self.state_out[_FILTERED_AT : _FILTERED_AT + 6]
+        controller._twist = self.command_in[_COMMAND_TWIST_AT:_COMMAND_INTEGRAL_AT]
+        controller.integral = self.command_in[_COMMAND_INTEGRAL_AT:]
+        controller._motion_torque = self.state_in[24:30]
+        self._take_terms = controller.model.take_terms
+        self._terms_views = (self.state_in[:6], controller._dq, self.state_out[_TERMS_AT:])
+
+    @classmethod
+    def build(cls, controller, arm: int) -> "NativeFrames | None":
+        """The C path for `controller` (arm index `arm`), or None where it cannot be built."""
+        if (sys.byteorder != "little" or not native_enabled() or controller.state_function is None
+                or controller.command_function is None):
+            return None
+        library = shared_library(f"robot_frames_{controller.model.spec.name}",
+                                 _source(controller.state_function, controller.command_function))
+        if library is None:
+            return None
+        try:
+            return cls(library, controller, arm)
+        except OSError:  # built but not loadable here (a cache on a noexec mount, say)
+            return None
+
+    def frame(self, payload: bytes) -> int:
+        code = self._frame(self._pointer, payload, len(payload))
+        if code == 0 or code == OUT_NONFINITE:  # the model's q, dq and terms: views of what the C wrote
+            self._take_terms(*self._terms_views)
+        return code
+
+    def setpoint(self, payload: bytes) -> int:
+        return self._setpoint(self._pointer, payload, len(payload))
+
+    def command(self, setpoint_message: bytes) -> int:
+        return self._command(self._pointer, setpoint_message)
+
+    @property
+    def tick(self) -> int:
+        """The sequence number of the last frame taken."""
+        return self._struct.tick
+
+    @property
+    def time(self) -> float:
+        """Its simulated time [s]."""
+        return self._struct.time
+
+    @property
+    def sequence(self) -> int:
+        """The sequence number of the last setpoint checked."""
+        return self._struct.sequence
+
+    @property
+    def state_message(self) -> bytes:
+        return self._state_msg.tobytes()
+
+    @property
+    def torque_message(self) -> bytes:
+        return self._torque_msg.tobytes()

@@ -1,0 +1,126 @@
+/* A robot controller's messages in C, one call each: the sensor frame checked and turned into the arm
+ * state's message (the controller's compiled state graph), a setpoint message checked, and the torques'
+ * message from a setpoint (its compiled command graph, eqs. 14-15). What the Python path does with
+ * protocol.Decoder, RobotController.state_body_from, command_wire and protocol.encode_body, in that order,
+ * on the same numbers (tests/clients/test_robot_frames.py compares the two byte for byte).
+ *
+ * This file follows the CasADi code of the arm's two graphs (clients/robot/native_frames.py puts them
+ * together, with the #defines of the layouts, STATE_FN and COMMAND_FN). Messages are little-endian
+ * (docs/protocol.md); the Python side builds this only on a little-endian machine. */
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+/* refusals: protocol.Decoder's reasons, in its order of checks */
+enum { OK = 0, SIZE = 1, MAGIC = 2, VERSION = 3, KIND = 4, NONFINITE = 5, OTHER_ARM = 6, OUT_NONFINITE = 7,
+       SATURATED = 8, GRAPH_FAILED = 9 };
+
+typedef struct {
+  double* state_in;    /* STATE_IN: q, dq, wrench_sensor, the filtered dq before, the motion torques */
+  double* state_out;   /* STATE_OUT: the state graph's outputs end to end */
+  double* command_in;  /* COMMAND_IN: setpoint body, the model's terms, the grasp frame's twist, the integral */
+  double* command_out; /* COMMAND_OUT: clipped torques, motion torques, integral, saturated (0 or 1) */
+  long long* iw;       /* CasADi's integer and real work, for either graph */
+  double* w;
+  char* state_msg;     /* the ARM_STATE message, HEADER_AT + 8 * STATE_WIRE_N bytes */
+  char* torque_msg;    /* the TORQUE_COMMAND message */
+  int64_t tick;        /* of the last frame taken */
+  double time;
+  int32_t arm;         /* this controller's arm index */
+  int32_t started;     /* 0 until the first frame: it starts the velocity filter */
+  int64_t sequence;    /* of the last setpoint checked */
+} RobotFrames;
+
+int STATE_FN(const double** arg, double** res, long long* iw, double* w, int mem);
+int COMMAND_FN(const double** arg, double** res, long long* iw, double* w, int mem);
+
+static const char MAGIC_BYTES[4] = {'T', 'N', 'D', 'M'};
+
+static int all_finite(const double* x, int n) {
+  for (int i = 0; i < n; ++i) {
+    if (!isfinite(x[i])) return 0;
+  }
+  return 1;
+}
+
+/* protocol.Decoder.decode's checks of an arm kind's message, then its arm index */
+static int check(const RobotFrames* s, const char* msg, long size, uint16_t kind, long expected_size,
+                 int n_floats, int64_t* sequence, double* time) {
+  if (size < HEADER_AT - 8) return SIZE; /* shorter than the 24-byte header */
+  if (memcmp(msg, MAGIC_BYTES, 4) != 0) return MAGIC;
+  uint16_t version, code;
+  memcpy(&version, msg + 4, 2);
+  memcpy(&code, msg + 6, 2);
+  if (version != PROTOCOL_VERSION) return VERSION;
+  if (code != kind) return KIND;
+  if (size != expected_size) return SIZE;
+  memcpy(sequence, msg + 8, 8);
+  memcpy(time, msg + 16, 8);
+  if (!isfinite(*time)) return NONFINITE;
+  double body[n_floats];
+  memcpy(body, msg + HEADER_AT, 8 * n_floats);
+  if (!all_finite(body, n_floats)) return NONFINITE;
+  int32_t arm;
+  memcpy(&arm, msg + HEADER_AT - 8, 4);
+  return arm == s->arm ? OK : OTHER_ARM;
+}
+
+static void header(char* out, uint16_t kind, int64_t sequence, double time, int32_t arm) {
+  uint16_t version = PROTOCOL_VERSION;
+  memcpy(out, MAGIC_BYTES, 4);
+  memcpy(out + 4, &version, 2);
+  memcpy(out + 6, &kind, 2);
+  memcpy(out + 8, &sequence, 8);
+  memcpy(out + 16, &time, 8);
+  memcpy(out + 24, &arm, 4);
+  memset(out + 28, 0, 4);
+}
+
+/* A sensor frame: checked, the state graph run, the ARM_STATE message written; the twist and the terms the
+ * command graph reads put in place. OTHER_ARM: a valid frame of another arm (nothing taken). */
+int tandem_robot_frame(RobotFrames* s, const char* msg, long size) {
+  int64_t sequence;
+  double time;
+  int code = check(s, msg, size, SENSOR_FRAME_KIND, HEADER_AT + 8 * FRAME_N, FRAME_N, &sequence, &time);
+  if (code != OK) return code;
+  double* in = s->state_in;
+  memcpy(in, msg + HEADER_AT, 8 * 18); /* q, dq, wrench_sensor */
+  /* the filtered dq before: the state graph's last, or this reading's dq at the first frame */
+  memcpy(in + 18, s->started ? s->state_out + FILTERED_AT : in + 6, 8 * 6);
+  s->started = 1;
+  const double* arg[WORK_ARGS] = {in};
+  double* res[WORK_RES] = {s->state_out};
+  if (STATE_FN(arg, res, s->iw, s->w, 0) != 0) return GRAPH_FAILED;
+  s->tick = sequence;
+  s->time = time;
+  memcpy(s->command_in + COMMAND_TERMS_AT, s->state_out + TERMS_AT, 8 * TERMS_N);
+  memcpy(s->command_in + COMMAND_TWIST_AT, s->state_out + TWIST_AT, 8 * 6);
+  const double* wire = s->state_out + STATE_WIRE_AT;
+  if (!all_finite(wire, STATE_WIRE_N)) return OUT_NONFINITE;
+  header(s->state_msg, ARM_STATE_KIND, sequence, time, s->arm);
+  memcpy(s->state_msg + HEADER_AT, wire, 8 * STATE_WIRE_N);
+  return OK;
+}
+
+/* A setpoint message checked (its sequence number kept in `sequence`); OTHER_ARM: valid, another arm's. */
+int tandem_robot_setpoint(RobotFrames* s, const char* msg, long size) {
+  double time;
+  return check(s, msg, size, ARM_SETPOINT_KIND, HEADER_AT + 8 * SETPOINT_N, SETPOINT_N, &s->sequence, &time);
+}
+
+/* The torques for the last frame from a checked setpoint message: the command graph run, the integral and
+ * the motion torques kept for the next cycle, the TORQUE_COMMAND message written. OK, or SATURATED when the
+ * torques were clipped; OUT_NONFINITE when a torque is not a number (nothing written). */
+int tandem_robot_command(RobotFrames* s, const char* setpoint_msg) {
+  memcpy(s->command_in, setpoint_msg + HEADER_AT, 8 * SETPOINT_N);
+  const double* arg[WORK_ARGS] = {s->command_in};
+  double* res[WORK_RES] = {s->command_out};
+  if (COMMAND_FN(arg, res, s->iw, s->w, 0) != 0) return GRAPH_FAILED;
+  const double* out = s->command_out;
+  memcpy(s->state_in + 24, out + 6, 8 * 6);                    /* the motion torques, for the next state */
+  memcpy(s->command_in + COMMAND_INTEGRAL_AT, out + 12, 8 * 6); /* the integral */
+  if (!all_finite(out, 6)) return OUT_NONFINITE;
+  header(s->torque_msg, TORQUE_COMMAND_KIND, s->tick, s->time, s->arm);
+  memcpy(s->torque_msg + HEADER_AT, out, 8 * 6);
+  return out[18] != 0.0 ? SATURATED : OK;
+}
