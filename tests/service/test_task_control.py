@@ -153,24 +153,30 @@ def test_the_records_logged_parts_are_what_they_name():
     assert record.logged.size == 36 + 6 * len(states)
 
 
-def test_a_cycle_on_bodies_equals_the_cycle_on_states_through_qps_and_a_stop():
+def test_a_cycle_on_bodies_equals_the_cycle_on_states_through_qps_a_blend_and_a_stop():
     """Off the fast path the service process's cycle reads ArmStates made from the bodies (StatesOfBodies):
-    the same setpoints as the in-process cycle through QPs (torque limits that bind) and a stop."""
+    the same setpoints as the in-process cycle through QPs (torque limits that bind), the blend of a change
+    of priority mode, and a stop."""
     on_states, states = _service()
     on_bodies, _ = _service()
     tight = [ArmState(s.pose, s.twist, s.wrench, s.torque_map, -np.full(6, 4.0), np.full(6, 4.0)) for s in states]
     for service in (on_states, on_bodies):
         service.start(tight, running=True)
+    blended = 0
     for k in range(120):
-        if k == 60:
-            for service in (on_states, on_bodies):
+        for service in (on_states, on_bodies):
+            if k == 20:
+                service.change_settings({"priority": "internal_first"})
+            if k == 60:
                 service.command("stop")
         setpoints, record = on_states.cycle(tight)
         sent, record_of_bodies = on_bodies.cycle_bodies([s.wire_body() for s in tight])
+        blended += on_bodies._blend_from is not None
         np.testing.assert_allclose(sent, np.array([sp.wire for sp in setpoints]), rtol=0.0, atol=1e-12)
         assert record_of_bodies.qp_status == record.qp_status and record_of_bodies.mode == record.mode
     solved = on_bodies.distributor.counters
     assert solved.solves - solved.fast > 0 and on_bodies.supervisor.stop_reason is not None
+    assert blended > 10 and record.mode == "internal_first"
 
 
 def test_states_of_bodies_are_made_when_first_read():
