@@ -27,16 +27,16 @@ from service.protocol import CellMode, Decoder, Kind, encode, encode_body, key, 
 from service.run_log import RunLog
 from service.task import REALTIME_INTERNAL_KI, TaskConfig, task_for_mode
 from service.transport import (
-    Endpoints, Inbox, LoopMeter, freeze_startup_objects, Presence, TransportError, latency_stats, alive_key, linked_peers, open_session, recent_samples, reply_json, send_stamp, stop_on_signals,
+    Endpoints, Inbox, LoopMeter, freeze_startup_objects, Presence, TransportError, latency_stats, alive_key, declare_who, open_session, query, WHO, recent_samples, reply_json, send_stamp, stop_on_signals,
 )
 
 STATUS_EVERY = 50
 """Cycles between two status messages (and at every phase change)."""
 
 LINKS_TIMEOUT = 5.0
-"""[s] at most that a starting service waits for its named peers' links before it asks who owns the cell."""
+"""[s] at most that a starting service with named peers waits for each to answer (check_owner)."""
 ASK_TIMEOUT = 0.5
-"""[s] at least that it waits for the answer."""
+"""[s] at most for one round of the processes' answers."""
 
 PENDING_TICKS = 64
 """States kept per arm for ticks not cycled on yet (real time: one arm's may arrive before the other's)."""
@@ -261,29 +261,34 @@ class ServiceProcess:
         }))
 
 
-def check_owner(session, cell: str, links: int, timeout: float) -> None:
+def check_owner(session, cell: str, endpoints: Endpoints, timeout: float) -> None:
     """TransportError when the cell already has a live service (one owner per cell).
 
-    A session is open before its links are, and a question asked at once reaches nobody (measured with the
-    cell running on two cores: a second service's links came up 0.5 s after its session opened, and it went
-    on to drive the cell). So the answer waits, at most `timeout` [s], for a service's token to show or for
-    the session to be linked to its `links` peers, then asks those peers. With no links to wait for (peers
-    found by scouting) it watches for the whole timeout: a service starts that much later. With links, it
-    waits for them up to LINKS_TIMEOUT (it goes on as soon as they are up), and the question gets at least
-    ASK_TIMEOUT. The old bounds (1 s for both, the question at least 50 ms) are the likely way a second
-    service on a loaded machine went on to serve the cell: the owner test timed out waiting for it to be
-    refused, in one of this session's full test runs (and probably in one earlier failure not captured).
+    A session is open before its links are, and a question asked before the link to the owner is up reaches
+    nobody: counting links did not tell (peers learnt of by gossip count too; measured: a second service had
+    its four peers at once, none of them the owner, whose link came 0.5 s later, and it drove the cell in
+    about one start of ten). So with named peers the check asks the cell's processes who they are
+    (transport.WHO) until each named endpoint is one that an answering process listens on, or up to
+    LINKS_TIMEOUT; the owner's answer, or its liveliness token, refuses at once. An endpoint no process of
+    the cell listens on (a router, a monitor, a locator spelt otherwise) costs the whole wait. Through a
+    router, or with no named peers (found by scouting), it watches for the owner's token for `timeout` [s]:
+    a service starts that much later.
     """
     presence = Presence(session, cell)
     try:
-        deadline = time.monotonic() + (max(timeout, LINKS_TIMEOUT) if links else timeout)
-        while not (owned := "service" in presence.alive):
-            if links and linked_peers(session) >= links:
-                left = max(ASK_TIMEOUT, deadline - time.monotonic())
-                owned = any(r.ok is not None for r in session.liveliness().get(alive_key(cell, "service"), timeout=left))
-                break
-            if time.monotonic() >= deadline:
-                break
+        named = set(endpoints.connect) if endpoints.mode == "peer" else set()
+        deadline = time.monotonic() + (max(timeout, LINKS_TIMEOUT) if named else timeout)
+        heard: set[str] = set()  # the endpoints the answering processes listen on
+        while not (owned := "service" in presence.alive) and time.monotonic() < deadline:
+            if named:
+                answers = query(session, query_key(cell, "**", WHO), timeout=ASK_TIMEOUT)
+                if any(a.get("role") == "service" for a in answers):
+                    owned = True
+                    break
+                heard.update(e for a in answers for e in a.get("listen", ()))
+                if named <= heard:
+                    owned = "service" in presence.alive
+                    break
             time.sleep(0.01)
     finally:
         presence.undeclare()
@@ -300,7 +305,8 @@ def main(config: ServeConfig) -> int:
     stop = stop_on_signals(inbox)
     cell = config.cell
     with open_session(config.endpoints) as session:
-        check_owner(session, cell, config.endpoints.links(), config.owner_timeout)
+        check_owner(session, cell, config.endpoints, config.owner_timeout)
+        who = declare_who(session, cell, "service", config.endpoints)
         subscribers = [session.declare_subscriber(key(cell, Kind.ARM_STATE, arm), inbox.samples(f"state:{k}"))
                        for k, arm in enumerate(proc.arms)]
         queryables = [session.declare_queryable(query_key(cell, "service", name), inbox.queries(f"query:{name}"))
@@ -340,6 +346,6 @@ def main(config: ServeConfig) -> int:
             proc.write_record()
             token.undeclare()
             presence.undeclare()
-            for entity in (*subscribers, *queryables, *setpoint_pubs, status_pub):
+            for entity in (*subscribers, *queryables, who, *setpoint_pubs, status_pub):
                 entity.undeclare()
     return 0

@@ -139,7 +139,7 @@ def key(cell: str, kind: Kind, arm: str | None = None) -> str:
     return f"tandem/{cell}/{paths[kind]}"
 
 
-QUERIES = ("status", "config", "command")
+QUERIES = ("status", "config", "command", "who")
 
 
 def query_key(cell: str, role: str, name: str) -> str:

@@ -375,6 +375,20 @@ def reply_json(query: zenoh.Query, key: str, answer: dict | None = None, error: 
             query.reply(key, json.dumps(answer))
 
 
+WHO = "who"
+"""The query every process answers at once, from Zenoh's thread, from the moment its session is open:
+{"role": ..., "listen": [its listen endpoints]} (a starting service hears its named peers by it)."""
+
+
+def declare_who(session: zenoh.Session, cell: str, role: str, endpoints: Endpoints):
+    """The queryable answering WHO for this process (its answer is fixed: no state to share with the main
+    thread, so it answers on Zenoh's thread, during startup too)."""
+    key = f"tandem/{cell}/{role}/query/{WHO}"
+    answer = {"role": role, "listen": list(endpoints.listen)}
+    return session.declare_queryable(key, zenoh.handlers.Callback(lambda q: reply_json(q, key, answer),
+                                                                  indirect=False))
+
+
 def stop_on_signals(inbox: Inbox) -> threading.Event:
     """SIGTERM and SIGINT set the returned event and wake the main thread (call from the main thread)."""
     import signal

@@ -26,7 +26,7 @@ from service.protocol import CellMode, Decoder, Kind, encode_body, key, message_
 from service.run_log import RunLog
 from service.task import TaskConfig
 from service.transport import (
-    Endpoints, Inbox, LoopMeter, freeze_startup_objects, Presence, alive_key, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_stamp,
+    Endpoints, Inbox, LoopMeter, freeze_startup_objects, Presence, alive_key, declare_who, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_stamp,
     stop_on_signals, wait_for_subscribers,
 )
 
@@ -142,6 +142,7 @@ def main(config: PlantNodeConfig) -> int:
     stop = stop_on_signals(inbox)
     cell = config.cell
     with open_session(config.endpoints) as session:
+        who = declare_who(session, cell, "plant", config.endpoints)
         sensor_pubs = [session.declare_publisher(key(cell, Kind.SENSOR_FRAME, arm), express=True)
                        for arm in proc.arms]
         clock = _RealtimeClock(proc) if config.mode == "realtime" else None
@@ -169,7 +170,7 @@ def main(config: PlantNodeConfig) -> int:
             proc.write_record()
             token.undeclare()
             presence.undeclare()
-            for entity in (*subscribers, status_query, *sensor_pubs):
+            for entity in (*subscribers, status_query, who, *sensor_pubs):
                 entity.undeclare()
     return 0
 

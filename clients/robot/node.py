@@ -32,7 +32,7 @@ from service.messages import SETPOINT_WIRE_WRENCH, ArmSetpoint, prepare_wire_cod
 from service.protocol import SETPOINT_LAG, CellMode, Decoder, Kind, ProtocolError, encode_body, key, query_key
 from service.task import TaskConfig
 from service.transport import (
-    Endpoints, Inbox, LoopMeter, freeze_startup_objects, alive_key, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_stamp, stop_on_signals,
+    Endpoints, Inbox, LoopMeter, freeze_startup_objects, alive_key, declare_who, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_stamp, stop_on_signals,
     subscribed,
 )
 
@@ -264,6 +264,7 @@ def main(config: RobotNodeConfig) -> int:
     stop = stop_on_signals(inbox)
     cell, arm, k = config.cell, config.arm, proc.index
     with open_session(config.endpoints) as session:
+        who = declare_who(session, cell, f"robot/{arm}", config.endpoints)
         state_pub = session.declare_publisher(key(cell, Kind.ARM_STATE, arm), express=True)
         torque_pub = session.declare_publisher(key(cell, Kind.TORQUE_COMMAND, arm), express=True)
 
@@ -328,6 +329,6 @@ def main(config: RobotNodeConfig) -> int:
             if token is not None:
                 token.undeclare()  # first: a real-time plant counts a live, silent arm late
             proc.write_record()
-            for entity in (*subscribers, status_query, state_pub, torque_pub):
+            for entity in (*subscribers, status_query, who, state_pub, torque_pub):
                 entity.undeclare()
     return 0

@@ -99,8 +99,9 @@ def _wait(predicate, timeout: float, what: str):
 
 
 def _status(session, cell: DistributedCell, role: str) -> dict | None:
+    """The process's status, or None while it gives none (not up yet, or its answer late: an error reply)."""
     answers = query(session, f"tandem/{cell.cell}/{role}/query/status", timeout=1.0)
-    return answers[0] if answers else None
+    return answers[0] if answers and "error" not in answers[0] else None
 
 
 def _assert_all_exited(cell: DistributedCell) -> None:

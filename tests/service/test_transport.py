@@ -3,6 +3,8 @@
 import threading
 import time
 
+import pytest
+
 from service.transport import Inbox
 
 
@@ -91,34 +93,49 @@ def test_realtime_priority_applies_to_the_thread_and_the_threads_it_starts_or_sa
 
 
 def test_a_second_service_whose_links_come_up_late_is_still_refused():
-    """The owner check waits for the session's links: here the second service's session opens before the
+    """The owner check hears from its named peers: here the second service's session opens before the
     first service listens, so its link comes up a retry later (a question asked at once would reach nobody,
     and the check used to let it drive the cell)."""
     from clients.distributed import free_ports
     from service.node import check_owner
-    from service.transport import Endpoints, TransportError, alive_key, open_session
+    from service.transport import Endpoints, TransportError, alive_key, declare_who, open_session
 
     port, other = free_ports(2)
     first_at = f"tcp/127.0.0.1:{port}"
+    named = Endpoints(connect=(first_at,))
     second = open_session(Endpoints(listen=(f"tcp/127.0.0.1:{other}",), connect=(first_at,)))
     try:
         with open_session(Endpoints(listen=(first_at,))) as first:
             token = first.liveliness().declare_token(alive_key("owned", "service"))
             start = time.monotonic()
-            try:
-                check_owner(second, "owned", links=1, timeout=5.0)
-            except TransportError as err:
-                assert "already has a coordination service" in str(err)
-            else:
-                raise AssertionError("the second service was not refused")
+            with pytest.raises(TransportError, match="already has a coordination service"):
+                check_owner(second, "owned", named, timeout=5.0)
             assert time.monotonic() - start < 5.0
             token.undeclare()
-        with open_session(Endpoints(listen=(first_at,))):  # linked, no service: let through, soon
+        with open_session(Endpoints(listen=(first_at,))) as plant:  # a plant there, no service: let through
+            who = declare_who(plant, "owned", "plant", Endpoints(listen=(first_at,)))
             start = time.monotonic()
-            check_owner(second, "owned", links=1, timeout=5.0)
-            assert time.monotonic() - start < 4.0
+            check_owner(second, "owned", named, timeout=5.0)
+            assert time.monotonic() - start < 3.0, "every named peer answered: no reason to wait longer"
+            who.undeclare()
     finally:
         second.close()
+
+
+def test_a_second_service_is_refused_on_its_owners_answer_before_the_token_shows():
+    """The owner's answer to WHO alone refuses: the token's arrival is not waited for."""
+    from clients.distributed import free_ports
+    from service import node
+    from service.transport import Endpoints, TransportError, declare_who, open_session
+
+    port, other = free_ports(2)
+    first_at = f"tcp/127.0.0.1:{port}"
+    with open_session(Endpoints(listen=(first_at,))) as first, \
+            open_session(Endpoints(listen=(f"tcp/127.0.0.1:{other}",), connect=(first_at,))) as second:
+        who = declare_who(first, "owned", "service", Endpoints(listen=(first_at,)))
+        with pytest.raises(TransportError, match="already has a coordination service"):
+            node.check_owner(second, "owned", Endpoints(connect=(first_at,)), timeout=5.0)
+        who.undeclare()
 
 
 def test_a_handled_subscriber_runs_on_zenohs_thread_under_the_lock_and_hands_errors_to_the_main_thread():
