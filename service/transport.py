@@ -32,7 +32,8 @@ import zenoh
 from models.errors import ConfigError, TandemError
 
 SEND_TIME = struct.Struct("<q")
-"""Attachment of every control message: the sender's CLOCK_MONOTONIC [ns], for per-hop latency on one machine."""
+"""Attachment of a stamped control message (send_stamp): the sender's CLOCK_MONOTONIC [ns], for per-hop latency on one
+machine."""
 
 
 class TransportError(TandemError):
@@ -293,7 +294,9 @@ class Presence:
 def wait_for_links(session: zenoh.Session, count: int, timeout: float) -> int:
     """Wait until the session has `count` peers or routers connected, at most `timeout` [s]; how many it has.
 
-    A session is open before its links are: a query sent at once reaches only the peers already there.
+    A session is open before its links are: a query sent at once reaches only the peers already there. For a
+    client (the operator verbs: one link, to a router or a peer) the count says it; a peer's count also takes
+    peers learnt of by gossip, so it does not say which are linked (service.node.check_owner asks instead).
     """
     deadline = time.monotonic() + timeout
     while True:
