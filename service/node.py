@@ -33,7 +33,7 @@ from service.transport import (
 STATUS_EVERY = 50
 """Cycles between two status messages (and at every phase change)."""
 
-LINKS_TIMEOUT = 5.0
+PEERS_TIMEOUT = 5.0
 """[s] at most that a starting service with named peers waits for each to answer (check_owner)."""
 ASK_TIMEOUT = 0.5
 """[s] at most for one round of the processes' answers."""
@@ -267,17 +267,20 @@ def check_owner(session, cell: str, endpoints: Endpoints, timeout: float) -> Non
     A session is open before its links are, and a question asked before the link to the owner is up reaches
     nobody: counting links did not tell (peers learnt of by gossip count too; measured: a second service had
     its four peers at once, none of them the owner, whose link came 0.5 s later, and it drove the cell in
-    about one start of ten). So with named peers the check asks the cell's processes who they are
-    (transport.WHO) until each named endpoint is one that an answering process listens on, or up to
-    LINKS_TIMEOUT; the owner's answer, or its liveliness token, refuses at once. An endpoint no process of
-    the cell listens on (a router, a monitor, a locator spelt otherwise) costs the whole wait. Through a
-    router, or with no named peers (found by scouting), it watches for the owner's token for `timeout` [s]:
-    a service starts that much later.
+    about one start of ten). So with named peers (`--connect`: the cell's processes, or a `tandem router`)
+    the check asks who is there (transport.WHO) until each named endpoint is one that an answer lists among
+    its listen endpoints, or up to PEERS_TIMEOUT; a service's answer, or its liveliness token, refuses at
+    once. A named endpoint nobody answers for (a monitor, a locator spelt otherwise than its process listens
+    on) costs the whole wait. With no named peers (found by scouting) it watches for the owner's token for
+    `timeout` [s]: a service starts that much later.
+
+    Not covered: two services starting within one check of each other (each answers WHO only once it owns
+    the cell), and an owner reachable only through a peer not named, whose link may still be coming.
     """
     presence = Presence(session, cell)
     try:
         named = set(endpoints.connect) if endpoints.mode == "peer" else set()
-        deadline = time.monotonic() + (max(timeout, LINKS_TIMEOUT) if named else timeout)
+        deadline = time.monotonic() + (max(timeout, PEERS_TIMEOUT) if named else timeout)
         heard: set[str] = set()  # the endpoints the answering processes listen on
         while not (owned := "service" in presence.alive) and time.monotonic() < deadline:
             if named:

@@ -143,7 +143,8 @@ QUERIES = ("status", "config", "command", "who")
 
 
 def query_key(cell: str, role: str, name: str) -> str:
-    """Key of a queryable: role plant, service or robot/<arm>; name status (all), config and command (service)."""
+    """Key of a queryable: role plant, service, robot/<arm> or router; name status (all but a router), config and
+    command (service), who (all)."""
     if name not in QUERIES:
         raise ValueError(f"query must be one of {', '.join(QUERIES)}, got {name!r}")
     return f"tandem/{cell}/{role}/query/{name}"

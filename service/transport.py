@@ -30,6 +30,7 @@ import numpy as np
 import zenoh
 
 from models.errors import ConfigError, TandemError
+from service.protocol import query_key
 
 SEND_TIME = struct.Struct("<q")
 """Attachment of a stamped control message (send_stamp): the sender's CLOCK_MONOTONIC [ns], for per-hop latency on one
@@ -379,17 +380,23 @@ def reply_json(query: zenoh.Query, key: str, answer: dict | None = None, error: 
 
 
 WHO = "who"
-"""The query every process answers at once, from Zenoh's thread, from the moment its session is open:
-{"role": ..., "listen": [its listen endpoints]} (a starting service hears its named peers by it)."""
+"""The query a cell's processes answer at once, from Zenoh's thread: {"role": ..., "listen": [its listen
+endpoints]}. The plant and the robot controllers answer from the moment their sessions are open, a service
+once it owns the cell (service.node.check_owner), a `tandem router` in every cell: a starting service hears
+its named peers by it."""
 
 
 def declare_who(session: zenoh.Session, cell: str, role: str, endpoints: Endpoints):
     """The queryable answering WHO for this process (its answer is fixed: no state to share with the main
-    thread, so it answers on Zenoh's thread, during startup too)."""
-    key = f"tandem/{cell}/{role}/query/{WHO}"
+    thread, so it answers on Zenoh's thread, during startup too). cell "*": in every cell (a router)."""
     answer = {"role": role, "listen": list(endpoints.listen)}
-    return session.declare_queryable(key, zenoh.handlers.Callback(lambda q: reply_json(q, key, answer),
-                                                                  indirect=False))
+
+    def reply(query: zenoh.Query) -> None:
+        asked = str(query.key_expr).split("/")  # tandem/<cell>/...: the answer is the asking cell's
+        if len(asked) > 1 and "*" not in asked[1]:
+            reply_json(query, query_key(asked[1], role, WHO), answer)
+
+    return session.declare_queryable(query_key(cell, role, WHO), zenoh.handlers.Callback(reply, indirect=False))
 
 
 def stop_on_signals(inbox: Inbox) -> threading.Event:
@@ -430,9 +437,11 @@ def run_router(endpoints: Endpoints) -> int:
     """A Zenoh router in this process until SIGTERM/SIGINT (for processes on several machines)."""
     inbox = Inbox()
     stop = stop_on_signals(inbox)
-    with open_session(endpoints):
+    with open_session(endpoints) as session:
+        who = declare_who(session, "*", "router", endpoints)  # a service naming this router hears it at once
         while not stop.is_set():
             inbox.get(timeout=0.5)
+        who.undeclare()
     return 0
 
 

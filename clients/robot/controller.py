@@ -31,6 +31,16 @@ from service.symbolic import SX, Compiled, native, pose_sx, rows_flat, rows_matr
 _STATE_OUT = ARM_STATE_SIZE + ARM_STATE_WIRE_SIZE
 """The state graph's output: the state vector, its message body, then (Pinocchio in the graph) the filtered
 joint velocities and the model's terms."""
+STATE_FILTERED_AT = _STATE_OUT
+"""Where the filtered joint velocities (6) begin in the state graph's output (Pinocchio in the graph); the
+model's terms follow them."""
+STATE_IN_PREVIOUS_AT, STATE_IN_MOTION_AT = 18, 24
+"""Where the state graph's input (q, dq, wrench_sensor, previous filtered dq, motion torques; 6 each) holds
+the filter's last output and the last command's motion torques."""
+TWIST_AT = 16
+"""Where the grasp frame's twist (6) begins in ArmState.vector()'s layout."""
+COMMAND_MOTION_AT, COMMAND_INTEGRAL_AT, COMMAND_SATURATED_AT = 6, 12, 18
+"""The command graph's output: clipped torques (6), motion torques (6), integral (6), saturated (0 or 1)."""
 
 
 class RobotController:
@@ -102,7 +112,7 @@ class RobotController:
                         else self._dq + self._velocity_gain * (dq - self._dq))
             arm.update(readings[:6], self._dq)
             out = self._state.evaluate_parts([arm.terms, self._dq, readings[12:18], self._motion_torque])[0].copy()
-        self._twist = out[16:22]  # the grasp frame's twist (ArmState.vector()'s layout), for the command
+        self._twist = out[TWIST_AT : TWIST_AT + 6]  # the grasp frame's, for the command
         return out
 
     def state_sx(self, terms: SX, dq: SX, wrench_sensor: SX, motion: SX) -> tuple:
@@ -126,7 +136,8 @@ class RobotController:
         """The state from the raw readings: (q, dq, sensor, the previous filtered dq, motion torques) -> the
         state graph's outputs, the filtered dq and the arm model's terms (Pinocchio's, as a graph)."""
         packed = SX.sym("packed", 30)
-        q, dq, sensor, previous, motion = (packed[6 * k : 6 * k + 6] for k in range(5))
+        q, dq, sensor = packed[0:6], packed[6:12], packed[12:STATE_IN_PREVIOUS_AT]
+        previous, motion = packed[STATE_IN_PREVIOUS_AT:STATE_IN_MOTION_AT], packed[STATE_IN_MOTION_AT:]
         filtered = previous + self._velocity_gain * (dq - previous)
         terms = terms_of(q, filtered)
         state = ca.vertcat(*self.state_sx(terms, filtered, sensor, motion))
@@ -176,6 +187,7 @@ class RobotController:
     def command_wire(self, setpoint: np.ndarray) -> np.ndarray:
         """The same from a setpoint's message body (ARM_SETPOINT_WIRE_SIZE numbers), as it came."""
         out = self._command.evaluate_parts([setpoint, self.model.terms, self._twist, self.integral])[0].copy()
-        self._motion_torque, self.integral = out[6:12], out[12:18]
-        self.saturated += int(out[18])
-        return out[:6]
+        self._motion_torque = out[COMMAND_MOTION_AT:COMMAND_INTEGRAL_AT]
+        self.integral = out[COMMAND_INTEGRAL_AT:COMMAND_SATURATED_AT]
+        self.saturated += int(out[COMMAND_SATURATED_AT])
+        return out[:COMMAND_MOTION_AT]

@@ -21,6 +21,8 @@ import casadi as ca
 import numpy as np
 
 from clients.robot.arm_model import TERMS_SIZE
+from clients.robot.controller import (COMMAND_INTEGRAL_AT, COMMAND_MOTION_AT, COMMAND_SATURATED_AT, STATE_FILTERED_AT,
+                                      STATE_IN_MOTION_AT, STATE_IN_PREVIOUS_AT, TWIST_AT)
 from service.messages import ARM_SETPOINT_WIRE_SIZE, ARM_STATE_SIZE, ARM_STATE_WIRE_SIZE
 from service.native_code import native_enabled, shared_library
 from service.protocol import VERSION, Kind, message_floats, message_size
@@ -39,9 +41,9 @@ GRAPH_FAILED = 9
 """A graph's generated code returned an error (not expected: CasADi's SX code has none to give)."""
 
 _HEADER_AT = 32  # the header and the arm prefix (protocol._ARM_HEADER)
-_FILTERED_AT = ARM_STATE_SIZE + ARM_STATE_WIRE_SIZE  # the state graph's outputs: state, body, filtered dq, terms
+_FILTERED_AT = STATE_FILTERED_AT  # the state graph's outputs: state, body, filtered dq, terms
 _TERMS_AT = _FILTERED_AT + 6
-_TWIST_AT = 16  # in ArmState.vector()'s layout
+_MOTION = slice(STATE_IN_MOTION_AT, STATE_IN_MOTION_AT + 6)  # in the state graph's input
 _COMMAND_TERMS_AT = ARM_SETPOINT_WIRE_SIZE  # the command graph's input: setpoint body, terms, twist, integral
 _COMMAND_TWIST_AT = _COMMAND_TERMS_AT + TERMS_SIZE
 _COMMAND_INTEGRAL_AT = _COMMAND_TWIST_AT + 6
@@ -51,9 +53,9 @@ class _Struct(ctypes.Structure):
     _fields_ = [
         ("state_in", ctypes.c_void_p), ("state_out", ctypes.c_void_p), ("command_in", ctypes.c_void_p),
         ("command_out", ctypes.c_void_p), ("iw", ctypes.c_void_p), ("w", ctypes.c_void_p),
-        ("state_msg", ctypes.c_void_p), ("torque_msg", ctypes.c_void_p), ("tick", ctypes.c_int64),
+        ("state_msg", ctypes.c_void_p), ("torque_msg", ctypes.c_void_p), ("tick", ctypes.c_uint64),
         ("time", ctypes.c_double), ("arm", ctypes.c_int32), ("started", ctypes.c_int32),
-        ("sequence", ctypes.c_int64),
+        ("sequence", ctypes.c_uint64),
     ]
 
 
@@ -73,7 +75,9 @@ def _source(state: ca.Function, command: ca.Function) -> str:
         "HEADER_AT": _HEADER_AT, "FRAME_N": message_floats(Kind.SENSOR_FRAME),
         "SETPOINT_N": ARM_SETPOINT_WIRE_SIZE, "STATE_WIRE_N": ARM_STATE_WIRE_SIZE,
         "STATE_WIRE_AT": ARM_STATE_SIZE, "FILTERED_AT": _FILTERED_AT, "TERMS_AT": _TERMS_AT, "TERMS_N": TERMS_SIZE,
-        "TWIST_AT": _TWIST_AT, "COMMAND_TERMS_AT": _COMMAND_TERMS_AT, "COMMAND_TWIST_AT": _COMMAND_TWIST_AT,
+        "TWIST_AT": TWIST_AT, "STATE_IN_PREVIOUS_AT": STATE_IN_PREVIOUS_AT, "STATE_IN_MOTION_AT": STATE_IN_MOTION_AT,
+        "COMMAND_MOTION_AT": COMMAND_MOTION_AT, "COMMAND_OUT_INTEGRAL_AT": COMMAND_INTEGRAL_AT,
+        "COMMAND_SATURATED_AT": COMMAND_SATURATED_AT, "COMMAND_TERMS_AT": _COMMAND_TERMS_AT, "COMMAND_TWIST_AT": _COMMAND_TWIST_AT,
         "COMMAND_INTEGRAL_AT": _COMMAND_INTEGRAL_AT, "WORK_ARGS": max(state.sz_arg(), command.sz_arg()),
         "WORK_RES": max(state.sz_res(), command.sz_res()),
         **{f"{k.name}_KIND": int(k) for k in (Kind.SENSOR_FRAME, Kind.ARM_STATE, Kind.ARM_SETPOINT,
@@ -113,20 +117,20 @@ class NativeFrames:
         started = controller._dq is not None
         if started:
             self.state_out[_FILTERED_AT : _FILTERED_AT + 6] = controller._dq
-        self.state_in[24:30] = controller._motion_torque
+        self.state_in[_MOTION] = controller._motion_torque
         self.command_in[_COMMAND_INTEGRAL_AT:] = controller.integral
         self.command_in[_COMMAND_TERMS_AT:_COMMAND_TWIST_AT] = controller.model.terms
         self.command_in[_COMMAND_TWIST_AT:_COMMAND_INTEGRAL_AT] = controller._twist
         self._struct = _Struct(*(_address(a) for a in (self.state_in, self.state_out, self.command_in,
                                                        self.command_out, self._iw, self._w, self._state_msg,
-                                                       self._torque_msg)), -1, 0.0, arm, int(started), -1)
+                                                       self._torque_msg)), 0, 0.0, arm, int(started), 0)
         self._pointer = ctypes.byref(self._struct)
         self._controller = controller
         # the controller's state as views of the buffers (the arm model's terms: once the first frame is in)
         controller._dq = self.state_out[_FILTERED_AT : _FILTERED_AT + 6]
         controller._twist = self.command_in[_COMMAND_TWIST_AT:_COMMAND_INTEGRAL_AT]
         controller.integral = self.command_in[_COMMAND_INTEGRAL_AT:]
-        controller._motion_torque = self.state_in[24:30]
+        controller._motion_torque = self.state_in[_MOTION]
         self._take_terms = controller.model.take_terms
         self._terms_views = (self.state_in[:6], controller._dq, self.state_out[_TERMS_AT:])
 

@@ -129,6 +129,7 @@ class RobotProcess:
     def on_sensors(self, payload: bytes, sent_ns: int | None) -> tuple[bytes | None, bytes | None]:
         """The arm state's message to publish and the torques' message to send at once (or None), or
         (None, None) if refused or another arm's."""
+        arrived = time.monotonic_ns() if sent_ns is not None else 0  # the hop's end, before any work on it
         native = self.native
         if native is None:
             msg = self.sensors.decode(payload)
@@ -146,7 +147,7 @@ class RobotProcess:
                 return None, None
             state = native.state_message
         if sent_ns is not None:
-            self.sensor_latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
+            self.sensor_latency_us.append((arrived - sent_ns) * 1e-3)
         if self.hold is not None:
             return state, self._answer(self._hold_setpoint)
         if self.config.mode == "realtime" and self.setpoint is not None:
@@ -162,6 +163,7 @@ class RobotProcess:
     def on_setpoint(self, payload: bytes, sent_ns: int | None) -> bytes | None:
         """The torques' message to send for a setpoint, or None (refused, holding, no frame yet, the frame
         answered, or, pipelined, kept for the next frame)."""
+        arrived = time.monotonic_ns() if sent_ns is not None else 0
         native = self.native
         if native is None:
             msg = self.setpoints.decode(payload)
@@ -175,7 +177,7 @@ class RobotProcess:
         if self.hold is not None or self.tick < 0:
             return None
         if sent_ns is not None:
-            self.setpoint_latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
+            self.setpoint_latency_us.append((arrived - sent_ns) * 1e-3)
         if sequence < self.setpoint_tick:
             return None  # older than the one kept (each publisher's order is kept: not expected)
         if sequence < self.tick - self.lag:

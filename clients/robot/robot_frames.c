@@ -24,11 +24,11 @@ typedef struct {
   double* w;
   char* state_msg;     /* the ARM_STATE message, HEADER_AT + 8 * STATE_WIRE_N bytes */
   char* torque_msg;    /* the TORQUE_COMMAND message */
-  int64_t tick;        /* of the last frame taken */
+  uint64_t tick;       /* of the last frame taken */
   double time;
   int32_t arm;         /* this controller's arm index */
   int32_t started;     /* 0 until the first frame: it starts the velocity filter */
-  int64_t sequence;    /* of the last setpoint checked */
+  uint64_t sequence;   /* of the last setpoint checked */
 } RobotFrames;
 
 int STATE_FN(const double** arg, double** res, long long* iw, double* w, int mem);
@@ -45,7 +45,7 @@ static int all_finite(const double* x, int n) {
 
 /* protocol.Decoder.decode's checks of an arm kind's message, then its arm index */
 static int check(const RobotFrames* s, const char* msg, long size, uint16_t kind, long expected_size,
-                 int n_floats, int64_t* sequence, double* time) {
+                 int n_floats, uint64_t* sequence, double* time) {
   if (size < HEADER_AT - 8) return SIZE; /* shorter than the 24-byte header */
   if (memcmp(msg, MAGIC_BYTES, 4) != 0) return MAGIC;
   uint16_t version, code;
@@ -65,7 +65,7 @@ static int check(const RobotFrames* s, const char* msg, long size, uint16_t kind
   return arm == s->arm ? OK : OTHER_ARM;
 }
 
-static void header(char* out, uint16_t kind, int64_t sequence, double time, int32_t arm) {
+static void header(char* out, uint16_t kind, uint64_t sequence, double time, int32_t arm) {
   uint16_t version = PROTOCOL_VERSION;
   memcpy(out, MAGIC_BYTES, 4);
   memcpy(out + 4, &version, 2);
@@ -79,14 +79,14 @@ static void header(char* out, uint16_t kind, int64_t sequence, double time, int3
 /* A sensor frame: checked, the state graph run, the ARM_STATE message written; the twist and the terms the
  * command graph reads put in place. OTHER_ARM: a valid frame of another arm (nothing taken). */
 int tandem_robot_frame(RobotFrames* s, const char* msg, long size) {
-  int64_t sequence;
+  uint64_t sequence;
   double time;
   int code = check(s, msg, size, SENSOR_FRAME_KIND, HEADER_AT + 8 * FRAME_N, FRAME_N, &sequence, &time);
   if (code != OK) return code;
   double* in = s->state_in;
-  memcpy(in, msg + HEADER_AT, 8 * 18); /* q, dq, wrench_sensor */
+  memcpy(in, msg + HEADER_AT, 8 * STATE_IN_PREVIOUS_AT); /* q, dq, wrench_sensor */
   /* the filtered dq before: the state graph's last, or this reading's dq at the first frame */
-  memcpy(in + 18, s->started ? s->state_out + FILTERED_AT : in + 6, 8 * 6);
+  memcpy(in + STATE_IN_PREVIOUS_AT, s->started ? s->state_out + FILTERED_AT : in + 6, 8 * 6);
   s->started = 1;
   const double* arg[WORK_ARGS] = {in};
   double* res[WORK_RES] = {s->state_out};
@@ -117,10 +117,10 @@ int tandem_robot_command(RobotFrames* s, const char* setpoint_msg) {
   double* res[WORK_RES] = {s->command_out};
   if (COMMAND_FN(arg, res, s->iw, s->w, 0) != 0) return GRAPH_FAILED;
   const double* out = s->command_out;
-  memcpy(s->state_in + 24, out + 6, 8 * 6);                    /* the motion torques, for the next state */
-  memcpy(s->command_in + COMMAND_INTEGRAL_AT, out + 12, 8 * 6); /* the integral */
-  if (!all_finite(out, 6)) return OUT_NONFINITE;
+  memcpy(s->state_in + STATE_IN_MOTION_AT, out + COMMAND_MOTION_AT, 8 * 6); /* the motion torques, for the next state */
+  memcpy(s->command_in + COMMAND_INTEGRAL_AT, out + COMMAND_OUT_INTEGRAL_AT, 8 * 6); /* the integral */
+  if (!all_finite(out, COMMAND_MOTION_AT)) return OUT_NONFINITE;
   header(s->torque_msg, TORQUE_COMMAND_KIND, s->tick, s->time, s->arm);
-  memcpy(s->torque_msg + HEADER_AT, out, 8 * 6);
-  return out[18] != 0.0 ? SATURATED : OK;
+  memcpy(s->torque_msg + HEADER_AT, out, 8 * COMMAND_MOTION_AT);
+  return out[COMMAND_SATURATED_AT] != 0.0 ? SATURATED : OK;
 }

@@ -57,9 +57,12 @@ def test_the_c_path_sends_the_python_paths_bytes_over_a_closed_loop(mode):
     assert c.controller.saturated == py.controller.saturated > 0
     np.testing.assert_array_equal(c.controller.integral, py.controller.integral)
     np.testing.assert_array_equal(c.controller.model.pose, py.controller.model.pose)
-    # the safe hold: at the same pose, with the last wrench, in both
-    assert c.start_hold("test") == py.start_hold("test")
+    # the safe hold: at the same pose, with the last wrench, in both; the next frame answered with its torques
+    assert c.start_hold("test") == py.start_hold("test") is None  # (this tick was answered already)
     np.testing.assert_array_equal(c.hold.wrench, py.hold.wrench)
+    plant.publish_frame(frames)
+    held = c.on_sensors(frames[k].sent[-1], None)
+    assert held == py.on_sensors(frames[k].sent[-1], None) and held[1] is not None
 
 
 def _frame(robot: RobotProcess, arm: int | None = None) -> bytes:
@@ -73,11 +76,13 @@ def _refusals(robot: RobotProcess) -> tuple:
 
 @given(cut=st.one_of(st.just(0), st.integers(-300, 300)), version=st.one_of(st.none(), st.integers(0, 65535)),
        kind=st.one_of(st.none(), st.integers(0, 65535)), field=st.integers(-2, 60),
-       bad=st.sampled_from([np.nan, np.inf, -np.inf, 2.0**1012]), magic=st.booleans(), other_arm=st.booleans())
+       bad=st.sampled_from([np.nan, np.inf, -np.inf]), magic=st.booleans(), other_arm=st.booleans())
 @settings(max_examples=300, deadline=None)
 def test_the_c_path_refuses_and_counts_what_the_decoder_does(cut, version, kind, field, bad, magic, other_arm):
     """Each change of a valid frame and setpoint (None, -2: that part kept): the same answer and the same
-    counts on both paths."""
+    counts on both paths. The pair is shared by the examples, so only what is refused is changed: what is
+    taken (the valid messages) moves both alike (a huge finite number taken would leave the filter's state
+    huge for the examples after it: the state that is not a number has its own test below)."""
     c, py = _shared_pair()
     arm = 1 - py.index if other_arm else py.index
     setpoint = np.r_[0.3, 0.0, 0.4, 1.0, 0.0, 0.0, 0.0, np.zeros(18)]
@@ -101,8 +106,7 @@ def test_the_c_path_refuses_and_counts_what_the_decoder_does(cut, version, kind,
 
 
 def _outcome(handle, message: bytes):
-    """What a handler gave for `message`, or the ProtocolError it raised (a huge finite number in, a state
-    that is not a number out)."""
+    """What a handler gave for `message`, or the message of the ProtocolError it raised."""
     try:
         return handle(message, None)
     except ProtocolError as err:
@@ -116,8 +120,13 @@ def _shared_pair() -> tuple[RobotProcess, RobotProcess]:
 
 
 def test_a_state_that_is_not_a_number_is_not_sent_on_either_path():
-    for robot in _pair():
-        body = np.r_[np.full(6, 0.1), np.full(6, 1.5e308), np.zeros(7)]  # finite speeds whose twist overflows
+    """Finite readings whose state overflows (speeds near the largest float): the frame is taken and counted
+    as accepted, the state is sent by neither path, both raise."""
+    pair = _pair()
+    body = np.r_[np.full(6, 0.1), np.full(6, 1.5e308), np.zeros(7)]
+    for robot in pair:
         frame = encode_body(Kind.SENSOR_FRAME, 3, 0.003, robot.index, body)
         with pytest.raises(ProtocolError, match="ARM_STATE: every number must be finite"):
             robot.on_sensors(frame, None)
+        assert robot.tick == 3
+    assert _refusals(pair[0]) == _refusals(pair[1]) == ({}, 1, {}, 0)

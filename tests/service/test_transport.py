@@ -138,6 +138,30 @@ def test_a_second_service_is_refused_on_its_owners_answer_before_the_token_shows
         who.undeclare()
 
 
+def test_through_a_router_the_owner_check_hears_the_router_and_the_owner_behind_it():
+    """A service naming only a router: the router answers WHO for every cell, so a cell with no service lets
+    it through at once (it used to wait the whole PEERS_TIMEOUT), and one with a service refuses it."""
+    from clients.distributed import free_ports
+    from service.node import PEERS_TIMEOUT, check_owner
+    from service.transport import Endpoints, TransportError, declare_who, open_session, wait_for_queryable
+
+    router_at, owner_at, second_at = (f"tcp/127.0.0.1:{p}" for p in free_ports(3))
+    router_endpoints = Endpoints(listen=(router_at,), mode="router")
+    with open_session(router_endpoints) as router, \
+            open_session(Endpoints(listen=(second_at,), connect=(router_at,))) as second:
+        who = declare_who(router, "*", "router", router_endpoints)
+        start = time.monotonic()
+        check_owner(second, "routed", Endpoints(connect=(router_at,)), timeout=1.0)
+        assert time.monotonic() - start < PEERS_TIMEOUT / 2
+        with open_session(Endpoints(listen=(owner_at,), connect=(router_at,))) as owner:
+            owner_who = declare_who(owner, "routed", "service", Endpoints(listen=(owner_at,)))
+            assert wait_for_queryable(second, "tandem/routed/service/query/who", 5.0)  # known through the router
+            with pytest.raises(TransportError, match="already has a coordination service"):
+                check_owner(second, "routed", Endpoints(connect=(router_at,)), timeout=1.0)
+            owner_who.undeclare()
+        who.undeclare()
+
+
 def test_a_handled_subscriber_runs_on_zenohs_thread_under_the_lock_and_hands_errors_to_the_main_thread():
     from service.transport import Endpoints, open_session
 
