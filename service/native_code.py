@@ -18,6 +18,8 @@ import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
+
 CACHE_DIR = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "tandem" / "native"
 """Where compiled libraries are kept, one per distinct source and flags."""
 
@@ -59,6 +61,11 @@ def cxx_program(name: str, source: str, flags: Sequence[str] = (), libraries: Se
     if compiler is None:
         return None
     return _cached_build(name, source, ".cpp", [compiler, *flags], list(libraries), announce)
+
+
+def address(array: np.ndarray) -> int:
+    """Where a numpy array's first number lies in memory, for a C struct that holds it (keep the array alive)."""
+    return array.__array_interface__["data"][0]
 
 
 BUILD_TIMEOUT_S = 600.0

@@ -16,7 +16,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from service.native_code import shared_library
+from service.native_code import address, shared_library
 
 SOURCE = Path(__file__).with_name("plant_step.c")
 
@@ -54,9 +54,6 @@ def _function():
     return function
 
 
-def _address(array: np.ndarray) -> int:
-    return array.__array_interface__["data"][0]
-
 
 class NativeStep:
     """One control period in C for a plant without a wall (the wall's force is Python, applied every substep).
@@ -78,15 +75,15 @@ class NativeStep:
         self._constants = [np.ascontiguousarray(np.tile(c, n_arms), dtype=float) for c in (signed_inv_step, step, sign)]
         self._noise = noise  # kept alive: the struct holds its address
         self._keep = (model, data)
-        sis, stp, sgn = (_address(c) for c in self._constants)
+        sis, stp, sgn = (address(c) for c in self._constants)
         # each number's address (a view may be strided); the views kept alive with them
         self._truth_views = truth_views
-        self._truth_of = np.array([_address(v) + i * v.strides[0] for v in truth_views for i in range(len(v))],
+        self._truth_of = np.array([address(v) + i * v.strides[0] for v in truth_views for i in range(len(v))],
                                   dtype=np.uintp)
         self.truth = np.zeros(len(self._truth_of))
-        self._struct = _PlantStep(model._address, data._address, _address(self.torques), n_arms * dof, substeps,
-                                  _address(noise), sis, stp, sgn, n_arms * width, _address(self.reading),
-                                  _address(self._truth_of), len(self._truth_of), _address(self.truth))
+        self._struct = _PlantStep(model._address, data._address, address(self.torques), n_arms * dof, substeps,
+                                  address(noise), sis, stp, sgn, n_arms * width, address(self.reading),
+                                  address(self._truth_of), len(self._truth_of), address(self.truth))
         self._pointer = ctypes.byref(self._struct)
 
     @classmethod

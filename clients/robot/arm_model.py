@@ -107,6 +107,11 @@ class ArmModel:
         self.pose = terms[TERMS["pose"]].reshape(4, 4)
         self._op = None
 
+    def terms_written(self) -> None:
+        """The arrays take_terms was given were written in place with a new state (the robot's C path): what is
+        derived from them is computed again when next asked."""
+        self._op = None
+
     @property
     def jacobian(self) -> np.ndarray:
         """Grasp-frame Jacobian, world axes (6 x nv): twist = J dq."""

@@ -28,12 +28,9 @@ from service.messages import (ARM_SETPOINT_WIRE_SIZE, ARM_STATE_SIZE, ARM_STATE_
 from service.symbolic import SX, Compiled, native, pose_sx, rows_flat, rows_matrix, so3_log
 
 
-_STATE_OUT = ARM_STATE_SIZE + ARM_STATE_WIRE_SIZE
-"""The state graph's output: the state vector, its message body, then (Pinocchio in the graph) the filtered
-joint velocities and the model's terms."""
-STATE_FILTERED_AT = _STATE_OUT
-"""Where the filtered joint velocities (6) begin in the state graph's output (Pinocchio in the graph); the
-model's terms follow them."""
+STATE_FILTERED_AT = ARM_STATE_SIZE + ARM_STATE_WIRE_SIZE
+"""The state graph's output is the state vector, its message body, then (Pinocchio in the graph) the filtered
+joint velocities (6), from here, and the model's terms."""
 STATE_IN_PREVIOUS_AT, STATE_IN_MOTION_AT = 18, 24
 """Where the state graph's input (q, dq, wrench_sensor, previous filtered dq, motion torques; 6 each) holds
 the filter's last output and the last command's motion torques."""
@@ -89,12 +86,12 @@ class RobotController:
         out = self._update(np.concatenate((q, dq, wrench_sensor)))
         # out is a fresh vector each cycle, so the state may hold views of it: the state's vector, and its
         # message body (what the service's cycle graph reads)
-        return ArmState.from_vector(out[:ARM_STATE_SIZE], out[ARM_STATE_SIZE:_STATE_OUT])
+        return ArmState.from_vector(out[:ARM_STATE_SIZE], out[ARM_STATE_SIZE:STATE_FILTERED_AT])
 
     def state_body_from(self, readings: np.ndarray) -> np.ndarray:
         """The same state as the ARM_STATE message's body, all a robot controller process sends (no ArmState),
         from the readings q, dq, wrench_sensor laid end to end (18 numbers, a sensor frame's body begins so)."""
-        return self._update(readings)[ARM_STATE_SIZE:_STATE_OUT]
+        return self._update(readings)[ARM_STATE_SIZE:STATE_FILTERED_AT]
 
     def _update(self, readings: np.ndarray) -> np.ndarray:
         """The model and the filter updated from q, dq, wrench_sensor (18); the state graph's output, fresh."""
@@ -104,8 +101,8 @@ class RobotController:
             # after reset() starts the filter (previous = dq)
             out = self._state.evaluate_parts([readings, readings[6:12] if self._dq is None else self._dq,
                                               self._motion_torque])[0].copy()
-            self._dq = out[_STATE_OUT : _STATE_OUT + 6]
-            arm.take_terms(readings[:6], self._dq, out[_STATE_OUT + 6 :])
+            self._dq = out[STATE_FILTERED_AT : STATE_FILTERED_AT + 6]
+            arm.take_terms(readings[:6], self._dq, out[STATE_FILTERED_AT + 6 :])
         else:
             dq = readings[6:12]
             self._dq = (np.array(dq, dtype=float) if self._dq is None

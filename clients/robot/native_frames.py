@@ -24,8 +24,8 @@ from clients.robot.arm_model import TERMS_SIZE
 from clients.robot.controller import (COMMAND_INTEGRAL_AT, COMMAND_MOTION_AT, COMMAND_SATURATED_AT, STATE_FILTERED_AT,
                                       STATE_IN_MOTION_AT, STATE_IN_PREVIOUS_AT, TWIST_AT)
 from service.messages import ARM_SETPOINT_WIRE_SIZE, ARM_STATE_SIZE, ARM_STATE_WIRE_SIZE
-from service.native_code import native_enabled, shared_library
-from service.protocol import VERSION, Kind, message_floats, message_size
+from service.native_code import address, native_enabled, shared_library
+from service.protocol import ARM_PREFIX, HEADER, VERSION, Kind, message_floats, message_size
 
 SOURCE = Path(__file__).with_name("robot_frames.c")
 
@@ -40,9 +40,8 @@ SATURATED = 8
 GRAPH_FAILED = 9
 """A graph's generated code returned an error (not expected: CasADi's SX code has none to give)."""
 
-_HEADER_AT = 32  # the header and the arm prefix (protocol._ARM_HEADER)
-_FILTERED_AT = STATE_FILTERED_AT  # the state graph's outputs: state, body, filtered dq, terms
-_TERMS_AT = _FILTERED_AT + 6
+_HEADER_AT = HEADER.size + ARM_PREFIX.size  # where an arm kind's body begins
+_TERMS_AT = STATE_FILTERED_AT + 6  # the state graph's outputs: state, body, filtered dq, terms
 _MOTION = slice(STATE_IN_MOTION_AT, STATE_IN_MOTION_AT + 6)  # in the state graph's input
 _COMMAND_TERMS_AT = ARM_SETPOINT_WIRE_SIZE  # the command graph's input: setpoint body, terms, twist, integral
 _COMMAND_TWIST_AT = _COMMAND_TERMS_AT + TERMS_SIZE
@@ -59,9 +58,6 @@ class _Struct(ctypes.Structure):
     ]
 
 
-def _address(array: np.ndarray) -> int:
-    return array.__array_interface__["data"][0]
-
 
 def _source(state: ca.Function, command: ca.Function) -> str:
     """The two graphs' generated C, the layouts as #defines, then robot_frames.c."""
@@ -74,7 +70,7 @@ def _source(state: ca.Function, command: ca.Function) -> str:
         "STATE_FN": state.name(), "COMMAND_FN": command.name(), "PROTOCOL_VERSION": VERSION,
         "HEADER_AT": _HEADER_AT, "FRAME_N": message_floats(Kind.SENSOR_FRAME),
         "SETPOINT_N": ARM_SETPOINT_WIRE_SIZE, "STATE_WIRE_N": ARM_STATE_WIRE_SIZE,
-        "STATE_WIRE_AT": ARM_STATE_SIZE, "FILTERED_AT": _FILTERED_AT, "TERMS_AT": _TERMS_AT, "TERMS_N": TERMS_SIZE,
+        "STATE_WIRE_AT": ARM_STATE_SIZE, "FILTERED_AT": STATE_FILTERED_AT, "TERMS_AT": _TERMS_AT, "TERMS_N": TERMS_SIZE,
         "TWIST_AT": TWIST_AT, "STATE_IN_PREVIOUS_AT": STATE_IN_PREVIOUS_AT, "STATE_IN_MOTION_AT": STATE_IN_MOTION_AT,
         "COMMAND_MOTION_AT": COMMAND_MOTION_AT, "COMMAND_OUT_INTEGRAL_AT": COMMAND_INTEGRAL_AT,
         "COMMAND_SATURATED_AT": COMMAND_SATURATED_AT, "COMMAND_TERMS_AT": _COMMAND_TERMS_AT, "COMMAND_TWIST_AT": _COMMAND_TWIST_AT,
@@ -116,23 +112,22 @@ class NativeFrames:
         self._torque_msg = np.zeros(message_size(Kind.TORQUE_COMMAND), dtype=np.uint8)
         started = controller._dq is not None
         if started:
-            self.state_out[_FILTERED_AT : _FILTERED_AT + 6] = controller._dq
+            self.state_out[STATE_FILTERED_AT : STATE_FILTERED_AT + 6] = controller._dq
         self.state_in[_MOTION] = controller._motion_torque
         self.command_in[_COMMAND_INTEGRAL_AT:] = controller.integral
         self.command_in[_COMMAND_TERMS_AT:_COMMAND_TWIST_AT] = controller.model.terms
         self.command_in[_COMMAND_TWIST_AT:_COMMAND_INTEGRAL_AT] = controller._twist
-        self._struct = _Struct(*(_address(a) for a in (self.state_in, self.state_out, self.command_in,
+        self._struct = _Struct(*(address(a) for a in (self.state_in, self.state_out, self.command_in,
                                                        self.command_out, self._iw, self._w, self._state_msg,
                                                        self._torque_msg)), 0, 0.0, arm, int(started), 0)
         self._pointer = ctypes.byref(self._struct)
-        self._controller = controller
         # the controller's state as views of the buffers (the arm model's terms: once the first frame is in)
-        controller._dq = self.state_out[_FILTERED_AT : _FILTERED_AT + 6]
+        controller._dq = self.state_out[STATE_FILTERED_AT : STATE_FILTERED_AT + 6]
         controller._twist = self.command_in[_COMMAND_TWIST_AT:_COMMAND_INTEGRAL_AT]
         controller.integral = self.command_in[_COMMAND_INTEGRAL_AT:]
         controller._motion_torque = self.state_in[_MOTION]
-        self._take_terms = controller.model.take_terms
-        self._terms_views = (self.state_in[:6], controller._dq, self.state_out[_TERMS_AT:])
+        self._model = controller.model
+        self._linked = False  # the model's q, dq and terms: views of what the C writes, from the first frame on
 
     @classmethod
     def build(cls, controller, arm: int) -> "NativeFrames | None":
@@ -151,8 +146,13 @@ class NativeFrames:
 
     def frame(self, payload: bytes) -> int:
         code = self._frame(self._pointer, payload, len(payload))
-        if code == 0 or code == OUT_NONFINITE:  # the model's q, dq and terms: views of what the C wrote
-            self._take_terms(*self._terms_views)
+        if code == 0 or code == OUT_NONFINITE:  # the frame taken: the model's terms are new
+            if self._linked:
+                self._model.terms_written()
+            else:
+                self._model.take_terms(self.state_in[:6], self.state_out[STATE_FILTERED_AT:_TERMS_AT],
+                                       self.state_out[_TERMS_AT:])
+                self._linked = True
         return code
 
     def setpoint(self, payload: bytes) -> int:
