@@ -19,7 +19,6 @@ from functools import lru_cache
 
 import numpy as np
 
-
 _IDENTITY6 = np.eye(6)
 
 

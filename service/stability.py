@@ -31,7 +31,7 @@ LOOP_DELAY = 0
 
 The HIC closes on the object state sampled in the same cycle it commands (the
 plant's encoders are read at the end of each period, the torques act over the
-next). The in-process validation (clients/stability_validation.py) finds the
+next). The in-process validation (clients/checks/stability.py) finds the
 loop's boundary within 10 % of the sampled model with this delay at T = 1 and
 2 ms: settled at 0.9 times the predicted omega_max, diverging at 1.1 times.
 The paper's 2T (delay 2) is the conservative choice for a slower cell.
@@ -99,7 +99,7 @@ def discrete_matrix(omega: float, xi: float, T: float, delay_steps: int) -> np.n
     """State transition of the sampled impedance loop with `delay_steps` periods of feedback delay.
 
     a_k = -(2 xi w v_{k-d} + w^2 r_{k-d}); v_{k+1} = v_k + T a_k; r_{k+1} = r_k + T v_{k+1}
-    (semi-implicit Euler, as service/hic.py integrates the expected acceleration).
+    (semi-implicit Euler, as service/coordination/hic.py integrates the expected acceleration).
     The state holds r and v now and for the d past periods.
     """
     d = delay_steps

@@ -22,7 +22,6 @@ lower objectives' favour. Inequalities l <= C x <= u hold in every stage.
 from __future__ import annotations
 
 import math
-
 from collections.abc import Sequence
 from dataclasses import dataclass
 

@@ -18,8 +18,8 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from clients.cli.network import register as register_network
 from clients.cli.network import check_mode, rt_priority_option
+from clients.cli.network import register as register_network
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help="tandem: two arms carrying one object.")
 models_app = typer.Typer(no_args_is_help=True, help="The arm and cell models.")
@@ -121,7 +121,7 @@ def models_check(
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
 ) -> None:
     """Run the model checks (compilation, MuJoCo vs Pinocchio vs DH, Jacobians, holding, statics, friction, workspace)."""
-    from clients.model_checks import ALL_CHECKS
+    from clients.checks.models import ALL_CHECKS
 
     results = []
     with console.status("checking models...") as status:
@@ -150,7 +150,7 @@ def bench_plant(
     out: Annotated[str | None, typer.Option(help="also write the JSON report to this file")] = None,
 ) -> None:
     """Wall time of one 1 ms control step of the whole cell (physics substeps, sensors)."""
-    from clients.bench_plant import bench_plant as run
+    from clients.bench.plant import bench_plant as run
 
     report = run(seconds)
     if emit_report(report, out, as_json):
@@ -205,7 +205,7 @@ def _run_hold(seconds: float, noise: bool, as_json: bool) -> None:
 
 def _task(name: str):
     from models.errors import ConfigError
-    from service.task import builtin_task, load_task
+    from service.cooperation.task import builtin_task, load_task
 
     try:
         if name in ("rectangle", "wall", "frictional"):
@@ -250,7 +250,7 @@ def bench_cycle_cmd(
     out: Annotated[str | None, typer.Option(help="also write the JSON report to this file")] = None,
 ) -> None:
     """Time of the service's cycle and of each robot controller's, median and p99, and the loop rate."""
-    from clients.bench_cycle import bench_cycle
+    from clients.bench.cycle import bench_cycle
 
     with console.status("running a short rectangle and timing every part of each cycle..."):
         report = bench_cycle()
@@ -283,7 +283,7 @@ def bench_solvers_cmd(
     """Every QP backend on the loop's recorded problems and on generated ones, side by side."""
     from pathlib import Path
 
-    from clients.bench_solvers import bench_solvers, plot_times
+    from clients.bench.solvers import bench_solvers, plot_times
     from solvers.backends import TOLERANCES
 
     if tolerance not in TOLERANCES:
@@ -339,7 +339,7 @@ def bench_loop_cmd(
     time)."""
     from pathlib import Path
 
-    from clients.bench_loop import bench_loop, plot_loop
+    from clients.bench.loop import bench_loop, plot_loop
 
     if rt_priority is not None and not realtime:
         fail("--rt-priority applies to the real-time run: give --realtime SECONDS too")
@@ -393,7 +393,7 @@ def bench_protocol_cmd(
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
 ) -> None:
     """Encoding and decoding cost per message of the wire protocol, every kind."""
-    from clients.bench_protocol import bench_protocol
+    from clients.bench.protocol import bench_protocol
 
     report = bench_protocol()
     if as_json:
@@ -440,10 +440,11 @@ def run_cmd(
         fail("mode realtime needs --distributed (in one process there is no wall clock to keep)")
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from clients.report import write_run
-    from clients.runner import InProcessCell, plant_config_for
-    from service.protocol import SETPOINT_LAG
-    from service.task import task_for_mode
+    from clients.builders import plant_config_for
+    from clients.runs.in_process import InProcessCell
+    from clients.runs.report import write_run
+    from service.cooperation.task import task_for_mode
+    from service.wire.protocol import SETPOINT_LAG
 
     config, note = task_for_mode(_task(task), mode)
     if note is not None and not as_json:
@@ -478,12 +479,12 @@ def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: 
     import time
     from pathlib import Path
 
-    from clients.distributed import LaunchError, run_distributed
-    from clients.report import write_run
+    from clients.runs.distributed import LaunchError, run_distributed
+    from clients.runs.report import write_run
 
     config = _task(task)
     if not as_json:
-        from service.task import task_for_mode
+        from service.cooperation.task import task_for_mode
 
         note = task_for_mode(config, mode)[1]
         if note is not None:
@@ -598,7 +599,7 @@ def stability_choose(
         return
     if as_toml:
         # translations get the chosen values; rotations keep the task's defaults (a different mass scale)
-        from service.task import Impedance
+        from service.cooperation.task import Impedance
 
         rot = Impedance()
         m, b, k = chosen["M"], chosen["B"], chosen["K"]
@@ -626,7 +627,7 @@ def stability_validate(
     """Closed-loop check at T = 1 and 2 ms: 0.9 x the predicted boundary settles, 1.1 x does not."""
     from pathlib import Path
 
-    from clients.stability_validation import validation_report
+    from clients.checks.stability import validation_report
 
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)

@@ -43,7 +43,7 @@ def _fail(message: str) -> None:
 def check_mode(mode: str) -> None:
     """A cell mode (lockstep, pipelined, realtime) or exit 2 naming what is allowed."""
     from models.errors import ConfigError
-    from service.protocol import cell_mode
+    from service.wire.protocol import cell_mode
 
     try:
         cell_mode(mode)
@@ -53,7 +53,7 @@ def check_mode(mode: str) -> None:
 
 def endpoints(listen, connect, multicast, mode: str = "peer", lowlatency: bool = False):
     from models.errors import ConfigError
-    from service.transport import Endpoints, zenoh_config
+    from service.network.transport import Endpoints, zenoh_config
 
     listen, connect = tuple(listen or ()), tuple(connect or ())
     e = Endpoints(listen, connect, multicast if multicast is not None else not (listen or connect), mode, lowlatency)
@@ -66,7 +66,7 @@ def endpoints(listen, connect, multicast, mode: str = "peer", lowlatency: bool =
 
 def _task(name: str):
     from models.errors import ConfigError
-    from service.task import builtin_task, load_task
+    from service.cooperation.task import builtin_task, load_task
 
     try:
         return builtin_task(name) if name in ("rectangle", "wall", "frictional") else load_task(name)
@@ -161,7 +161,7 @@ def register(app: typer.Typer) -> None:
         = "lockstep",
     ) -> None:
         """The coordination service: arm states in, setpoints out; status, config and command queries."""
-        from service.node import ServeConfig, main
+        from service.network.node import ServeConfig, main
 
         check_mode(mode)
         _run_process(main, ServeConfig(task=_task(task), cell=cell,
@@ -173,7 +173,7 @@ def register(app: typer.Typer) -> None:
         listen: Listen = None, connect: Connect = None, multicast: Multicast = None, lowlatency: LowLatency = False,
     ) -> None:
         """A Zenoh router, for processes on several machines (clients and peers connect to it)."""
-        from service.transport import run_router
+        from service.network.transport import run_router
 
         e = endpoints(listen or ["tcp/0.0.0.0:7447"], connect, multicast if multicast is not None else False,
                       mode="router", lowlatency=lowlatency)
@@ -241,7 +241,7 @@ def register(app: typer.Typer) -> None:
                                                       min=0.1)] = None,
     ) -> None:
         """A live table of the cell's processes: rates, errors, forces, counters."""
-        from service.transport import open_session, query, wait_for_links
+        from service.network.transport import open_session, query, wait_for_links
 
         e = endpoints(None, connect, multicast, mode=_verb_mode(connect), lowlatency=lowlatency)
         end = time.monotonic() + seconds if seconds else float("inf")
@@ -326,8 +326,14 @@ def _verb_mode(connect) -> str:
 
 
 def _ask(cell, wiring, role, name, payload, timeout) -> list[dict]:
-    from service.transport import (TransportError, alive_roles, open_session, query, wait_for_links,
-                                   wait_for_queryable)
+    from service.network.transport import (
+        TransportError,
+        alive_roles,
+        open_session,
+        query,
+        wait_for_links,
+        wait_for_queryable,
+    )
 
     key = f"tandem/{cell}/{role}/query/{name}"
     _dump_stacks_if_stuck(2 * LINK_WAIT + timeout + CLOSE_WAIT + 10.0)

@@ -3,7 +3,7 @@
 MuJoCo's own step is about 30 us of the plant's 1 ms period; the Python around it (the torque check,
 the two binding calls, the sensor model's numpy operations) cost as much again, most of it on cold
 caches in a running cell. The C step takes MuJoCo's model and data by address and calls the library
-the bindings loaded. Built once per machine like the service's graphs (service/native_code.py); where
+the bindings loaded. Built once per machine like the service's graphs (service/codegen/native_code.py); where
 it cannot be built, the plant steps in Python with the same numbers.
 """
 
@@ -16,7 +16,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from service.native_code import address, shared_library
+from service.codegen.native_code import address, shared_library
 
 SOURCE = Path(__file__).with_name("plant_step.c")
 

@@ -20,15 +20,28 @@ from pathlib import Path
 
 import numpy as np
 
+from clients.builders import plant_config_for
 from clients.plant.plant import Plant
-from clients.runner import plant_config_for
-from service.protocol import CellMode, Decoder, Kind, encode_body, key, message_floats, query_key
-from service.run_log import RunLog
-from service.task import TaskConfig
-from service.transport import (
-    Endpoints, Inbox, LoopMeter, freeze_startup_objects, Presence, alive_key, declare_who, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_stamp,
-    stop_on_signals, wait_for_subscribers,
+from service.cooperation.task import TaskConfig
+from service.network.transport import (
+    Endpoints,
+    Inbox,
+    LoopMeter,
+    Presence,
+    alive_key,
+    declare_who,
+    freeze_startup_objects,
+    latency_stats,
+    open_session,
+    realtime_priority,
+    recent_samples,
+    reply_json,
+    send_stamp,
+    stop_on_signals,
+    wait_for_subscribers,
 )
+from service.recording.run_log import RunLog
+from service.wire.protocol import CellMode, Decoder, Kind, encode_body, key, message_floats, query_key
 
 
 @dataclass

@@ -19,7 +19,7 @@ import pinocchio as pin
 from models.arms import GRAVITY, ArmSpec
 from models.errors import ModelError
 from models.mjcf import arm_mjcf
-from service.symbolic import SX, Compiled, native, rotation_sx
+from service.codegen.symbolic import SX, Compiled, native, rotation_sx
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 

@@ -23,10 +23,16 @@ import numpy as np
 from clients.plant.sensors import SensorFrame
 from clients.robot.arm_model import TERMS, TERMS_SIZE, ArmModel
 from clients.robot.pinocchio_graph import terms_function
-from service.messages import (ARM_SETPOINT_WIRE_SIZE, ARM_STATE_SIZE, ARM_STATE_WIRE_SIZE, ArmSetpoint, ArmState,
-                              setpoint_from_wire_sx, state_wire_sx)
-from service.symbolic import SX, Compiled, native, pose_sx, rows_flat, rows_matrix, so3_log
-
+from service.codegen.symbolic import SX, Compiled, native, pose_sx, rows_flat, rows_matrix, so3_log
+from service.wire.messages import (
+    ARM_SETPOINT_WIRE_SIZE,
+    ARM_STATE_SIZE,
+    ARM_STATE_WIRE_SIZE,
+    ArmSetpoint,
+    ArmState,
+    setpoint_from_wire_sx,
+    state_wire_sx,
+)
 
 STATE_FILTERED_AT = ARM_STATE_SIZE + ARM_STATE_WIRE_SIZE
 """The state graph's output is the state vector, its message body, then (Pinocchio in the graph) the filtered

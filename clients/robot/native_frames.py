@@ -4,7 +4,7 @@ checked; torques' message out. One call per message instead of the Python codec 
 In a running cell each process's own work is paid about 2.3 times over (caches evicted between messages,
 docs/performance.md); a robot controller's was some 45 us a cycle, most of it Python around the decode,
 the two compiled graphs and the two encodes. The C is the arm's two CasADi graphs as generated code with
-the codec around them, built once per machine like the service's graphs (service/native_code.py); where
+the codec around them, built once per machine like the service's graphs (service/codegen/native_code.py); where
 it cannot be built (no compiler, TANDEM_NATIVE=0, Pinocchio not in the state graph, a big-endian machine)
 the controller keeps its Python path, with the same numbers.
 """
@@ -21,11 +21,18 @@ import casadi as ca
 import numpy as np
 
 from clients.robot.arm_model import TERMS_SIZE
-from clients.robot.controller import (COMMAND_INTEGRAL_AT, COMMAND_MOTION_AT, COMMAND_SATURATED_AT, STATE_FILTERED_AT,
-                                      STATE_IN_MOTION_AT, STATE_IN_PREVIOUS_AT, TWIST_AT)
-from service.messages import ARM_SETPOINT_WIRE_SIZE, ARM_STATE_SIZE, ARM_STATE_WIRE_SIZE
-from service.native_code import address, native_enabled, shared_library
-from service.protocol import ARM_PREFIX, HEADER, VERSION, Kind, message_floats, message_size
+from clients.robot.controller import (
+    COMMAND_INTEGRAL_AT,
+    COMMAND_MOTION_AT,
+    COMMAND_SATURATED_AT,
+    STATE_FILTERED_AT,
+    STATE_IN_MOTION_AT,
+    STATE_IN_PREVIOUS_AT,
+    TWIST_AT,
+)
+from service.codegen.native_code import address, native_enabled, shared_library
+from service.wire.messages import ARM_SETPOINT_WIRE_SIZE, ARM_STATE_SIZE, ARM_STATE_WIRE_SIZE
+from service.wire.protocol import ARM_PREFIX, HEADER, VERSION, Kind, message_floats, message_size
 
 SOURCE = Path(__file__).with_name("robot_frames.c")
 

@@ -25,16 +25,28 @@ from pathlib import Path
 
 import numpy as np
 
+from clients.builders import build_robot
 from clients.robot.native_frames import OTHER_ARM, OUT_NONFINITE, REFUSED, SATURATED, NativeFrames
-from clients.runner import build_robot
 from models.cell import Cell, CellConfig
-from service.messages import SETPOINT_WIRE_WRENCH, ArmSetpoint, prepare_wire_codecs
-from service.protocol import SETPOINT_LAG, CellMode, Decoder, Kind, ProtocolError, encode_body, key, query_key
-from service.task import TaskConfig
-from service.transport import (
-    Endpoints, Inbox, LoopMeter, freeze_startup_objects, alive_key, declare_who, latency_stats, open_session, realtime_priority, recent_samples, reply_json, send_stamp, stop_on_signals,
+from service.cooperation.task import TaskConfig
+from service.network.transport import (
+    Endpoints,
+    Inbox,
+    LoopMeter,
+    alive_key,
+    declare_who,
+    freeze_startup_objects,
+    latency_stats,
+    open_session,
+    realtime_priority,
+    recent_samples,
+    reply_json,
+    send_stamp,
+    stop_on_signals,
     subscribed,
 )
+from service.wire.messages import SETPOINT_WIRE_WRENCH, ArmSetpoint, prepare_wire_codecs
+from service.wire.protocol import SETPOINT_LAG, CellMode, Decoder, Kind, ProtocolError, encode_body, key, query_key
 
 HOLD_ON_EXIT = 0.2
 """[s] a stopping controller keeps answering sensor frames with safe-hold torques before it exits."""

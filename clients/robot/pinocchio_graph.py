@@ -22,7 +22,7 @@ import casadi as ca
 import numpy as np
 import pinocchio as pin
 
-from service.native_code import CACHE_DIR, cxx_compiler, cxx_program
+from service.codegen.native_code import CACHE_DIR, cxx_compiler, cxx_program
 
 SOURCE = Path(__file__).with_name("pinocchio_terms.cpp")
 JOINT_TYPES = {"JointModelRX": 0, "JointModelRY": 1, "JointModelRZ": 2, "JointModelRevoluteUnaligned": 3}

@@ -4,7 +4,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from clients.model_checks import check_compile_and_step, model_documents
+from clients.checks.models import check_compile_and_step, model_documents
 from models.arms import ARMS
 
 

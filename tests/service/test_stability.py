@@ -103,7 +103,7 @@ def test_choice_lands_inside_the_region_with_its_margin():
 @pytest.mark.slow
 @pytest.mark.parametrize("T", [0.001, 0.002])
 def test_closed_loop_settles_inside_and_diverges_outside_the_predicted_boundary(T):
-    from clients.stability_validation import validate
+    from clients.checks.stability import validate
 
     inside, outside = validate(T, 0.9), validate(T, 1.1)
     assert inside["settled"] and inside["growth"] < 0.5, inside["growth"]

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from models.grasp import grasp_matrix, internal_map, squeeze_directions
-from service.distributor import LoadDistributor
-from service.messages import ArmState
+from service.coordination.distributor import LoadDistributor
+from service.wire.messages import ArmState
 from solvers.backends import ProxSuiteBackend, available_backends, make_backend
 from solvers.distribution import DistributionData, solve_distribution
 from solvers.errors import BackendError

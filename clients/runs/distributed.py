@@ -1,0 +1,252 @@
+"""`tandem run TASK --distributed`: plant, robot controllers and service as separate processes over Zenoh.
+
+The launcher gives each process its own loopback endpoint and the others'
+(a full peer-to-peer mesh, multicast off, no router), starts them in their
+own process group, follows the service's status messages until the task is
+done, stops the cell in order (service, then the robot controllers, which
+hold their arms, then the plant), and merges the processes' records into
+the same run log as the in-process runner's.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from clients.runs.result import RunResult, derive_truth
+from models.cell import Cell, CellConfig
+from models.errors import TandemError
+from service.cooperation.task import TaskConfig, task_for_mode
+from service.network.transport import Endpoints, Inbox, open_session
+from service.wire.protocol import CellMode, Decoder, Kind, key
+
+STOP_WAIT = 2.0
+"""[s] a process has to exit after SIGTERM before it is killed (and reported)."""
+
+
+class LaunchError(TandemError):
+    """A process of the distributed cell failed to start, died, or did not stop."""
+
+
+def free_ports(n: int) -> list[int]:
+    """n TCP ports free on loopback now."""
+    sockets, ports = [], []
+    for _ in range(n):
+        s = socket.socket()
+        s.bind(("127.0.0.1", 0))
+        sockets.append(s)
+        ports.append(s.getsockname()[1])
+    for s in sockets:
+        s.close()
+    return ports
+
+
+def _die_with_the_launcher() -> None:
+    """In the child, before exec: SIGTERM when the launcher dies (Linux's PR_SET_PDEATHSIG), so that a
+    launcher killed outright (a test runner stopped, a SIGKILL) leaves no process of the cell behind."""
+    import ctypes
+
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+    except OSError:
+        pass  # not Linux: the launcher's own stop() is then the only guard
+
+
+def endpoint_args(listen: str, connect: list[str]) -> list[str]:
+    args = ["--listen", listen, "--no-multicast"]
+    for c in connect:
+        args += ["--connect", c]
+    return args
+
+
+@dataclass
+class Child:
+    role: str
+    process: subprocess.Popen
+    log: Path
+
+
+class DistributedCell:
+    """The four processes of one run, started, watched and stopped by this launcher (use as a context manager)."""
+
+    def __init__(self, task: TaskConfig, folder: Path, cell: str = "cell", mode: CellMode = "lockstep",
+                 noise: bool = True, mismatch: bool = True, seed: int = 0, autostart: bool = True,
+                 extra: dict[str, list[str]] | None = None, router: str | None = None, rt_priority: int | None = None):
+        """router: a Zenoh router's endpoint that every process connects to instead of the loopback mesh;
+        rt_priority: SCHED_FIFO priority of the plant and the robot controllers (the service stays ordinary:
+        in real time its rate may give, the arms' may not)."""
+        self.task = task
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.cell = cell
+        self.arms = [s.name for s in Cell(CellConfig(grasp=task.grasp, wall=task.wall)).specs]
+        roles = ["plant", *(f"robot/{a}" for a in self.arms), "service"]
+        ports = free_ports(len(roles) + 1)
+        self.endpoints = {r: f"tcp/127.0.0.1:{p}" for r, p in zip(roles, ports)}
+        self.own_endpoint = f"tcp/127.0.0.1:{ports[-1]}"
+        task_file = self.folder / "task.json"
+        task_file.write_text(task.model_dump_json())
+        common = ["--task", str(task_file), "--cell", cell, "--record", str(self.folder)]
+        args = {
+            "plant": ["plant", *common, "--mode", mode, "--seed", str(seed),
+                      *([] if noise else ["--no-noise"]), *([] if mismatch else ["--no-mismatch"])],
+            "service": ["serve", *common, "--mode", mode, *(["--autostart"] if autostart else [])],
+            **{f"robot/{a}": ["robot", a, *common, "--mode", mode,
+                              "--hold-after", "0.1" if mode == "realtime" else "1.0"] for a in self.arms},
+        }
+        if rt_priority is not None:
+            for role in ("plant", *(f"robot/{a}" for a in self.arms)):
+                args[role] += ["--rt-priority", str(rt_priority)]
+        for role, more in (extra or {}).items():
+            args[role] = args[role] + more
+        def wiring(role: str) -> list[str]:
+            if router is not None:
+                return ["--connect", router, "--no-multicast"]
+            # the mesh is ours alone: Zenoh's low-latency transport on every link
+            return [*endpoint_args(self.endpoints[role], [self.endpoints[o] for o in roles if o != role]),
+                    "--lowlatency"]
+
+        self.router = router
+        self.args = {r: [sys.executable, "-m", "clients.cli.main", *a, *wiring(r)] for r, a in args.items()}
+        self.children: dict[str, Child] = {}
+
+    def start(self) -> None:
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        for role, argv in self.args.items():
+            log = self.folder / f"{role.replace('/', '-')}.log"
+            with open(log, "w") as f:
+                # own process group: a Ctrl-C reaches the launcher only, which stops the cell in order
+                process = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env=env, start_new_session=True,
+                                           cwd=Path(__file__).resolve().parents[2], preexec_fn=_die_with_the_launcher)
+            self.children[role] = Child(role, process, log)
+
+    def session(self):
+        """A Zenoh session of the launcher's own, on the cell's mesh (or through its router)."""
+        if self.router is not None:
+            return open_session(Endpoints(connect=(self.router,)))
+        return open_session(Endpoints(listen=(self.own_endpoint,), connect=tuple(self.endpoints.values()),
+                                      lowlatency=True))
+
+    def dead(self) -> list[str]:
+        """Roles whose process has exited."""
+        return [r for r, c in self.children.items() if c.process.poll() is not None]
+
+    def tail(self, role: str, lines: int = 8) -> str:
+        text = self.children[role].log.read_text(errors="replace").strip().splitlines()
+        return "\n".join(text[-lines:])
+
+    def stop(self, order: list[str] | None = None) -> dict[str, int]:
+        """SIGTERM in order (service, robot controllers, plant), each given STOP_WAIT; the exit codes.
+
+        A process still running then is killed and its code reported as 'killed' (negative).
+        """
+        order = order or ["service", *(f"robot/{a}" for a in self.arms), "plant"]
+        codes = {}
+        for role in order:
+            child = self.children.get(role)
+            if child is None:
+                continue
+            p = child.process
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                try:
+                    p.wait(timeout=STOP_WAIT)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+            codes[role] = p.returncode
+        return codes
+
+    def __enter__(self) -> "DistributedCell":
+        self.start()
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        self.stop()
+
+
+def follow(cell: DistributedCell, session, timeout: float,
+           progress: Callable[[float, str], None] | None = None) -> str:
+    """Wait for the service to report the task done; the last phase. LaunchError if a process dies first."""
+    inbox = Inbox()
+    decoder = Decoder(Kind.STATUS)
+    sub = session.declare_subscriber(key(cell.cell, Kind.STATUS), inbox.samples("status"))
+    try:
+        deadline = time.monotonic() + timeout
+        phase = "hold"
+        while time.monotonic() < deadline:
+            item = inbox.get(timeout=0.2)
+            if item is not None:
+                msg = decoder.decode(item[1])
+                if msg is not None:
+                    phase = msg.values["phase"]
+                    if progress is not None:
+                        progress(msg.sim_time, phase)
+                    if phase == "done":
+                        return phase
+            dead = cell.dead()
+            if dead:
+                role = dead[0]
+                raise LaunchError(f"the {role} process exited (code {cell.children[role].process.returncode}) "
+                                  f"before the task was done; its log ends:\n{cell.tail(role)}")
+        raise LaunchError(f"the task was not done after {timeout:g} s of wall time (last phase {phase})")
+    finally:
+        sub.undeclare()
+
+
+def merge_records(folder: Path, task: TaskConfig) -> RunResult:
+    """The run log from the processes' records: service rows joined with the plant's rows of the same tick."""
+    service = dict(np.load(folder / "service.npz"))
+    plant = dict(np.load(folder / "plant.npz"))
+    info = json.loads((folder / "service.json").read_text())
+    index = {int(t): i for i, t in enumerate(plant["tick"])}
+    missing = [int(t) for t in service["tick"] if int(t) not in index]
+    if missing:
+        raise LaunchError(f"the plant recorded no step for {len(missing)} ticks the service cycled "
+                          f"(first {missing[0]})")
+    rows = np.array([index[int(t)] for t in service["tick"]], dtype=int)
+    log = {k: v for k, v in service.items() if k != "tick"}
+    for name, values in plant.items():
+        if name not in ("tick", "latency_us", "cycle_us"):
+            log[name] = values[rows]
+    cell = Cell(CellConfig(grasp=task.grasp, wall=task.wall))
+    saturated = []
+    for arm in (s.name for s in cell.specs):
+        robot = json.loads((folder / f"robot-{arm}.json").read_text())
+        saturated.append(int(robot["torque_saturated_cycles"]))
+    return RunResult(task=task, log=derive_truth(log, cell), cycles=int(info["cycles"]),
+                     qp_solves=info["qp_solves"], qp_failures=info["qp_failures"],
+                     qp_fallbacks=info["qp_fallbacks"], qp_fast=info["qp_fast"], stop_reason=info["stop_reason"],
+                     saturated_cycles=saturated)
+
+
+def run_distributed(task: TaskConfig, folder: Path, mode: CellMode = "lockstep", noise: bool = True,
+                    mismatch: bool = True, seed: int = 0, timeout: float = 1800.0,
+                    progress: Callable[[float, str], None] | None = None,
+                    rt_priority: int | None = None) -> tuple[RunResult, dict]:
+    """Run `task` on four processes; the merged result and the processes' own reports (exit codes, counters)."""
+    cell = DistributedCell(task, folder, mode=mode, noise=noise, mismatch=mismatch, seed=seed, rt_priority=rt_priority)
+    started = time.monotonic()
+    with cell:
+        with cell.session() as session:
+            follow(cell, session, timeout, progress)
+        wall = time.monotonic() - started
+        codes = cell.stop()
+    bad = {r: c for r, c in codes.items() if c != 0}
+    if bad:
+        raise LaunchError(f"processes did not stop cleanly: {bad}; see the logs in {folder}")
+    plant = json.loads((folder / "plant.json").read_text())
+    service_loop = json.loads((folder / "service.json").read_text())["loop"]  # the task's cycles, first to last
+    report = {"wall_s": wall, "exit_codes": codes, "plant": plant, "service_loop": service_loop}
+    ran = task_for_mode(task, mode)[0]  # the gain the service lowered to
+    return merge_records(folder, ran), report

@@ -1,0 +1,233 @@
+"""Load distributor: the grasp wrenches F_Ci^d from F_o^d and the internal force, within every arm's limits.
+
+Poses the QP of solvers.distribution each cycle from the arms' states:
+capacity boxes (the rated payload's weight per force axis, a tenth of a metre
+of it per torque axis), the arms' joint-torque headroom, and for a frictional
+grasp the friction pyramid with a minimum normal force. The controlled
+internal components of each grasp pair are its squeeze (along the line
+between the grasps) and its three internal moments; the remaining shear is
+the load share, left to the capacity-weighted regulariser.
+
+Fallbacks, each flagged and counted: a failed second stage keeps the first
+stage's answer (it honours the higher priority within the limits); a failed
+first stage repeats the last good answer for at most FALLBACK_HOLD cycles,
+then the equality solution clipped to the capacity boxes. Nothing non-finite
+ever leaves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from models.arms import GRAVITY
+from models.grasp import grasp_matrix, squeeze_directions
+from models.so3 import cross
+from service.coordination.fast_distribution import FastDistribution
+from service.wire.messages import ArmState
+from solvers.distribution import (
+    FAST_PATH_MARGIN,
+    DistributionData,
+    DistributionResult,
+    equality_solution,
+    solve_distribution,
+)
+from solvers.errors import SolverError
+
+_IDENTITY6 = np.eye(6)
+_Z, _Y = np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])
+
+FRICTION_ROWS = 11
+"""Rows of one pad's friction pyramid: minimum normal force, 4 tangential, 2 torsion, 4 tipping."""
+
+FALLBACK_HOLD = 50
+"""Cycles the last good answer may stand in for failed solves."""
+
+TORQUE_LEVER = 0.1
+"""[m] capacity torque per newton of capacity force, and the regulariser's torque scale."""
+
+
+@dataclass(frozen=True)
+class FrictionSpec:
+    """A frictional grasp's pads: Coulomb mu, torsional coefficient [m], pad half-size [m], minimum normal force [N]."""
+
+    mu: float
+    torsion: float
+    pad_half_size: float
+    min_normal: float
+
+
+@dataclass
+class DistributorCounters:
+    solves: int = 0
+    fast: int = 0
+    failures: int = 0
+    fallbacks: int = 0
+
+
+class LoadDistributor:
+    """Builds and solves the distribution QP each cycle; owns the fallback and the counters."""
+
+    def __init__(self, capacities_kg: list[float], backend, friction: FrictionSpec | None = None,
+                 allow_fast_path: bool = True):
+        self.n = len(capacities_kg)
+        self.capacity_force = np.array(capacities_kg) * GRAVITY
+        self.backend = backend
+        self.friction = friction
+        self.allow_fast_path = allow_fast_path
+        q = []
+        for c in capacities_kg:
+            q += [1.0 / c] * 3 + [1.0 / (c * TORQUE_LEVER**2)] * 3
+        self.Q = np.array(q)
+        self._capacity = [np.r_[[f] * 3, [f * TORQUE_LEVER] * 3] for f in self.capacity_force]
+        self._capacity_flat = np.concatenate(self._capacity).tolist()
+        self._moment_rows = np.zeros((4 * (self.n - 1), 6 * self.n))  # A_int's rows that do not move
+        for k in range(self.n - 1):
+            a, b = 6 * k, 6 * k + 6
+            self._moment_rows[4 * k + 1 : 4 * k + 4, a + 3 : a + 6] = 0.5 * np.eye(3)
+            self._moment_rows[4 * k + 1 : 4 * k + 4, b + 3 : b + 6] = -0.5 * np.eye(3)
+        self._fast = FastDistribution(self.n, self.Q, np.array(self._capacity_flat), FAST_PATH_MARGIN)
+        self.counters = DistributorCounters()
+        self.last_good: np.ndarray | None = None
+        self._since_good = 0
+        self.last_result: DistributionResult | None = None
+
+    def internal_rows(self, grasp_points: np.ndarray) -> np.ndarray:
+        """A_int: per neighbouring pair, its squeeze row then its three internal-moment rows."""
+        e = squeeze_directions(grasp_points)
+        controlled = self._moment_rows.copy()
+        for k in range(self.n - 1):
+            a, b = 6 * k, 6 * k + 6
+            controlled[4 * k, a : a + 3], controlled[4 * k, b : b + 3] = 0.5 * e[k], -0.5 * e[k]
+        return controlled
+
+    def free_rows(self, grasp_points: np.ndarray) -> np.ndarray:
+        """A_free: per neighbouring pair, its two shear rows (internal force across the grasp line)."""
+        e = squeeze_directions(grasp_points)
+        free = np.zeros((2 * (self.n - 1), 6 * self.n))
+        for k in range(self.n - 1):
+            helper = _Z if abs(e[k][2]) < 0.9 else _Y
+            across1 = cross(e[k], helper)
+            across1 /= np.linalg.norm(across1)
+            across2 = cross(e[k], across1)
+            a, b = 6 * k, 6 * k + 6
+            for j, direction in enumerate((across1, across2)):
+                free[2 * k + j, a : a + 3], free[2 * k + j, b : b + 3] = 0.5 * direction, -0.5 * direction
+        return free
+
+    def limits(self, states: list[ArmState]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """C, l, u of every arm: capacity box, torque headroom, and the friction pyramid if frictional.
+
+        Rows arm by arm: its 6 capacity rows, its 6 torque rows, then its friction rows.
+        """
+        n6 = 6 * self.n
+        per_arm = 12 + (FRICTION_ROWS if self.friction is not None else 0)
+        c = np.zeros((per_arm * self.n, n6))
+        lo = np.empty(per_arm * self.n)
+        hi = np.empty(per_arm * self.n)
+        for i, state in enumerate(states):
+            r, cols = per_arm * i, slice(6 * i, 6 * i + 6)
+            c[r : r + 6, cols] = _IDENTITY6
+            cap = self._capacity[i]
+            lo[r : r + 6], hi[r : r + 6] = -cap, cap
+            c[r + 6 : r + 12, cols] = state.torque_map
+            lo[r + 6 : r + 12], hi[r + 6 : r + 12] = state.torque_low, state.torque_high
+            if self.friction is not None:
+                rows, f_lo, f_hi = self._friction_rows(state.pose[:3, :3])
+                c[r + 12 : r + per_arm, cols] = rows
+                lo[r + 12 : r + per_arm], hi[r + 12 : r + per_arm] = f_lo, f_hi
+        return c, lo, hi
+
+    def _friction_rows(self, rotation: np.ndarray):
+        """Inner friction pyramid in the grasp frame (z the pad's normal into the object)."""
+        f = self.friction
+        t1, t2, nrm = rotation[:, 0], rotation[:, 1], rotation[:, 2]
+        mu = f.mu / np.sqrt(2.0)
+        zero = np.zeros(3)
+        rows = [np.r_[nrm, zero]]
+        lo, hi = [f.min_normal], [np.inf]
+        for t in (t1, t2):
+            rows += [np.r_[t - mu * nrm, zero], np.r_[t + mu * nrm, zero]]
+            lo += [-np.inf, 0.0]
+            hi += [0.0, np.inf]
+        for axis, coef in ((nrm, f.torsion), (t1, f.pad_half_size), (t2, f.pad_half_size)):
+            rows += [np.r_[-coef * nrm, axis], np.r_[coef * nrm, axis]]
+            lo += [-np.inf, 0.0]
+            hi += [0.0, np.inf]
+        return np.array(rows), np.array(lo), np.array(hi)
+
+    def distribute(self, states: list[ArmState], center: np.ndarray, wrench_target: np.ndarray,
+                   internal_target: np.ndarray, mode: str, weights: tuple[float, float] = (1.0, 1.0),
+                   secondary: bool = False, fast: tuple | None = None
+                   ) -> tuple[np.ndarray, DistributionResult | None, bool]:
+        """Grasp wrenches (n x 6) for this cycle, the result behind them, and whether a fallback was used.
+
+        secondary: a second answer in the same cycle (the old mode while priorities blend): it neither
+        counts nor becomes the last good answer. fast: the fast path's (x, fits, hic residual, internal
+        residual) for these very arguments, when the caller's fused cycle has evaluated it already.
+        """
+        result = None
+        if self.allow_fast_path and self.friction is None:
+            # the fast path, compiled, checked without building the limits' matrix: most cycles end here
+            x, fits, r_hic, r_int = fast or self._fast(states, center, wrench_target, internal_target)
+            if fits:
+                result = DistributionResult(x, "fast", True, (), (), r_hic, r_int)  # positional: the cheapest call
+                if not secondary:  # most cycles: finite and within every limit, nothing else to decide
+                    counters = self.counters
+                    counters.solves += 1
+                    counters.fast += 1
+                    self.last_result = result
+                    return self._good(x), result, False
+        if result is None:
+            points = np.array([s.pose[:3, 3] for s in states])
+            W, a_int = grasp_matrix(points, center), self.internal_rows(points)
+            data = self._data(points, states, W, a_int, wrench_target, internal_target, mode, weights)
+            try:
+                result = solve_distribution(data, self.backend, allow_fast_path=self.allow_fast_path)
+            except SolverError:
+                result = None
+        if secondary:
+            ok = result is not None and np.all(np.isfinite(result.x))
+            fallback = self.last_good if self.last_good is not None else np.zeros(6 * self.n)
+            return (result.x if ok else fallback).reshape(self.n, 6).copy(), result, not ok
+        self.counters.solves += 1
+        self.last_result = result
+        if result is not None and result.ok:
+            self.counters.fast += int(result.fast_path)
+            return self._good(result.x), result, False
+        self.counters.failures += 1
+        self.counters.fallbacks += 1
+        if result is not None and result.status.startswith("stage2_") and np.all(np.isfinite(result.x)):
+            return self._good(result.x), result, True
+        self._since_good += 1
+        if self.last_good is not None and self._since_good <= FALLBACK_HOLD:
+            return self.last_good.reshape(self.n, 6).copy(), result, True
+        x = equality_solution(data)
+        cap = np.concatenate(self._capacity)
+        x = np.clip(np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0), -cap, cap)
+        return x.reshape(self.n, 6), result, True
+
+    def problem(self, states: list[ArmState], center: np.ndarray, wrench_target: np.ndarray,
+                internal_target: np.ndarray, mode: str, weights: tuple[float, float] = (1.0, 1.0)) -> DistributionData:
+        """The whole QP data of one cycle (what `distribute` solves when the fast path does not hold)."""
+        points = np.array([s.pose[:3, 3] for s in states])
+        return self._data(points, states, grasp_matrix(points, center), self.internal_rows(points), wrench_target,
+                          internal_target, mode, weights)
+
+    def _data(self, points: np.ndarray, states: list[ArmState], W: np.ndarray, a_int: np.ndarray,
+              wrench_target: np.ndarray, internal_target: np.ndarray, mode: str,
+              weights: tuple[float, float]) -> DistributionData:
+        c, lo, hi = self.limits(states)
+        return DistributionData(
+            W=W, wrench_target=wrench_target,
+            A_int=a_int, internal_target=internal_target, A_free=self.free_rows(points),
+            Q=self.Q, C=c, l=lo, u=hi, mode=mode, weight_hic=weights[0], weight_internal=weights[1],
+        )
+
+    def _good(self, x: np.ndarray) -> np.ndarray:
+        """x becomes the last good answer and is returned as n x 6 wrenches: one array, shared (with the
+        result's x too), not copied; every reader only reads it."""
+        self.last_good = x
+        self._since_good = 0
+        return x.reshape(self.n, 6)

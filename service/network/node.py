@@ -1,0 +1,369 @@
+"""The coordination service as a process (`tandem serve`): arm states in over Zenoh, setpoints out.
+
+It cycles when every live arm's state for the same plant tick has arrived,
+so it needs no clock of its own: in lockstep and pipelined the plant is the
+clock and every tick is cycled on in order, in real time the newest complete
+tick is taken. It owns its cell (a second
+service is refused), answers status, config and command queries between
+cycles, and stops the task safely when an arm's liveliness token goes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from models.cell import Cell, CellConfig
+from models.errors import ConfigError
+from service.cooperation.task import REALTIME_INTERNAL_KI, TaskConfig, task_for_mode
+from service.coordination.coordinator import CoordinationService, CycleRecord
+from service.network.transport import (
+    WHO,
+    Endpoints,
+    Inbox,
+    LoopMeter,
+    Presence,
+    TransportError,
+    alive_key,
+    declare_who,
+    freeze_startup_objects,
+    latency_stats,
+    open_session,
+    query,
+    recent_samples,
+    reply_json,
+    send_stamp,
+    stop_on_signals,
+)
+from service.recording.run_log import RunLog
+from service.wire.messages import ArmState, prepare_wire_codecs
+from service.wire.protocol import CellMode, Decoder, Kind, encode, encode_body, key, query_key
+
+STATUS_EVERY = 50
+"""Cycles between two status messages (and at every phase change)."""
+
+PEERS_TIMEOUT = 5.0
+"""[s] at most that a starting service with named peers waits for each to answer (check_owner)."""
+ASK_TIMEOUT = 0.5
+"""[s] at most for one round of the processes' answers."""
+
+PENDING_TICKS = 64
+"""States kept per arm for ticks not cycled on yet (real time: one arm's may arrive before the other's)."""
+
+
+@dataclass
+class ServeConfig:
+    """One service process: the task, the cell's name on the network, where to find the others.
+
+    autostart: start the task at the first complete tick (else wait for `tandem task start`);
+    record: a folder to write this process's part of the run log to, at exit.
+    """
+
+    task: TaskConfig
+    cell: str = "cell"
+    endpoints: Endpoints = field(default_factory=Endpoints)
+    autostart: bool = False
+    record: Path | None = None
+    period: float = 0.001
+    owner_timeout: float = 1.0  # [s] at most, to learn whether the cell already has a service (check_owner)
+    mode: CellMode = "lockstep"  # pipelined, realtime: the gain for late setpoints (task_for_mode)
+
+
+class ServiceProcess:
+    """The state of the running service between messages (one thread: the process's main thread)."""
+
+    def __init__(self, config: ServeConfig):
+        self.config = config
+        cell = Cell(CellConfig(grasp=config.task.grasp, wall=config.task.wall))
+        self.arms = [s.name for s in cell.specs]
+        task, note = task_for_mode(config.task, config.mode)
+        if note is not None:
+            print(note, flush=True)
+        self.service = CoordinationService.for_cell(task, cell, config.period)
+        self.decoder = Decoder(Kind.ARM_STATE)
+        prepare_wire_codecs()  # before the cell can see this process: the first cycle must not wait for a compiler
+        # per arm: the states of ticks newer than the last cycle, tick -> (sim time, wire body), and the body
+        # each arm was last cycled with (a lost arm's stands in for it); the cycle reads the bodies as they came
+        self.pending: list[dict[int, tuple[float, np.ndarray]]] = [{} for _ in self.arms]
+        self.current: list[np.ndarray | None] = [None] * len(self.arms)
+        self._tick: int | None = None  # the tick ready() found for the next cycle
+        self.dropped_states = 0  # states dropped unused: one arm more than PENDING_TICKS ahead of another
+        self.lost: set[int] = set()
+        self.last_tick = -1
+        self.cycles = 0
+        self.meter = LoopMeter()
+        self.records: list[tuple] = []  # (tick, sim time, the CycleRecord's fields) a cycle: the columns at exit
+        self.events: list[str] = [] if note is None else [note]
+        self.latency_us = recent_samples()  # robot -> service [us]
+        self.status_sequence = 0
+        self.last_record = None
+        self._last_phase = None
+
+    # ---- messages
+    def on_state(self, payload: bytes, sent_ns: int | None) -> None:
+        """Keep one arm's state of a tick newer than the last cycle."""
+        msg = self.decoder.decode(payload)
+        if msg is None or msg.arm >= len(self.arms):
+            return
+        if sent_ns is not None:
+            self.latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
+        if msg.sequence > self.last_tick:
+            pending = self.pending[msg.arm]
+            pending[msg.sequence] = (msg.sim_time, msg.body)
+            if len(pending) > PENDING_TICKS:  # an arm far ahead of another: its oldest cannot be cycled on
+                del pending[min(pending)]
+                self.dropped_states += 1
+
+    def ready(self) -> bool:
+        """Every live arm has a state of one tick newer than the last cycle (in real time the newest such tick
+        is taken; otherwise the oldest, so that every tick is cycled on: pipelined, the next tick's states may
+        come before this tick's cycle), and a lost arm has a last state to stand in for it."""
+        self._tick = None
+        live = [k for k in range(len(self.arms)) if k not in self.lost]
+        if not live or any(self.current[k] is None and not self.pending[k] for k in self.lost):
+            return False
+        common = set(self.pending[live[0]])
+        for k in live[1:]:
+            common.intersection_update(self.pending[k])
+        self._tick = (max(common) if self.config.mode == "realtime" else min(common)) if common else None
+        return self._tick is not None
+
+    def cycle(self, publishers: list) -> None:
+        """One control cycle on the states of the tick ready() found; setpoints published with it, the row kept."""
+        tick = self._tick
+        if tick is None:
+            raise RuntimeError("cycle() needs ready() to have found a tick every live arm has")
+        self._tick = None
+        live = [k for k in range(len(self.arms)) if k not in self.lost]
+        t = self.pending[live[0]][tick][0]
+        for k, pending in enumerate(self.pending):
+            if tick in pending:
+                self.current[k] = pending[tick][1]
+            elif self.current[k] is None:  # a lost arm that was never cycled on: its newest state stands in
+                self.current[k] = pending[max(pending)][1]
+        for pending in self.pending:
+            for old in [s for s in pending if s <= tick]:
+                del pending[old]
+        bodies = list(self.current)
+        ticks = tick - self.last_tick if self.last_tick >= 0 else 1  # real time: more than one after a skip
+        self.last_tick = tick
+        service = self.service
+        if service.supervisor is None:
+            service.start([ArmState.from_wire_body(b) for b in bodies], running=self.config.autostart)
+            for k in sorted(self.lost):  # lost before the task began: it stops at once
+                service.supervisor.stop(service._elapsed, f"lost the {self.arms[k]} robot controller")
+        if service.done:
+            return
+        self.meter.tick()
+        setpoints, record = service.cycle_bodies(bodies, ticks)
+        for k in live:
+            publishers[k].put(encode_body(Kind.ARM_SETPOINT, tick, t, k, setpoints[k]),
+                              attachment=send_stamp(tick))
+        self.cycles += 1
+        self.last_record = record
+        if self.config.record is not None:  # kept whole: the columns are made once, at exit (9 us a cycle here)
+            self.records.append((tick, t, *record))  # a plain tuple: untracked by the garbage collector
+
+    def status(self) -> dict:
+        """What `tandem status` shows: task state, phase, errors, counters, rates."""
+        s = self.service
+        sup = s.supervisor
+        c = s.distributor.counters
+        return {
+            "role": "service", "pid": os.getpid(), "cpu_s": time.process_time(), "host": socket.gethostname(), "cell": self.config.cell,
+            "task": s.task.name, "state": s.state, "phase": sup.phase(s._elapsed) if sup else "idle",
+            "task_time_s": s.clock.time, "mode": s.mode, "priority": s.task.priority,
+            "stop_reason": sup.stop_reason if sup else None, "lost_arms": [self.arms[k] for k in sorted(self.lost)],
+            "cycles": self.cycles, "last_tick": self.last_tick, "lost_ticks": s.lost_ticks,
+            "dropped_states": self.dropped_states, "loop": self.meter.report(),
+            "qp": {"solves": c.solves, "failures": c.failures, "fallbacks": c.fallbacks, "fast_path": c.fast},
+            "refused": dict(self.decoder.refused), "state_latency_us": latency_stats(self.latency_us),
+            "events": self.events[-10:], "forces": self._forces(),
+        }
+
+    def _forces(self) -> dict | None:
+        """The last cycle's forces [N]: squeeze desired and measured, the object's z wrench, F_e estimate."""
+        r = self.last_record
+        if r is None:
+            return None
+        return {"squeeze_desired": float(r.squeeze_desired), "squeeze_measured": float(r.squeeze_measured),
+                "object_force_z": float(r.object_wrench[2]), "env_estimate": [float(v) for v in r.env_estimate[:3]],
+                "grasp_command_z": [float(w[2]) for w in r.grasp_command]}
+
+    def status_message(self) -> bytes:
+        s = self.service
+        sup = s.supervisor
+        phase = sup.phase(s._elapsed) if sup else "hold"
+        c = s.distributor.counters
+        self.status_sequence += 1
+        return encode(Kind.STATUS, self.status_sequence, s.clock.real_time, phase=phase, mode=s.task.priority,
+                      solves=c.solves, failures=c.failures, fallbacks=c.fallbacks,
+                      position_error=s.last_errors[0], orientation_error=s.last_errors[1],
+                      internal_force_error=s.last_errors[2])
+
+    def answer(self, name: str, query) -> None:
+        """Reply to a status, config or command query (between cycles)."""
+        cell = self.config.cell
+        k = query_key(cell, "service", name)
+        if name == "status":
+            reply_json(query, k, self.status())
+            return
+        body = query.payload.to_string() if query.payload is not None else ""
+        try:
+            request = json.loads(body) if body else {}
+        except json.JSONDecodeError:
+            reply_json(query, k, error=f"{name}: the request must be JSON, got {body[:80]!r}")
+            return
+        try:
+            if name == "config":
+                settings = self.service.settings() if not request else self.change_settings(request)
+                reply_json(query, k, {"settings": settings, "applied_at_cycle": self.cycles})
+            else:
+                if self.service.supervisor is None:
+                    raise ConfigError(f"{request.get('command')}: the service has not seen the arms yet")
+                state = self.service.command(request.get("command", ""))
+                self.events.append(f"command {request.get('command')} at cycle {self.cycles}")
+                reply_json(query, k, {"state": state})
+        except ConfigError as err:
+            reply_json(query, k, error=str(err))
+
+    def change_settings(self, request: dict) -> dict:
+        """The config query's change, validated (ConfigError, nothing applied) and applied at this cycle
+        boundary; pipelined and in real time the internal-force integral gain stays within what late setpoints
+        tolerate."""
+        gains = request.get("gains") if isinstance(request, dict) else None
+        if self.config.mode != "lockstep" and isinstance(gains, dict):
+            ki = gains.get("internal_ki")
+            if isinstance(ki, (int, float)) and ki > REALTIME_INTERNAL_KI:
+                raise ConfigError(f"settings: gains.internal_ki must be at most {REALTIME_INTERNAL_KI:g} /s in "
+                                  f"{self.config.mode} mode (setpoints apply a tick late or more), got {ki:g}")
+        settings = self.service.change_settings(request)
+        self.events.append(f"settings changed: {json.dumps(request)}")
+        return settings
+
+    def lose(self, arm: int) -> None:
+        """An arm's process is gone: stop the task safely (its last state stands in for it)."""
+        if arm in self.lost:
+            return
+        self.lost.add(arm)
+        self.events.append(f"lost the {self.arms[arm]} robot controller at cycle {self.cycles}")
+        sup = self.service.supervisor
+        if sup is not None:
+            sup.stop(self.service._elapsed, f"lost the {self.arms[arm]} robot controller")
+
+    def write_record(self) -> None:
+        folder = self.config.record
+        if folder is None:
+            return
+        folder.mkdir(parents=True, exist_ok=True)
+        log = RunLog()
+        for tick, t, *fields in self.records:
+            log.add(tick=tick, t=t, **CycleRecord._make(fields).columns())
+        columns = log.arrays()
+        np.savez(folder / "service.npz", **columns)
+        c = self.service.distributor.counters
+        sup = self.service.supervisor
+        (folder / "service.json").write_text(json.dumps({
+            **self.status(), "cycles": self.cycles, "qp_solves": c.solves, "qp_failures": c.failures, "qp_fallbacks": c.fallbacks,
+            "qp_fast": c.fast, "stop_reason": sup.stop_reason if sup else None, "events": self.events,
+            "refused": dict(self.decoder.refused),
+        }))
+
+
+def check_owner(session, cell: str, endpoints: Endpoints, timeout: float) -> None:
+    """TransportError when the cell already has a live service (one owner per cell).
+
+    A session is open before its links are, and a question asked before the link to the owner is up reaches
+    nobody: counting links did not tell (peers learnt of by gossip count too; measured: a second service had
+    its four peers at once, none of them the owner, whose link came 0.5 s later, and it drove the cell in
+    about one start of ten). So with named peers (`--connect`: the cell's processes, or a `tandem router`)
+    the check asks who is there (transport.WHO) until each named endpoint is one that an answer lists among
+    its listen endpoints, or up to PEERS_TIMEOUT; a service's answer, or its liveliness token, refuses at
+    once. A named endpoint nobody answers for (a monitor, a locator spelt otherwise than its process listens
+    on) costs the whole wait. With no named peers (found by scouting) it watches for the owner's token for
+    `timeout` [s]: a service starts that much later.
+
+    Not covered: two services starting within one check of each other (each answers WHO only once it owns
+    the cell), and an owner reachable only through a peer not named, whose link may still be coming.
+    """
+    presence = Presence(session, cell)
+    try:
+        named = set(endpoints.connect) if endpoints.mode == "peer" else set()
+        deadline = time.monotonic() + (max(timeout, PEERS_TIMEOUT) if named else timeout)
+        heard: set[str] = set()  # the endpoints the answering processes listen on
+        while not (owned := "service" in presence.alive) and time.monotonic() < deadline:
+            if named:
+                answers = query(session, query_key(cell, "**", WHO), timeout=ASK_TIMEOUT)
+                if any(a.get("role") == "service" for a in answers):
+                    owned = True
+                    break
+                heard.update(e for a in answers for e in a.get("listen", ()))
+                if named <= heard:
+                    owned = "service" in presence.alive
+                    break
+            time.sleep(0.01)
+    finally:
+        presence.undeclare()
+    if owned:
+        raise TransportError(f"cell {cell!r} already has a coordination service; one service drives a cell "
+                             f"(stop it first, or serve another --cell)")
+
+
+def main(config: ServeConfig) -> int:
+    """Run the service until SIGTERM/SIGINT; 0 on a clean stop."""
+    proc = ServiceProcess(config)
+    freeze_startup_objects()
+    inbox = Inbox()
+    stop = stop_on_signals(inbox)
+    cell = config.cell
+    with open_session(config.endpoints) as session:
+        check_owner(session, cell, config.endpoints, config.owner_timeout)
+        who = declare_who(session, cell, "service", config.endpoints)
+        subscribers = [session.declare_subscriber(key(cell, Kind.ARM_STATE, arm), inbox.samples(f"state:{k}"))
+                       for k, arm in enumerate(proc.arms)]
+        queryables = [session.declare_queryable(query_key(cell, "service", name), inbox.queries(f"query:{name}"))
+                      for name in ("status", "config", "command")]
+        setpoint_pubs = [session.declare_publisher(key(cell, Kind.ARM_SETPOINT, arm), express=True)
+                         for arm in proc.arms]
+        status_pub = session.declare_publisher(key(cell, Kind.STATUS))
+        roles = {f"robot/{arm}": k for k, arm in enumerate(proc.arms)}
+        presence = Presence(session, cell, on_change=lambda role, alive: (
+            None if alive or role not in roles else inbox.put("lost", roles[role])))
+        # (no wait for the setpoints' subscribers: a robot declares its own before it sends the state that a
+        # setpoint answers, on the same link)
+        token = session.liveliness().declare_token(alive_key(cell, "service"))
+        try:
+            while not stop.is_set():
+                item = inbox.get(timeout=0.2)
+                while item is not None:  # everything waiting, then a cycle on each tick ready (real time: one)
+                    tag, payload, sent = item
+                    if tag.startswith("state:"):
+                        proc.on_state(payload, sent)
+                    elif tag.startswith("query:"):
+                        proc.answer(tag[6:], payload)
+                    elif tag == "lost":
+                        proc.lose(payload)
+                        status_pub.put(proc.status_message())
+                    item = inbox.get(timeout=0.0)
+                while proc.ready():  # pipelined: the next tick's states may have come during this tick's cycle
+                    proc.cycle(setpoint_pubs)
+                    phase = proc.service.supervisor.phase(proc.service._elapsed)
+                    if proc.cycles % STATUS_EVERY == 0 or phase != proc._last_phase:
+                        status_pub.put(proc.status_message())
+                        proc._last_phase = phase
+        finally:
+            sup = proc.service.supervisor
+            if sup is not None and not proc.service.done:
+                sup.stop(proc.service._elapsed, "service stopped")
+            proc.write_record()
+            token.undeclare()
+            presence.undeclare()
+            for entity in (*subscribers, *queryables, who, *setpoint_pubs, status_pub):
+                entity.undeclare()
+    return 0

@@ -1,0 +1,170 @@
+"""The command line: `tandem models fk`, bad input, `tandem run hold --json`."""
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from models.arms import ARMS
+from models.dh import forward_kinematics
+
+
+def tandem(*args):
+    return subprocess.run([sys.executable, "-m", "clients.cli.main", *args], capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.parametrize("arm", ["up6", "sv3x"])
+def test_fk_json_is_one_object_with_the_dh_pose(arm):
+    q = [0.1, -0.5, 0.3, 1.0, -0.7, 2.0]
+    result = tandem("models", "fk", arm, *map(str, q), "--json")
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)  # exactly one object: json.loads refuses trailing text
+    assert set(out) == {"arm", "position", "rotation"} and out["arm"] == arm
+    pose = forward_kinematics(ARMS[arm].dh, np.array(q))
+    np.testing.assert_allclose(out["position"], pose[:3, 3] + [0, 0, ARMS[arm].base_height], atol=1e-12)
+    np.testing.assert_allclose(out["rotation"], pose[:3, :3], atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["ur5", "0", "0", "0", "0", "0", "0"], "unknown arm 'ur5'"),
+        (["up6", "0", "0", "0"], "expected 6 joint angles"),
+        (["up6", "0", "0", "0", "0", "0", "0", "0"], "expected 6 joint angles"),
+        (["up6", "0", "0", "zero", "0", "0", "0"], "Q3 must be a number"),
+        (["sv3x", "0", "0", "0", "inf", "0", "0"], "Q4 must be a finite number"),
+        (["sv3x", "0", "0", "0", "0", "nan", "0"], "Q5 must be a finite number"),
+    ],
+)
+def test_bad_fk_input_gets_one_line_and_status_2(args, words):
+    result = tandem("models", "fk", *args)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and words in lines[0], result.stderr
+    assert result.stdout == ""
+
+
+def test_run_hold_json_reports_what_it_measured():
+    result = tandem("run", "hold", "--seconds", "0.5", "--json")
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)
+    assert out["cycles"] == 500
+    assert out["box_drift_mm"] < 0.1
+    assert out["sensor_vertical_force_sum_N"] == pytest.approx(out["box_weight_N"], rel=0.02)
+
+
+def test_stability_region_json():
+    result = tandem("stability", "region", "--T", "0.002", "--xi", "0.7", "--json")
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)
+    assert out["T"] == 0.002 and out["xi"] == 0.7
+    assert set(out["omega_max"]) == {"paper", "routh_hurwitz", "exact_delay", "discrete"}
+    assert out["omega_max"]["paper"] == pytest.approx(min(2 * 0.7 / 0.002, 1 / (2 * 0.7 * 0.002)))
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [(["--T", "0", "--xi", "1"], "T must be a finite number > 0"), (["--T", "0.001", "--xi", "-2"], "xi must be"),
+     (["--T", "fast"], "T must be a number")],
+)
+def test_stability_bad_input_one_line_status_2(args, words):
+    result = tandem("stability", "region", *args, "--json")
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and words in lines[0]
+
+
+def test_stability_choice_goes_into_a_task_file(tmp_path):
+    from service.cooperation.task import load_task
+    from service.stability import omega_max
+
+    result = tandem("stability", "choose", "--T", "0.002", "--mass", "8", "--margin", "0.1", "--toml")
+    assert result.returncode == 0, result.stderr
+    task_file = tmp_path / "task.toml"
+    task_file.write_text('name = "chosen"\n' + result.stdout)
+    task = load_task(task_file)
+    w = 0.1 * omega_max(1.0, 0.002)["discrete"]
+    assert task.impedance.mass[0] == 8.0
+    assert task.impedance.stiffness[1] == pytest.approx(w * w * 8.0)
+    assert task.impedance.damping[2] == pytest.approx(2 * w * 8.0)
+
+
+def test_bench_cycle_json_reports_every_part():
+    result = tandem("bench", "cycle", "--json")
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)
+    assert out["cycles"] > 1000
+    assert set(out["robots"]) == {"sv3x", "up6"}
+    for part in [out["service"], out["plant"], *out["robots"].values()]:
+        assert 0 < part["median_us"] <= part["p99_us"] <= part["max_us"]
+    assert out["loop_cycles_per_s"] > 0
+
+
+def test_bench_solvers_json_is_one_object_even_with_qpoases(tmp_path):
+    """qpOASES prints a banner to stdout from C; --json must still print exactly one JSON object."""
+    result = tandem("bench", "solvers", "--json", "--backend", "casadi:qpoases", "--generated", "2", "--stride",
+                    "400", "--out", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)
+    assert {r["backend"] for r in out["results"]} == {"casadi:qpoases"}
+
+
+def test_bench_solvers_refuses_an_unknown_backend():
+    result = tandem("bench", "solvers", "--backend", "qpsolvers:nope")
+    assert result.returncode == 2
+    assert "backend 'qpsolvers:nope' is not installed here; installed:" in result.stderr
+
+
+def test_a_verb_stuck_after_its_answer_exits_and_says_where():
+    code = "import time; from clients.cli.network import _exit_if_stuck; _exit_if_stuck(0.2, 'monitor'); time.sleep(30)"
+    t0 = time.monotonic()
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=20)
+    assert done.returncode == 0 and time.monotonic() - t0 < 10
+    assert "did not close within 0.2 s" in done.stderr
+    assert "File" in done.stderr  # the stacks of where it was stuck
+
+
+SHORT_TASK = """name = "short"
+[path]
+kind = "rectangle"
+width = 0.02
+height = 0.015
+[phases]
+hold = 0.05
+squeeze = 0.1
+settle = 0.05
+final_hold = 0.05
+"""
+
+
+def test_run_pipelined_in_process_is_the_run_with_setpoints_a_tick_late(tmp_path):
+    """`tandem run --mode pipelined` without --distributed: what the pipelined cell does, in one process (the
+    lowered gain, the setpoints applied one tick late), so a distributed pipelined run can be checked by hand."""
+    from clients.builders import plant_config_for
+    from clients.runs.in_process import InProcessCell
+    from clients.runs.report import summarize
+    from service.cooperation.task import load_task, task_for_mode
+
+    path = tmp_path / "short.toml"
+    path.write_text(SHORT_TASK)
+    result = tandem("run", str(path), "--mode", "pipelined", "--json", "--out", str(tmp_path / "runs"))
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)
+    task = task_for_mode(load_task(str(path)), "pipelined")[0]
+    expected = summarize(InProcessCell(task, plant_config_for(task), setpoint_delay=1).run(), None)
+    assert out["mode"] == "pipelined" and out["cycles"] == expected["cycles"]
+    assert out["internal_force_error_N"]["max"] == pytest.approx(expected["internal_force_error_N"]["max"], rel=1e-12)
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--mode", "realtime"], "mode realtime needs --distributed"),
+    (["--mode", "fast"], "mode must be one of lockstep, pipelined, realtime, got 'fast'"),
+])
+def test_run_mode_refused_in_one_line(args, words):
+    result = tandem("run", "rectangle", *args, "--json")
+    assert result.returncode == 2 and result.stdout == ""
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and words in lines[0], result.stderr

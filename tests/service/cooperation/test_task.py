@@ -1,0 +1,60 @@
+"""Task files: TOML and YAML read; bad values refused with the field and the allowed range named."""
+
+import pytest
+
+from models.errors import ConfigError
+from service.cooperation.task import TaskConfig, builtin_task, load_task, task_from_dict
+
+
+def test_toml_and_yaml_task_files_load(tmp_path):
+    toml = tmp_path / "t.toml"
+    toml.write_text('name = "small"\ninternal_force = 5.0\n[path]\nkind = "rectangle"\nwidth = 0.1\nheight = 0.05\n')
+    task = load_task(toml)
+    assert task.name == "small" and task.internal_force == 5.0 and task.path.width == 0.1
+    yaml_file = tmp_path / "t.yaml"
+    yaml_file.write_text("name: wp\npath:\n  kind: waypoints\n  points: [[1.0, 0.05, 0.0], [2.0, 0.0, 0.0]]\n")
+    assert load_task(yaml_file).path.points[0] == (1.0, 0.05, 0.0)
+
+
+@pytest.mark.parametrize(
+    "raw, words",
+    [
+        ({"internal_force": 500.0}, ["internal_force", "less than or equal to 100"]),
+        ({"path": {"kind": "rectangle", "width": -0.1}}, ["path.rectangle.width", "greater than 0"]),
+        ({"path": {"kind": "rectangle", "peak_speed": 2.0}}, ["peak_speed", "less than or equal to 0.5"]),
+        ({"selection": [1, 1, 2, 1, 1, 1]}, ["selection", "0 (force) or 1 (position)"]),
+        ({"impedance": {"mass": [0, 1, 1, 1, 1, 1]}}, ["impedance.mass", "(0, 1e4]"]),
+        ({"priority": "fastest"}, ["priority", "hic_first"]),
+        ({"mode": "contact"}, ["needs a wall"]),
+        ({"gains": {"internal_ki": 5000}}, ["gains.internal_ki", "less than or equal to 1500"]),
+        ({"colour": "red"}, ["colour", "Extra inputs are not permitted"]),
+    ],
+)
+def test_bad_task_is_refused_naming_field_and_range(raw, words):
+    with pytest.raises(ConfigError) as info:
+        task_from_dict(raw, "bad.toml")
+    text = str(info.value)
+    assert text.startswith("bad.toml: ")
+    for w in words:
+        assert w in text, text
+
+
+def test_unreadable_and_malformed_files(tmp_path):
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_task(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("name = ")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_task(bad)
+    other = tmp_path / "task.ini"
+    other.write_text("{}")
+    with pytest.raises(ConfigError, match="must end in .toml, .yaml, .yml or .json"):
+        load_task(other)
+
+
+def test_builtin_tasks():
+    assert builtin_task("rectangle") == TaskConfig()
+    wall = builtin_task("wall")
+    assert wall.mode == "contact" and wall.selection[2] == 0 and wall.env_force[2] == 10.0
+    with pytest.raises(ConfigError, match="unknown task"):
+        builtin_task("circle")

@@ -1,0 +1,120 @@
+"""The service process's bookkeeping between messages (no network): which tick it cycles on."""
+
+import numpy as np
+import pytest
+
+from models.cell import Cell, CellConfig
+from service.cooperation.task import builtin_task
+from service.network.node import ServeConfig, ServiceProcess
+from service.network.transport import MemoryPublisher
+from service.wire.messages import ArmState
+from service.wire.protocol import Decoder, Kind, encode_body
+
+
+def _state_message(cell: Cell, arm: int, tick: int) -> bytes:
+    pose = cell.world_T_box_nominal() @ cell.box_T_grasp(arm)
+    state = ArmState(pose, np.zeros(6), np.zeros(6), np.eye(6), -1e3 * np.ones(6), 1e3 * np.ones(6))
+    return encode_body(Kind.ARM_STATE, tick, tick * 0.001, arm, state.wire_body())
+
+
+def test_the_service_cycles_on_the_newest_tick_every_arm_has_never_on_a_mix():
+    """In real time one arm's state can come before the other's. A cycle on arm 0's tick 2 and arm 1's tick 1
+    would synthesize the object from grasps a tick apart (at 0.1 m/s, 0.1 mm: eq. (6) read 100 N of it)."""
+    task = builtin_task("rectangle")
+    proc = ServiceProcess(ServeConfig(task=task, autostart=True, mode="realtime"))
+    cell = Cell(CellConfig(grasp=task.grasp, wall=task.wall))
+    publishers = [MemoryPublisher(), MemoryPublisher()]
+    sequences = Decoder(Kind.ARM_SETPOINT)
+
+    def feed(arm, *ticks):
+        for tick in ticks:
+            proc.on_state(_state_message(cell, arm, tick), None)
+
+    feed(0, 0, 1, 2)
+    assert not proc.ready(), "arm 1 has not reported"
+    feed(1, 0, 1)
+    assert proc.ready()
+    proc.cycle(publishers)
+    assert proc.last_tick == 1 and [sequences.decode(p.sent[-1]).sequence for p in publishers] == [1, 1]
+    assert not proc.ready(), "tick 2 is arm 0's only"
+    feed(1, 2)
+    assert proc.ready()
+    proc.cycle(publishers)
+    assert proc.last_tick == 2
+    feed(0, 3, 4, 5)
+    feed(1, 5)
+    assert proc.ready()
+    before = proc.service.clock.time
+    proc.cycle(publishers)
+    assert proc.last_tick == 5 and proc.cycles == 3
+    assert proc.service.clock.time - before == pytest.approx(0.003, abs=1e-12), "the task clock counts the three ticks"
+    feed(0, 4)  # older than the last cycle: dropped
+    feed(1, 4)
+    assert not proc.ready()
+
+
+def test_a_lost_arm_stands_in_with_its_last_state_and_stops_the_task():
+    """An arm lost before the first cycle: its last state stands in and the task stops as it starts (it used
+    to start and run with nothing stopping it); lost before it ever reported, or every arm lost: no cycle."""
+    task = builtin_task("rectangle")
+    cell = Cell(CellConfig(grasp=task.grasp, wall=task.wall))
+    proc = ServiceProcess(ServeConfig(task=task, autostart=True))
+    proc.on_state(_state_message(cell, 1, 0), None)
+    proc.lose(1)
+    proc.on_state(_state_message(cell, 0, 0), None)
+    proc.on_state(_state_message(cell, 0, 1), None)
+    for tick in (0, 1):  # lockstep: every tick in order
+        assert proc.ready()
+        proc.cycle([MemoryPublisher(), MemoryPublisher()])
+        assert proc.last_tick == tick
+    assert proc.service.supervisor.stop_reason.startswith(f"lost the {proc.arms[1]} robot controller")
+    with pytest.raises(RuntimeError, match="needs ready"):
+        proc.cycle([MemoryPublisher(), MemoryPublisher()])
+
+    never = ServiceProcess(ServeConfig(task=task, autostart=True))
+    never.lose(1)
+    never.on_state(_state_message(cell, 0, 0), None)
+    assert not never.ready(), "no state of the lost arm to stand in"
+    never.lose(0)
+    assert not never.ready()
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "pipelined"])
+def test_with_the_plant_as_clock_the_service_cycles_on_every_tick_in_order(mode):
+    """Pipelined, tick k + 1's states can come before tick k's cycle (the robots' torques of tick k + 1 apply
+    the setpoint of tick k): taking the newest tick would skip tick k, whose setpoint the robots wait for."""
+    task = builtin_task("rectangle")
+    cell = Cell(CellConfig(grasp=task.grasp, wall=task.wall))
+    proc = ServiceProcess(ServeConfig(task=task, autostart=True, mode=mode))
+    publishers = [MemoryPublisher(), MemoryPublisher()]
+    sequences = Decoder(Kind.ARM_SETPOINT)
+    for arm in (0, 1):
+        for tick in (0, 1):
+            proc.on_state(_state_message(cell, arm, tick), None)
+    for tick in (0, 1):
+        assert proc.ready()
+        proc.cycle(publishers)
+        assert proc.last_tick == tick and [sequences.decode(p.sent[-1]).sequence for p in publishers] == [tick, tick]
+    assert not proc.ready() and proc.cycles == 2
+
+
+def test_the_kept_records_hold_nothing_the_garbage_collector_tracks(tmp_path):
+    """A service process keeps a record a cycle for its log; kept as objects, each full collection went over
+    all of them (34-37 ms for 60000: a real-time run's setpoints 63 ticks old once). Plain tuples of arrays,
+    floats and strings drop out of the collector's lists at its first pass; the log they make is whole."""
+    import gc
+
+    task = builtin_task("rectangle")
+    proc = ServiceProcess(ServeConfig(task=task, autostart=True, record=tmp_path))
+    cell = Cell(CellConfig(grasp=task.grasp, wall=task.wall))
+    publishers = [MemoryPublisher(), MemoryPublisher()]
+    for tick in range(30):
+        for arm in (0, 1):
+            proc.on_state(_state_message(cell, arm, tick), None)
+        assert proc.ready()
+        proc.cycle(publishers)
+    gc.collect()
+    assert len(proc.records) == 30 and not any(gc.is_tracked(r) for r in proc.records)
+    proc.write_record()
+    log = np.load(tmp_path / "service.npz")
+    assert log["grasp_measured"].shape == (30, 2, 6) and list(log["tick"]) == list(range(30))
