@@ -18,9 +18,11 @@ demo: $(STAMP)
 	$(BIN)/tandem run rectangle
 
 test: $(STAMP)
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
 
 test-fast: $(STAMP)
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -m "not slow and not multiprocess"
 
 bench: $(STAMP)

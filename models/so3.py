@@ -106,10 +106,3 @@ def _rotation_rows(quaternion) -> list[list[float]]:
         [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)],
         [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)],
     ]
-
-
-def pose_from_position_quaternion(values) -> np.ndarray:
-    """4x4 pose from [x, y, z, qw, qx, qy, qz], in one array construction."""
-    px, py, pz = np.ravel(values[:3]).tolist()
-    (a, b, c), (d, e, f), (g, h, i) = _rotation_rows(values[3:7])
-    return np.array([[a, b, c, px], [d, e, f, py], [g, h, i, pz], [0.0, 0.0, 0.0, 1.0]])

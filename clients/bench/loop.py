@@ -122,7 +122,7 @@ def node_work(task: TaskConfig = SHORT) -> dict:
             "median_us_per_cycle": {role: float(np.median(ns)) / 1e3 for role, ns in spent.items()}}
 
 
-def _ring_grasps(n: int, box: BoxSpec) -> list[np.ndarray]:
+def ring_grasps(n: int, box: BoxSpec) -> list[np.ndarray]:
     """n grasp frames on a circle around the box's vertical axis, each z axis pointing at the centre."""
     frames = []
     for k in range(n):
@@ -147,7 +147,7 @@ def service_scaling(arms=(2, 3, 4, 6, 8), cycles: int = 1500) -> list[dict]:
     out = []
     for n in arms:
         task = TaskConfig(path=WaypointPath(points=[(30.0, 0.0, 0.0)]), phases=Phases(hold=0.0, squeeze=0.1))
-        grasps = _ring_grasps(n, box)
+        grasps = ring_grasps(n, box)
         service = CoordinationService(task, box, grasps, [3.0 + 3.0 * (k % 2) for k in range(n)], 0.001)
         world_T_box = np.eye(4)
         world_T_box[:3, 3] = (0.0, 0.0, 0.42)

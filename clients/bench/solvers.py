@@ -118,7 +118,7 @@ def call_sets(stride: int = 5, generated: int = 100) -> dict[str, list[tuple]]:
     return sets
 
 
-def _sgm(values_us: np.ndarray) -> float:
+def shifted_geometric_mean(values_us: np.ndarray) -> float:
     return float(np.exp(np.mean(np.log(values_us + SHIFT_US))) - SHIFT_US)
 
 
@@ -146,7 +146,7 @@ def bench_backend(name: str, problems: list[DistributionData], tolerance: str = 
     if solve.size:
         stats.update({
             "median_us": float(np.median(solve)), "p99_us": float(np.percentile(solve, 99)),
-            "max_us": float(solve.max()), "sgm_us": _sgm(solve),
+            "max_us": float(solve.max()), "sgm_us": shifted_geometric_mean(solve),
             "update_solve_median_us": float(np.median(total)), "update_solve_p99_us": float(np.percentile(total, 99)),
             "update_solve_max_us": float(total.max()),
             "iterations_median": float(np.median(iterations)), "primal_residual_max": float(max(primal)),

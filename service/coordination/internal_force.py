@@ -21,14 +21,6 @@ def measured_internal_sx(internal, squeezes):
     return ca.vertcat(*[ca.vertcat(squeezes[k], internal[6 * k + 3 : 6 * k + 6]) for k in range(squeezes.shape[0])])
 
 
-def measured_internal(internal: np.ndarray, squeezes: np.ndarray) -> np.ndarray:
-    """Per pair [squeeze, internal moment x, y, z] from E# F_C and the squeezes."""
-    out = []
-    for k, s in enumerate(squeezes):
-        out += [s, *internal[6 * k + 3 : 6 * k + 6]]
-    return np.array(out)
-
-
 class InternalForceController:
     """PI on k internal components: command = desired + kp (desired - measured) + ki * integral(error).
 

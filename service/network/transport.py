@@ -466,8 +466,10 @@ class LoopMeter:
 
     SAMPLE_EVERY = 64
 
-    def __init__(self):
+    def __init__(self, clock=time.monotonic):
+        """clock: the wall clock [s] read at each tick (a test's fake clock; Python's monotonic clock otherwise)."""
         self.cycles = 0
+        self._clock = clock
         self._wall0 = self._last = None
         # the main thread's own clock, whichever thread ticks (a robot's handlers run on Zenoh's)
         self._main_clock = time.pthread_getcpuclockid(threading.main_thread().ident)
@@ -477,7 +479,7 @@ class LoopMeter:
         return time.process_time(), time.clock_gettime(self._main_clock)
 
     def tick(self) -> None:
-        now = time.monotonic()
+        now = self._clock()
         if self._wall0 is None:
             self._wall0, self._cpu0 = now, self._cpu()
             return

@@ -2,7 +2,7 @@
 
 import pytest
 
-from clients.bench.loop import _ring_grasps, bare_ring, in_process_rate, median_pair, node_work, service_scaling
+from clients.bench.loop import bare_ring, in_process_rate, median_pair, node_work, ring_grasps, service_scaling
 from models.box import BoxSpec
 from models.grasp import grasp_matrix
 from service.cooperation.task import Phases, RectanglePath, TaskConfig
@@ -11,7 +11,7 @@ from service.cooperation.task import Phases, RectanglePath, TaskConfig
 def test_generated_grasps_ring_the_box_and_push_inward():
     box = BoxSpec()
     for n in (2, 3, 8):
-        frames = _ring_grasps(n, box)
+        frames = ring_grasps(n, box)
         points = [f[:3, 3] for f in frames]
         for f, p in zip(frames, points):
             assert f[:3, :3].T @ f[:3, :3] == pytest.approx(__import__("numpy").eye(3))

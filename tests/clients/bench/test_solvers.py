@@ -3,7 +3,13 @@
 import numpy as np
 import pytest
 
-from clients.bench.solvers import _sgm, bench_backend, default_path_times, generated_calls, generated_problems
+from clients.bench.solvers import (
+    bench_backend,
+    default_path_times,
+    generated_calls,
+    generated_problems,
+    shifted_geometric_mean,
+)
 
 
 def test_generated_problems_have_the_shapes_of_n_arms():
@@ -25,5 +31,5 @@ def test_bench_backend_reports_times_failures_and_residuals():
 
 
 def test_shifted_geometric_mean():
-    assert _sgm(np.array([10.0, 10.0])) == pytest.approx(10.0)
-    assert _sgm(np.array([0.0, 30.0])) == pytest.approx(np.sqrt(10.0 * 40.0) - 10.0)
+    assert shifted_geometric_mean(np.array([10.0, 10.0])) == pytest.approx(10.0)
+    assert shifted_geometric_mean(np.array([0.0, 30.0])) == pytest.approx(np.sqrt(10.0 * 40.0) - 10.0)

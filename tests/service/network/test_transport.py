@@ -240,18 +240,16 @@ def test_the_loop_meter_ends_at_the_last_cycle_not_at_the_report():
     loop's (a 4.5 s lockstep run read about a fifth slower to its exit)."""
     from service.network.transport import LoopMeter
 
-    meter = LoopMeter()
+    now = [100.0]
+    meter = LoopMeter(clock=lambda: now[0])
     for _ in range(129):
         meter.tick()
-        end = time.thread_time() + 0.0005  # 500 us of CPU a cycle
-        while time.thread_time() < end:
-            pass
-    time.sleep(0.3)  # the shutdown
-    end = time.thread_time() + 0.05  # the record, after the last cycle
-    while time.thread_time() < end:
-        pass
+        now[0] += 0.001  # a 1 ms cycle
+    now[0] += 0.3  # the shutdown and the record, after the last cycle
     report = meter.report()
-    assert report["cycles"] == 128 and report["wall_s"] < 0.2
+    assert report["cycles"] == 128
+    assert report["wall_s"] == pytest.approx(0.128, abs=1e-9)
+    assert report["cycles_per_s"] == pytest.approx(1000.0, rel=1e-9)
     assert report["cycles_per_s"] > 128 / 0.2
     assert 400.0 < report["cpu_us_per_cycle"] < 650.0  # not the 50 ms of the record spread over the cycles
 
