@@ -1,6 +1,6 @@
 """The two arms, Motoman UP6 and SV3X: kinematic facts and every estimate, in one place.
 
-Kinematics and joint limits are the firm data of shared/data/robots.md. Masses,
+Kinematics and joint limits are the firm data of docs/architecture.md. Masses,
 inertias, armature, damping and the claws are estimates (the manufacturer
 publishes none); the reasoning for each is written beside its number so that
 identified values can replace them later without hunting. Torque limits are
@@ -164,7 +164,7 @@ def _check_spec(spec: ArmSpec) -> ArmSpec:
 
 _PI = np.pi
 
-# UP6: about 130 kg in all (robots.md). The fixed base and the S turret carry
+# UP6: about 130 kg in all (docs/architecture.md). The fixed base and the S turret carry
 # the heavy S and L motors; the lower arm (570 mm, cast) is the next heaviest;
 # the U housing carries the U motor and the three wrist motors; the forearm
 # (640 mm) is a lighter tube; wrist links are small. Radii follow the visible

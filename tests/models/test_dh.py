@@ -1,4 +1,4 @@
-"""DH kinematics: the tables of robots.md, an independent product of elementary transforms, finite differences."""
+"""DH kinematics: docs/architecture.md tables, an independent product of elementary transforms, finite differences."""
 
 import numpy as np
 import pytest
@@ -21,7 +21,7 @@ def _elementary(alpha, a, theta, d):
     return rx @ tx @ rz @ tz
 
 
-# robots.md, in mm and rad: [alpha, a, d, theta_offset]
+# docs/architecture.md, in mm and rad: [alpha, a, d, theta_offset]
 TABLES_MM = {
     "up6": [[0, 0, 0, 0], [-np.pi / 2, 150, 0, -np.pi / 2], [0, 570, 0, 0], [-np.pi / 2, 130, 640, 0],
             [np.pi / 2, 0, 0, np.pi / 2], [-np.pi / 2, 0, 95, 0]],
