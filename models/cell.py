@@ -76,7 +76,7 @@ class MismatchConfig(_Strict):
     friction_share: float = Field(default=0.0, ge=0.0, le=0.1)
 
     @classmethod
-    def nominal(cls) -> "MismatchConfig":
+    def nominal(cls) -> MismatchConfig:
         """The nominal run's mismatch: links 10 % heavier, friction 1 % of the torque limits."""
         return cls(link_mass_scale=1.10, friction_share=0.01)
 
@@ -102,7 +102,7 @@ class CellConfig(_Strict):
     mismatch: MismatchConfig = MismatchConfig()
 
     @model_validator(mode="after")
-    def _arm0_on_minus_x(self) -> "CellConfig":
+    def _arm0_on_minus_x(self) -> CellConfig:
         x0, x1 = self.arms[0].base_position[0], self.arms[1].base_position[0]
         if not x0 < self.box_center[0] < x1:
             raise ValueError("arms[0] must stand on the -x side of the box and arms[1] on the +x side")

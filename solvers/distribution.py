@@ -11,9 +11,9 @@ The three row blocks together are square and invertible, so when no limit
 binds every mode has the same exact answer: the equality solution (the `fast
 path`, which skips the QPs when no inequality binds there).
 
-Priorities: "hic_first" and "internal_first" are strict (lexicographic, two
+Priorities (solvers.priority): hic_first and internal_first are strict (lexicographic, two
 QPs: the lower objective is optimised with the higher one's attained value
-held within a band); "weighted" is one QP with weights. In every stage the
+held within a band); weighted is one QP with weights. In every stage the
 objectives below the stage's own enter with the small weight
 SECONDARY_WEIGHT, which keeps each QP well conditioned and breaks ties in the
 lower objectives' favour. Inequalities l <= C x <= u hold in every stage.
@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg.lapack import dposv
 
+from solvers.priority import Priority
 from solvers.problem import QPProblem, Solution, kkt_residuals
 
 SECONDARY_WEIGHT = 1e-3
@@ -36,7 +37,8 @@ SECONDARY_WEIGHT = 1e-3
 FAST_PATH_MARGIN = 1e-9
 """Relative slack [of each constrained value's scale] an inequality must keep for the fast path."""
 
-PRIORITY_MODES = ("hic_first", "internal_first", "weighted")
+SOLVED_PRIORITIES = (Priority.HIC_FIRST, Priority.INTERNAL_FIRST, Priority.WEIGHTED)
+"""The priorities a distribution is solved at (switched is the coordinator's choice between the first two)."""
 
 PRIORITY_BAND = 1e-6
 """Relative band [N, N m] within which the second stage must keep the first stage's attained values."""
@@ -55,7 +57,7 @@ class DistributionData:
     C: np.ndarray
     l: np.ndarray
     u: np.ndarray
-    mode: str = "hic_first"
+    priority: Priority = Priority.HIC_FIRST
     weight_hic: float = 1.0
     weight_internal: float = 1.0
 
@@ -141,9 +143,9 @@ def _stage(name: str, blocks: list[tuple[np.ndarray, np.ndarray, float]], data: 
 
 
 def solve_distribution(data: DistributionData, backend, allow_fast_path: bool = True) -> DistributionResult:
-    """Distribute the object wrench and the internal force within the limits, by `data.mode`."""
-    if data.mode not in PRIORITY_MODES:
-        raise ValueError(f"mode must be one of {PRIORITY_MODES}, got {data.mode!r}")
+    """Distribute the object wrench and the internal force within the limits, at `data.priority`."""
+    if data.priority not in SOLVED_PRIORITIES:
+        raise ValueError(f"priority must be one of {', '.join(SOLVED_PRIORITIES)}, got {str(data.priority)!r}")
     x_eq = equality_solution(data)
     if allow_fast_path and np.all(np.isfinite(x_eq)) and _fits(data, x_eq):
         return _finish(DistributionResult(x_eq, "fast", True), data)
@@ -151,19 +153,20 @@ def solve_distribution(data: DistributionData, backend, allow_fast_path: bool = 
     internal = (data.A_int, data.internal_target)
     share = (data.A_free, data.A_free @ x_eq)
     eps = SECONDARY_WEIGHT
-    if data.mode == "weighted":
-        problem = _stage("weighted", [(*hic, data.weight_hic), (*internal, data.weight_internal), (*share, eps)], data)
+    if data.priority == Priority.WEIGHTED:
+        problem = _stage(str(data.priority), [(*hic, data.weight_hic), (*internal, data.weight_internal),
+                                              (*share, eps)], data)
         sol = backend.solve(problem)
         return _finish(DistributionResult(sol.x, "solved" if sol.ok else sol.status, False, [sol], [problem]), data)
-    first, second = (hic, internal) if data.mode == "hic_first" else (internal, hic)
-    p1 = _stage(f"{data.mode}_1", [(*first, 1.0), (*second, eps), (*share, eps * eps)], data)
+    first, second = (hic, internal) if data.priority == Priority.HIC_FIRST else (internal, hic)
+    p1 = _stage(f"{data.priority}_1", [(*first, 1.0), (*second, eps), (*share, eps * eps)], data)
     s1 = backend.solve(p1)
     if not s1.ok:
         return _finish(DistributionResult(s1.x, s1.status, False, [s1], [p1]), data)
     attained = first[0] @ s1.x
     # the higher objective held in its band, and pulled (eps^2) toward what stage 1 attained: without that pull
     # the Hessian is singular along the higher objective's rows, which DAQP and qrqp cannot take
-    p2 = _stage(f"{data.mode}_2", [(*second, 1.0), (*share, eps), (first[0], attained, eps * eps)], data,
+    p2 = _stage(f"{data.priority}_2", [(*second, 1.0), (*share, eps), (first[0], attained, eps * eps)], data,
                 keep_rows=first[0], keep_values=attained)
     s2 = backend.solve(p2)
     if not s2.ok:

@@ -10,7 +10,7 @@
   each beside the bare ring of its pattern (clients/bench/ring.py: the same
   processes, keys and message sizes, no computation) run just before it, in
   several such pairs (the host's load moves the ring by 5-10 % between runs:
-  the pair of the median ratio is the mode's figure, every pair is kept), and
+  the pair of the median ratio is the clock's figure, every pair is kept), and
   the processes' own work (node_work: their message handling in one process,
   no Zenoh);
 - real time: the cell stepping at 1 kHz of wall time for a given time: the
@@ -34,16 +34,16 @@ from clients.runs.in_process import InProcessCell
 from clients.runs.report import summarize
 from models.box import BoxSpec
 from models.errors import TandemError
+from service.cooperation.clock import SETPOINT_LAG, Clock
 from service.cooperation.task import Phases, RectanglePath, TaskConfig, WaypointPath
 from service.coordination.coordinator import CoordinationService
 from service.wire.messages import ArmState
-from service.wire.protocol import SETPOINT_LAG
 
-CLOCKED_MODES = ("lockstep", "pipelined")
-"""The modes with the plant as clock, whose rate is the cell's (real time is held to 1 kHz)."""
+PLANT_CLOCKED = (Clock.LOCKSTEP, Clock.PIPELINED)
+"""The clocks with the plant as clock, whose rate is the cell's (real time is held to 1 kHz)."""
 GOALS = {"in_process_cycles_per_s": 5000.0, "distributed_cycles_per_s": 1000.0, "ring_ratio_max": 2.0,
          "late_share_max": 0.001}
-"""The issues' goals: in-process >= 5x real time; with the plant as clock (each of CLOCKED_MODES) >= real time and
+"""The issues' goals: in-process >= 5x real time; with the plant as clock (each of PLANT_CLOCKED) >= real time and
 <= 2x the bare ring of the same pattern; late <= 0.1 %."""
 
 SHORT = TaskConfig(name="bench", path=RectanglePath(width=0.06, height=0.04),
@@ -170,7 +170,7 @@ def service_scaling(arms=(2, 3, 4, 6, 8), cycles: int = 1500) -> list[dict]:
 
 
 def bare_ring(cycles: int = 5000, lag: int = 0) -> dict:
-    """The bare ring's rate on four processes (clients/bench/ring.py); lag 1: the pipelined mode's pattern."""
+    """The bare ring's rate on four processes (clients/bench/ring.py); lag 1: the pipelined clock's pattern."""
     roles = ["plant", "robot/sv3x", "robot/up6", "service"]
     endpoints = {r: f"tcp/127.0.0.1:{p}" for r, p in zip(roles, free_ports(len(roles)))}
     with tempfile.TemporaryDirectory() as folder:
@@ -201,13 +201,13 @@ def _process_reports(folder: Path) -> dict:
     return reports
 
 
-def distributed_rate(task: TaskConfig = SHORT, progress=None, mode: str = "lockstep") -> dict:
+def distributed_rate(task: TaskConfig = SHORT, progress=None, clock: Clock = Clock.LOCKSTEP) -> dict:
     """The cell on four processes with the plant as clock (lockstep or pipelined): cycles/s over the task (the
     service's first to last cycle; every one of them a tick of the plant), CPU time per cycle of each
     process, latency per hop."""
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
-        cell = DistributedCell(task, folder, mode=mode)
+        cell = DistributedCell(task, folder, clock=clock)
         with cell:
             with cell.session() as session:
                 follow(cell, session, 1800.0, progress)
@@ -247,7 +247,7 @@ def realtime_run(seconds: float, progress=None, rt_priority: int | None = None) 
         task = TaskConfig(name="realtime", path=RectanglePath(laps=laps))
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
-        cell = DistributedCell(task, folder, mode="realtime", extra={"plant": ["--max-seconds", str(seconds)]},
+        cell = DistributedCell(task, folder, clock=Clock.REALTIME, extra={"plant": ["--max-seconds", str(seconds)]},
                                rt_priority=rt_priority)
         with cell:
             plant = cell.children["plant"].process
@@ -303,7 +303,8 @@ def median_pair(runs: list[dict]) -> dict:
 def bench_loop(distributed: bool = False, realtime_seconds: float = 0.0, ring_cycles: int = 5000,
                progress=None, rt_priority: int | None = None, pairs: int = 3) -> dict:
     """The loop benchmark's report (see the module's docstring); every figure measured in this one call.
-    pairs: (bare ring, cell) runs back to back per clocked mode; the median ratio's pair is the mode's figure."""
+    pairs: (bare ring, cell) runs back to back per clock of PLANT_CLOCKED; the median ratio's pair is the clock's
+    figure."""
     if pairs < 1:
         raise ValueError(f"pairs must be a whole number >= 1, got {pairs!r}")
     say = progress or (lambda _msg: None)
@@ -321,21 +322,22 @@ def bench_loop(distributed: bool = False, realtime_seconds: float = 0.0, ring_cy
         say("the processes' own work in one process")
         report["node_work"] = node_work()
         report["distributed"] = {}
-        for mode in CLOCKED_MODES:  # each beside its own ring, back to back: the host's load moves across a run
+        for clock in PLANT_CLOCKED:  # each beside its own ring, back to back: the host's load moves across a run
             runs = []
             for k in range(1, pairs + 1):
-                say(f"bare Zenoh ring, {mode} ({k} of {pairs})")
-                ring = bare_ring(ring_cycles, lag=SETPOINT_LAG[mode])
-                say(f"{mode} on four processes ({k} of {pairs})")
-                cell = distributed_rate(mode=mode, progress=lambda t, phase, m=mode: say(f"{m}: t = {t:.2f} s, {phase}"))
+                say(f"bare Zenoh ring, {clock} ({k} of {pairs})")
+                ring = bare_ring(ring_cycles, lag=SETPOINT_LAG[clock])
+                say(f"{clock} on four processes ({k} of {pairs})")
+                cell = distributed_rate(clock=clock,
+                                        progress=lambda t, phase, c=clock: say(f"{c}: t = {t:.2f} s, {phase}"))
                 runs.append({**cell, "ring": ring, "ring_over_cell": ring["cycles_per_s"] / cell["cycles_per_s"]})
             median = median_pair(runs)
-            report["distributed"][mode] = {**median, "pairs": [
+            report["distributed"][clock.value] = {**median, "pairs": [
                 {"cycles_per_s": r["cycles_per_s"], "ring_cycles_per_s": r["ring"]["cycles_per_s"],
                  "ring_over_cell": r["ring_over_cell"], "cpu_us_per_cycle": sum(r["cpu_us_per_cycle"].values())}
                 for r in runs]}
-            met[f"{mode}_cycles_per_s"] = median["cycles_per_s"] >= GOALS["distributed_cycles_per_s"]
-            met[f"{mode}_ring_ratio_max"] = median["ring_over_cell"] <= GOALS["ring_ratio_max"]
+            met[f"{clock}_cycles_per_s"] = median["cycles_per_s"] >= GOALS["distributed_cycles_per_s"]
+            met[f"{clock}_ring_ratio_max"] = median["ring_over_cell"] <= GOALS["ring_ratio_max"]
     if realtime_seconds > 0:
         say(f"real time for {realtime_seconds:g} s")
         report["realtime"] = realtime_run(realtime_seconds, progress=say, rt_priority=rt_priority)
@@ -353,8 +355,8 @@ def plot_loop(report: dict, path: str) -> None:
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
     names, rates, colors = ["in process"], [report["in_process"]["cycles_per_s"]], ["C0"]
-    for mode, d in report.get("distributed", {}).items():
-        names += [f"4 processes\n({mode})", f"bare ring\n({mode})"]
+    for clock, d in report.get("distributed", {}).items():
+        names += [f"4 processes\n({clock})", f"bare ring\n({clock})"]
         rates += [d["cycles_per_s"], d["ring"]["cycles_per_s"]]
         colors += ["C1", "C2"]
     axes[0].bar(names, rates, color=colors)

@@ -8,7 +8,7 @@ plant, once it has every arm's torques, starts the next cycle. Same keys
 (transport.send_stamp), the same Inbox and publishers (the robots
 answering on Zenoh's thread, as the robot controllers do); payloads are
 zeros, nothing is encoded, decoded or computed. With LAG 1 (the pipelined
-mode's pattern) each robot answers frame k with torques once it has the
+clock's pattern) each robot answers frame k with torques once it has the
 setpoint of tick k - 1 (tick 0: its own), torques first, as the robot
 controllers do.
 

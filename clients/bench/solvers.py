@@ -28,6 +28,7 @@ from service.coordination.distributor import LoadDistributor
 from service.wire.messages import ArmState
 from solvers.backends import available_backends, make_backend
 from solvers.distribution import DistributionData, solve_distribution
+from solvers.priority import Priority
 
 SHIFT_US = 10.0
 """Shift of the shifted geometric mean [us]."""
@@ -41,11 +42,12 @@ def record_calls(task: TaskConfig, stride: int = 5) -> list[tuple]:
     original = distributor.distribute
     count = [0]
 
-    def spy(states, center, wrench, internal, mode, weights=(1.0, 1.0), secondary=False, fast=None):
+    def spy(states, center, wrench, internal, priority, weights=(1.0, 1.0), secondary=False, fast=None):
         if count[0] % stride == 0 and not secondary:
-            recorded.append((distributor, (list(states), center.copy(), wrench.copy(), internal.copy(), mode, weights)))
+            recorded.append((distributor, (list(states), center.copy(), wrench.copy(), internal.copy(), priority,
+                                           weights)))
         count[0] += 1
-        return original(states, center, wrench, internal, mode, weights, secondary, fast)
+        return original(states, center, wrench, internal, priority, weights, secondary, fast)
 
     distributor.distribute = spy
     cell.run()
@@ -70,7 +72,7 @@ def generated_calls(n_arms: int, count: int, seed: int = 0) -> list[tuple]:
         wrench = np.r_[rng.normal(0, 5, 3) + [0, 0, rng.uniform(5, 40)], rng.normal(0, 0.3, 3)]
         internal = np.zeros(4 * (n_arms - 1))
         internal[0::4] = rng.uniform(0, 20, n_arms - 1)
-        calls.append((dist, (states, points.mean(axis=0), wrench, internal, "hic_first", (1.0, 1.0))))
+        calls.append((dist, (states, points.mean(axis=0), wrench, internal, Priority.HIC_FIRST, (1.0, 1.0))))
     return calls
 
 

@@ -18,8 +18,9 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from clients.cli.network import check_mode, rt_priority_option
 from clients.cli.network import register as register_network
+from clients.cli.network import rt_priority_option
+from service.cooperation.clock import Clock
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help="tandem: two arms carrying one object.")
 models_app = typer.Typer(no_args_is_help=True, help="The arm and cell models.")
@@ -332,8 +333,8 @@ def bench_loop_cmd(
     realtime: Annotated[float, typer.Option(help="also real time at 1 kHz for this long [s] (0: not)", min=0.0,
                                             max=600.0)] = 0.0,
     rt_priority: rt_priority_option("the plant and robot controllers in the real-time run") = None,
-    pairs: Annotated[int, typer.Option(help="(bare ring, cell) runs back to back per mode; the median ratio's "
-                                            "pair is the mode's figure", min=1, max=20)] = 3,
+    pairs: Annotated[int, typer.Option(help="(bare ring, cell) runs back to back per clock; the median ratio's "
+                                            "pair is the clock's figure", min=1, max=20)] = 3,
 ) -> None:
     """The closed loop's rate: in process, the service for N arms, and over Zenoh (lockstep, pipelined, real
     time)."""
@@ -364,19 +365,19 @@ def bench_loop_cmd(
         table.add_row(f"service cycle, {s['arms']} arms [us]", f"{s['median_us']:.0f} (p99 {s['p99_us']:.0f}); "
                       f"per arm x{ratio:.2f} of N = 2", "no worse than linear", "")
     own = report.get("node_work", {}).get("median_us_per_cycle", {})
-    for mode, d in report.get("distributed", {}).items():
-        table.add_row(f"{mode}, 4 processes [cycles/s]", f"{d['cycles_per_s']:.0f}",
-                      f">= {goals['distributed_cycles_per_s']:.0f}", str(met[f"{mode}_cycles_per_s"]))
-        table.add_row(f"bare ring, {mode}'s pattern [cycles/s]", f"{d['ring']['cycles_per_s']:.0f}",
+    for clock, d in report.get("distributed", {}).items():
+        table.add_row(f"{clock}, 4 processes [cycles/s]", f"{d['cycles_per_s']:.0f}",
+                      f">= {goals['distributed_cycles_per_s']:.0f}", str(met[f"{clock}_cycles_per_s"]))
+        table.add_row(f"bare ring, {clock}'s pattern [cycles/s]", f"{d['ring']['cycles_per_s']:.0f}",
                       f"ring / cell <= {goals['ring_ratio_max']:g} (is {d['ring_over_cell']:.2f})",
-                      str(met[f"{mode}_ring_ratio_max"]))
-        pairs_of_mode = d.get("pairs", [])
-        if len(pairs_of_mode) > 1:
-            table.add_row(f"{mode}: every pair, ring / cell", ", ".join(
+                      str(met[f"{clock}_ring_ratio_max"]))
+        pairs_of_clock = d.get("pairs", [])
+        if len(pairs_of_clock) > 1:
+            table.add_row(f"{clock}: every pair, ring / cell", ", ".join(
                 f"{p['ring_cycles_per_s']:.0f} / {p['cycles_per_s']:.0f} = {p['ring_over_cell']:.2f}"
-                for p in pairs_of_mode), "median taken", "")
+                for p in pairs_of_clock), "median taken", "")
         for role, cpu in d["cpu_us_per_cycle"].items():
-            table.add_row(f"{mode}: CPU per cycle, {role} [us]", f"{cpu:.0f} (own work alone: {own[role]:.0f})",
+            table.add_row(f"{clock}: CPU per cycle, {role} [us]", f"{cpu:.0f} (own work alone: {own[role]:.0f})",
                           "", "")
     if realtime:
         r = report["realtime"]
@@ -421,37 +422,36 @@ def run_cmd(
     seconds: Annotated[float, typer.Option(help="hold only: how long [s]", min=0.01, max=600.0)] = 3.0,
     distributed: Annotated[bool, typer.Option(help="plant, robot controllers and service as separate processes "
                                                    "over Zenoh (loopback, no router)")] = False,
-    mode: Annotated[str, typer.Option(help="lockstep, pipelined (setpoints a tick behind, the service's cycle "
-                                                   "beside the plant's step) or, distributed only, realtime")]
-    = "lockstep",
+    clock: Annotated[Clock, typer.Option(help="lockstep, pipelined (setpoints a tick behind, the service's cycle "
+                                              "beside the plant's step) or, distributed only, realtime")]
+    = Clock.LOCKSTEP,
     rt_priority: rt_priority_option("the plant and robot controllers (distributed only)") = None,
 ) -> None:
     """Run a task on the simulated cell, in one process or as four over Zenoh; write the run folder."""
     if rt_priority is not None and not distributed:
         fail("--rt-priority applies to the processes of a distributed run: give --distributed too")
-    check_mode(mode)
     if task == "hold":
         _run_hold(seconds, noise, as_json)
         return
     if distributed:
-        _run_distributed(task, as_json, out, noise, mismatch, seed, mode, rt_priority)
+        _run_distributed(task, as_json, out, noise, mismatch, seed, clock, rt_priority)
         return
-    if mode == "realtime":
-        fail("mode realtime needs --distributed (in one process there is no wall clock to keep)")
+    if clock == Clock.REALTIME:
+        fail("clock realtime needs --distributed (in one process there is no wall clock to keep)")
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from clients.builders import plant_config_for
     from clients.runs.in_process import InProcessCell
     from clients.runs.report import write_run
-    from service.cooperation.task import task_for_mode
-    from service.wire.protocol import SETPOINT_LAG
+    from service.cooperation.clock import SETPOINT_LAG
+    from service.cooperation.task import task_for_clock
 
-    config, note = task_for_mode(_task(task), mode)
+    config, note = task_for_clock(_task(task), clock)
     if note is not None and not as_json:
         console.print(note)
     # pipelined in process: the setpoints applied one tick late, as the distributed pipelined run applies them
     cell = InProcessCell(config, plant_config_for(config, noise=noise, mismatch=mismatch, seed=seed),
-                         setpoint_delay=SETPOINT_LAG[mode])
+                         setpoint_delay=SETPOINT_LAG[clock])
     if as_json:
         result = cell.run()
     else:
@@ -465,8 +465,8 @@ def run_cmd(
 
             result = cell.run(progress=update)
     run_dir, summary = write_run(result, out)
-    if mode != "lockstep":
-        summary["mode"] = mode
+    if clock != Clock.LOCKSTEP:
+        summary["clock"] = clock
         (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     if as_json:
         print(json.dumps(summary))
@@ -474,7 +474,7 @@ def run_cmd(
         print_summary(summary)
 
 
-def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: bool, seed: int, mode: str,
+def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: bool, seed: int, clock: Clock,
                      rt_priority: int | None = None) -> None:
     import time
     from pathlib import Path
@@ -484,29 +484,29 @@ def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: 
 
     config = _task(task)
     if not as_json:
-        from service.cooperation.task import task_for_mode
+        from service.cooperation.task import task_for_clock
 
-        note = task_for_mode(config, mode)[1]
+        note = task_for_clock(config, clock)[1]
         if note is not None:
             console.print(f"{note}: the service lowers it")
     name = f"{config.name}-distributed-{time.strftime('%Y%m%d-%H%M%S')}"
     folder = Path(out) / name
     try:
         if as_json:
-            result, processes = run_distributed(config, folder / "processes", mode, noise, mismatch, seed,
+            result, processes = run_distributed(config, folder / "processes", clock, noise, mismatch, seed,
                                                 rt_priority=rt_priority)
         else:
-            with console.status(f"task {config.name} on four processes ({mode})...") as status:
+            with console.status(f"task {config.name} on four processes ({clock})...") as status:
                 result, processes = run_distributed(
-                    config, folder / "processes", mode, noise, mismatch, seed,
-                    progress=lambda t, phase: status.update(f"task {config.name}, {mode}: t = {t:.2f} s, {phase}"),
+                    config, folder / "processes", clock, noise, mismatch, seed,
+                    progress=lambda t, phase: status.update(f"task {config.name}, {clock}: t = {t:.2f} s, {phase}"),
                     rt_priority=rt_priority)
     except LaunchError as err:
         fail(str(err))
     except KeyboardInterrupt:
         fail(f"interrupted: the cell was stopped in order (service, robot controllers, plant); logs in {folder}")
     run_dir, summary = write_run(result, out, name)
-    summary["distributed"] = {"mode": mode, "wall_s": processes["wall_s"], "plant": processes["plant"],
+    summary["distributed"] = {"clock": clock, "wall_s": processes["wall_s"], "plant": processes["plant"],
                               "service_loop": processes["service_loop"], "exit_codes": processes["exit_codes"]}
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     if as_json:
@@ -514,7 +514,7 @@ def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: 
         return
     print_summary(summary)
     p = processes["plant"]
-    console.print(f"distributed ({mode}): {processes['wall_s']:.1f} s of wall time, "
+    console.print(f"distributed ({clock}): {processes['wall_s']:.1f} s of wall time, "
                   f"{processes['service_loop']['cycles_per_s']:.0f} cycles/s over the task "
                   f"({p['loop']['cycles_per_s']:.0f} at the plant, to its stop); misses {p['misses']}, late {p['late']}")
 

@@ -21,6 +21,8 @@ from rich.live import Live
 from rich.markup import escape
 from rich.table import Table
 
+from service.cooperation.clock import Clock
+
 console = Console()
 
 Cell = Annotated[str, typer.Option(help="the cell's name: keys live under tandem/<cell>/")]
@@ -38,17 +40,6 @@ Record = Annotated[Path | None, typer.Option(help="folder to write this process'
 def _fail(message: str) -> None:
     print(f"tandem: {message}", file=sys.stderr)
     raise typer.Exit(code=2)
-
-
-def check_mode(mode: str) -> None:
-    """A cell mode (lockstep, pipelined, realtime) or exit 2 naming what is allowed."""
-    from models.errors import ConfigError
-    from service.wire.protocol import cell_mode
-
-    try:
-        cell_mode(mode)
-    except ConfigError as err:
-        _fail(str(err))
 
 
 def endpoints(listen, connect, multicast, mode: str = "peer", lowlatency: bool = False):
@@ -101,9 +92,9 @@ def register(app: typer.Typer) -> None:
     def plant_cmd(
         task: TaskOpt = "rectangle", cell: Cell = "cell", listen: Listen = None, connect: Connect = None,
         multicast: Multicast = None, lowlatency: LowLatency = False,
-        mode: Annotated[str, typer.Option(help="lockstep or pipelined (the plant is the clock; the same for the "
-                                               "plant) or realtime (1 kHz wall clock)")]
-        = "lockstep",
+        clock: Annotated[Clock, typer.Option(help="lockstep or pipelined (the plant is the clock; the same for the "
+                                                  "plant) or realtime (1 kHz wall clock)")]
+        = Clock.LOCKSTEP,
         noise: Annotated[bool, typer.Option(help="sensor noise, bias and quantization")] = True,
         mismatch: Annotated[bool, typer.Option(help="plant differs from the controllers' models")] = True,
         seed: Annotated[int, typer.Option(help="seed of the sensors' noise", min=0)] = 0,
@@ -117,10 +108,9 @@ def register(app: typer.Typer) -> None:
         """The simulated cell (MuJoCo): sensor frames out, torques in."""
         from clients.plant.node import PlantNodeConfig, main
 
-        check_mode(mode)
         _run_process(main, PlantNodeConfig(
             task=_task(task), cell=cell, endpoints=endpoints(listen, connect, multicast, lowlatency=lowlatency),
-            mode=mode, noise=noise,
+            clock=clock, noise=noise,
             mismatch=mismatch, seed=seed, deadline=deadline, startup_timeout=startup_timeout, record=record,
             max_seconds=max_seconds, rt_priority=rt_priority))
 
@@ -131,15 +121,14 @@ def register(app: typer.Typer) -> None:
         multicast: Multicast = None, lowlatency: LowLatency = False,
         hold_after: Annotated[float, typer.Option(help="[s] without a setpoint before the safe hold",
                                                   min=0.002, max=60.0)] = 1.0,
-        mode: Annotated[str, typer.Option(help="lockstep (answer each setpoint), pipelined (answer frame k with "
-                                               "setpoint k - 1) or realtime (answer each frame with the newest "
-                                               "setpoint)")] = "lockstep",
+        clock: Annotated[Clock, typer.Option(help="lockstep (answer each setpoint), pipelined (answer frame k "
+                                                  "with setpoint k - 1) or realtime (answer each frame with the "
+                                                  "newest setpoint)")] = Clock.LOCKSTEP,
         record: Record = None, rt_priority: RtPriority = None,
     ) -> None:
         """One arm's controller (eqs. 14-15): sensor frames and setpoints in, arm state and torques out."""
         from clients.robot.node import RobotNodeConfig, main
 
-        check_mode(mode)
         config = _task(task)
         names = ("sv3x", "up6")
         if arm not in names:
@@ -147,7 +136,7 @@ def register(app: typer.Typer) -> None:
         _run_process(main, RobotNodeConfig(task=config, arm=arm, cell=cell,
                                            endpoints=endpoints(listen, connect, multicast, lowlatency=lowlatency),
                                            hold_after=hold_after,
-                                           record=record, mode=mode, rt_priority=rt_priority))
+                                           record=record, clock=clock, rt_priority=rt_priority))
 
     @app.command("serve")
     def serve_cmd(
@@ -155,18 +144,17 @@ def register(app: typer.Typer) -> None:
         multicast: Multicast = None, lowlatency: LowLatency = False,
         autostart: Annotated[bool, typer.Option(help="start the task at once (else: tandem task start)")] = False,
         record: Record = None,
-        mode: Annotated[str, typer.Option(help="lockstep, or pipelined or realtime (the robots apply setpoints a "
-                                               "tick late or more: the internal-force gain is lowered to tolerate "
-                                               "it)")]
-        = "lockstep",
+        clock: Annotated[Clock, typer.Option(help="lockstep, or pipelined or realtime (the robots apply setpoints "
+                                                  "a tick late or more: the internal-force gain is lowered to "
+                                                  "tolerate it)")]
+        = Clock.LOCKSTEP,
     ) -> None:
         """The coordination service: arm states in, setpoints out; status, config and command queries."""
         from service.network.node import ServeConfig, main
 
-        check_mode(mode)
         _run_process(main, ServeConfig(task=_task(task), cell=cell,
                                        endpoints=endpoints(listen, connect, multicast, lowlatency=lowlatency),
-                                       autostart=autostart, record=record, mode=mode))
+                                       autostart=autostart, record=record, clock=clock))
 
     @app.command("router")
     def router_cmd(
@@ -385,9 +373,9 @@ def _status_table(cell: str, known: dict[str, tuple[dict, float]], now: float) -
             table.add_row(role, str(a["pid"]), f"{a['state']} / {a['phase']} ({a['task_time_s']:.2f} s)",
                           f"{a['loop']['cycles_per_s']:.0f}", escape(a["stop_reason"] or "-"),
                           f"{forces}QP {qp['solves']} solves, {qp['failures']} failures, {qp['fallbacks']} "
-                          f"fallbacks; mode {a['mode']}")
+                          f"fallbacks; priority {a['active_priority']}")
         elif role == "plant":
-            table.add_row(role, str(a["pid"]), f"{a['mode']} t = {a['sim_time_s']:.2f} s",
+            table.add_row(role, str(a["pid"]), f"{a['clock']} t = {a['sim_time_s']:.2f} s",
                           f"{a['loop']['cycles_per_s']:.0f}", f"misses {a['misses']} late {a['late']}",
                           f"torque latency p99 {a['torque_latency_us']['p99']:.0f} us")
         else:

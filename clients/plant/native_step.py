@@ -87,7 +87,7 @@ class NativeStep:
         self._pointer = ctypes.byref(self._struct)
 
     @classmethod
-    def build(cls, *args, **kwargs) -> "NativeStep | None":
+    def build(cls, *args, **kwargs) -> NativeStep | None:
         """A NativeStep, or None where the C step cannot be built."""
         function = _function()
         return None if function is None else cls(function, *args, **kwargs)

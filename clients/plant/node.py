@@ -22,6 +22,7 @@ import numpy as np
 
 from clients.builders import plant_config_for
 from clients.plant.plant import Plant
+from service.cooperation.clock import Clock
 from service.cooperation.task import TaskConfig
 from service.network.transport import (
     Endpoints,
@@ -41,7 +42,7 @@ from service.network.transport import (
     wait_for_subscribers,
 )
 from service.recording.run_log import RunLog
-from service.wire.protocol import CellMode, Decoder, Kind, encode_body, key, message_floats, query_key
+from service.wire.protocol import Decoder, Kind, encode_body, key, message_floats, query_key
 
 
 @dataclass
@@ -51,7 +52,7 @@ class PlantNodeConfig:
     task: TaskConfig
     cell: str = "cell"
     endpoints: Endpoints = field(default_factory=Endpoints)
-    mode: CellMode = "lockstep"
+    clock: Clock = Clock.LOCKSTEP
     noise: bool = True
     mismatch: bool = True
     seed: int = 0
@@ -60,6 +61,9 @@ class PlantNodeConfig:
     record: Path | None = None
     max_seconds: float = 600.0
     rt_priority: int | None = None  # SCHED_FIFO priority of the process (realtime_priority), None: ordinary
+
+    def __post_init__(self):
+        self.clock = Clock(self.clock)  # a plain str names one too
 
 
 class PlantProcess:
@@ -124,7 +128,8 @@ class PlantProcess:
 
     def status(self) -> dict:
         return {
-            "role": "plant", "pid": os.getpid(), "cpu_s": time.process_time(), "mode": self.config.mode, "tick": int(self.frame.tick),
+            "role": "plant", "pid": os.getpid(), "cpu_s": time.process_time(), "clock": self.config.clock,
+            "tick": int(self.frame.tick),
             "sim_time_s": self.frame.time, "loop": self.meter.report(),
             "misses": dict(zip(self.arms, self.misses.tolist())), "late": dict(zip(self.arms, self.late.tolist())),
             "overruns": self.overruns, "refused": dict(self.decoder.refused),
@@ -158,7 +163,7 @@ def main(config: PlantNodeConfig) -> int:
         who = declare_who(session, cell, "plant", config.endpoints)
         sensor_pubs = [session.declare_publisher(key(cell, Kind.SENSOR_FRAME, arm), express=True)
                        for arm in proc.arms]
-        clock = _RealtimeClock(proc) if config.mode == "realtime" else None
+        clock = _RealtimeClock(proc) if config.clock == Clock.REALTIME else None
         # lockstep: torques through the inbox (measured: stepping on Zenoh's thread instead, 1.4 % fewer cycles
         # a second); real time: taken on Zenoh's thread (Inbox.handled), the main thread keeping the clock
         # (and answering status)

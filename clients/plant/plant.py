@@ -34,7 +34,7 @@ class PlantConfig(BaseModel):
     sensors: SensorConfig = SensorConfig()
 
     @model_validator(mode="after")
-    def _substeps_integer(self) -> "PlantConfig":
+    def _substeps_integer(self) -> PlantConfig:
         ratio = self.control_period / self.physics_timestep
         if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
             raise ValueError(

@@ -33,7 +33,7 @@ class SensorConfig(BaseModel):
     contact_noise: float = Field(default=0.05, ge=0.0, le=5.0, description="[N] std of the wall sensor")
 
     @classmethod
-    def exact(cls) -> "SensorConfig":
+    def exact(cls) -> SensorConfig:
         """Readings equal to the simulation's true values."""
         return cls(enabled=False)
 

@@ -19,15 +19,17 @@ import pinocchio as pin
 from models.arms import GRAVITY, ArmSpec
 from models.errors import ModelError
 from models.mjcf import arm_mjcf
+from service.codegen.layout import Layout
 from service.codegen.symbolic import SX, Compiled, native, rotation_sx
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
-TERMS = {"pose": slice(0, 16), "jacobian": slice(16, 52), "jdot_dq": slice(52, 58), "mass_matrix": slice(58, 94),
-         "bias": slice(94, 100)}
-"""Layout of `ArmModel.terms`, one vector per update: the grasp pose (16, row by row), its Jacobian (36, row by
-row), Jdot dq (6), the joint-space mass matrix (36) and bias (6). The robot controller's graphs read it whole."""
-TERMS_SIZE = 100
+TERMS = Layout((("pose", 16), ("jacobian", 36), ("jdot_dq", 6), ("mass_matrix", 36), ("bias", 6)), "arm terms")
+"""Layout of `ArmModel.terms`, one vector per update: the grasp pose (row by row), its Jacobian (row by row),
+Jdot dq [m/s^2; rad/s^2], the joint-space mass matrix [kg m^2] (row by row) and bias [N m]. The robot
+controller's graphs read it whole; clients/robot/pinocchio_terms.cpp writes it in this order."""
+TERMS_SIZE = TERMS.size
+_TERMS_AT = TERMS.slices
 
 
 def load_pinocchio(spec: ArmSpec) -> pin.Model:
@@ -70,12 +72,14 @@ class ArmModel:
         self.q = np.zeros(self.model.nq)
         self.dq = np.zeros(self.model.nv)
         if self.model.nv != 6:
-            raise ModelError(f"{spec.name}: the controller's layout (TERMS) is for 6 joints, the model has {self.model.nv}")
+            raise ModelError(f"{spec.name}: the controller's layout (TERMS) is for 6 joints, "
+                             f"the model has {self.model.nv}")
         self._claw_wrench: Compiled | None = None
         self.terms = np.full(TERMS_SIZE, np.nan)  # until the first update: nothing computed from it is a number
         self._q_shape, self._v_shape = (self.model.nq,), (self.model.nv,)
         # the grasp frame is the flange moved along its z axis: the sensor's axes are the grasp frame's
-        flange_T_grasp = self.model.frames[self.flange_frame].placement.inverse() * self.model.frames[self.grasp_frame].placement
+        frames = self.model.frames
+        flange_T_grasp = frames[self.flange_frame].placement.inverse() * frames[self.grasp_frame].placement
         if (self.model.frames[self.flange_frame].parentJoint != self.model.frames[self.grasp_frame].parentJoint
                 or not np.allclose(flange_T_grasp.rotation, np.eye(3), atol=1e-12)):
             raise ModelError(f"{spec.name}: the grasp frame must be the flange frame translated, not rotated")
@@ -104,7 +108,7 @@ class ArmModel:
         """The state of `update(q, dq)` from its TERMS vector computed elsewhere (the robot controller's graph
         of Pinocchio's terms); `terms` is kept, not copied."""
         self.q, self.dq, self.terms = q, dq, terms
-        self.pose = terms[TERMS["pose"]].reshape(4, 4)
+        self.pose = terms[_TERMS_AT["pose"]].reshape(4, 4)
         self._op = None
 
     def terms_written(self) -> None:
@@ -115,22 +119,22 @@ class ArmModel:
     @property
     def jacobian(self) -> np.ndarray:
         """Grasp-frame Jacobian, world axes (6 x nv): twist = J dq."""
-        return self.terms[TERMS["jacobian"]].reshape(6, 6)
+        return self.terms[_TERMS_AT["jacobian"]].reshape(6, 6)
 
     @property
     def jdot_dq(self) -> np.ndarray:
         """Grasp-frame classical acceleration at zero joint acceleration, Jdot dq [m/s^2; rad/s^2], world axes."""
-        return self.terms[TERMS["jdot_dq"]]
+        return self.terms[_TERMS_AT["jdot_dq"]]
 
     @property
     def mass_matrix(self) -> np.ndarray:
         """Joint-space mass matrix M(q) (nv x nv) [kg m^2]."""
-        return self.terms[TERMS["mass_matrix"]].reshape(6, 6)
+        return self.terms[_TERMS_AT["mass_matrix"]].reshape(6, 6)
 
     @property
     def bias(self) -> np.ndarray:
         """Joint-space bias b(q, dq): Coriolis, centrifugal and gravity torques [N m]."""
-        return self.terms[TERMS["bias"]]
+        return self.terms[_TERMS_AT["bias"]]
 
     @property
     def twist(self) -> np.ndarray:

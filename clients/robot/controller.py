@@ -21,29 +21,54 @@ import casadi as ca
 import numpy as np
 
 from clients.plant.sensors import SensorFrame
-from clients.robot.arm_model import TERMS, TERMS_SIZE, ArmModel
+from clients.robot.arm_model import TERMS, ArmModel
 from clients.robot.pinocchio_graph import terms_function
+from service.codegen.layout import Layout
 from service.codegen.symbolic import SX, Compiled, native, pose_sx, rows_flat, rows_matrix, so3_log
 from service.wire.messages import (
-    ARM_SETPOINT_WIRE_SIZE,
-    ARM_STATE_SIZE,
-    ARM_STATE_WIRE_SIZE,
+    ARM_SETPOINT,
+    ARM_SETPOINT_WIRE,
+    ARM_STATE,
+    ARM_STATE_WIRE,
     ArmSetpoint,
     ArmState,
     setpoint_from_wire_sx,
     state_wire_sx,
 )
+from service.wire.protocol import LAYOUTS, Kind
 
-STATE_FILTERED_AT = ARM_STATE_SIZE + ARM_STATE_WIRE_SIZE
-"""The state graph's output is the state vector, its message body, then (Pinocchio in the graph) the filtered
-joint velocities (6), from here, and the model's terms."""
-STATE_IN_PREVIOUS_AT, STATE_IN_MOTION_AT = 18, 24
-"""Where the state graph's input (q, dq, wrench_sensor, previous filtered dq, motion torques; 6 each) holds
-the filter's last output and the last command's motion torques."""
-TWIST_AT = 16
-"""Where the grasp frame's twist (6) begins in ArmState.vector()'s layout."""
-COMMAND_MOTION_AT, COMMAND_INTEGRAL_AT, COMMAND_SATURATED_AT = 6, 12, 18
-"""The command graph's output: clipped torques (6), motion torques (6), integral (6), saturated (0 or 1)."""
+_FRAME = LAYOUTS[Kind.SENSOR_FRAME]
+READINGS = Layout(((name, _FRAME.sizes[name]) for name in ("q", "dq", "wrench_sensor")), "readings")
+"""An arm's own readings, as a sensor frame's body begins: q [rad], dq [rad/s], the wrist sensor's wrench
+[N; N m] (its load on the flange, sensor axes)."""
+READINGS_IN_FRAME = slice(_FRAME.offset("q"), _FRAME.offset("q") + READINGS.size)
+"""Where the READINGS lie in a sensor frame's body (tests/service/codegen/test_layout.py checks it is they)."""
+STATE_IN = Layout((("readings", READINGS), ("previous_dq", 6), ("motion_torque", 6)), "state graph input")
+"""The state graph's input, Pinocchio in the graph: the readings, the filter's last output [rad/s] and the last
+command's motion torques [N m]."""
+STATE_TERMS_IN = Layout((("terms", TERMS), ("dq", 6), ("wrench_sensor", 6), ("motion_torque", 6)),
+                        "state graph input")
+"""The state graph's input where Pinocchio is called from Python: the arm model's terms, the filtered joint
+velocities [rad/s], the wrist sensor's wrench [N; N m] and the last command's motion torques [N m]."""
+STATE_OUT = Layout((("state", ARM_STATE), ("body", ARM_STATE_WIRE)), "state graph output")
+"""The state graph's output: the state (ArmState.vector()) and its ARM_STATE message body; with Pinocchio in
+the graph, STATE_OUT_TERMS."""
+STATE_OUT_TERMS = STATE_OUT + Layout((("filtered_dq", 6), ("terms", TERMS)))
+"""The state graph's output with Pinocchio in it: STATE_OUT, the filtered joint velocities [rad/s] and the arm
+model's terms."""
+COMMAND_IN = Layout((("setpoint", ARM_SETPOINT_WIRE), ("terms", TERMS), ("twist", 6), ("integral", 6)),
+                    "command graph input")
+"""The command graph's input: the ARM_SETPOINT body, the arm model's terms, the grasp frame's twist [m/s; rad/s]
+and the integral of the pose error [m, rad]."""
+COMMAND_OUT = Layout((("torques", 6), ("motion_torque", 6), ("integral", 6), ("saturated", 1)),
+                     "command graph output")
+"""The command graph's output: the clipped joint torques [N m], the motion torques J^T (M_i F'_mi + C_i) [N m],
+the new integral [m, rad], saturated (1 when a torque was clipped, else 0)."""
+_READ = READINGS.slices
+_OUT_STATE, _OUT_BODY, _OUT_TWIST = STATE_OUT["state"], STATE_OUT["body"], STATE_OUT["state.twist"]
+_OUT_FILTERED, _OUT_TERMS = STATE_OUT_TERMS["filtered_dq"], STATE_OUT_TERMS["terms"]
+_TORQUES, _MOTION, _INTEGRAL = COMMAND_OUT["torques"], COMMAND_OUT["motion_torque"], COMMAND_OUT["integral"]
+_SATURATED_AT = COMMAND_OUT.offset("saturated")
 
 
 class RobotController:
@@ -92,60 +117,61 @@ class RobotController:
         out = self._update(np.concatenate((q, dq, wrench_sensor)))
         # out is a fresh vector each cycle, so the state may hold views of it: the state's vector, and its
         # message body (what the service's cycle graph reads)
-        return ArmState.from_vector(out[:ARM_STATE_SIZE], out[ARM_STATE_SIZE:STATE_FILTERED_AT])
+        return ArmState.from_vector(out[_OUT_STATE], out[_OUT_BODY])
 
     def state_body_from(self, readings: np.ndarray) -> np.ndarray:
         """The same state as the ARM_STATE message's body, all a robot controller process sends (no ArmState),
-        from the readings q, dq, wrench_sensor laid end to end (18 numbers, a sensor frame's body begins so)."""
-        return self._update(readings)[ARM_STATE_SIZE:STATE_FILTERED_AT]
+        from the READINGS laid end to end (a sensor frame's body begins so)."""
+        return self._update(readings)[_OUT_BODY]
 
     def _update(self, readings: np.ndarray) -> np.ndarray:
-        """The model and the filter updated from q, dq, wrench_sensor (18); the state graph's output, fresh."""
+        """The model and the filter updated from the READINGS; the state graph's output, fresh."""
         arm = self.model
         if self.pinocchio_in_graph:
             # the filter, Pinocchio's terms and the state's arithmetic in one compiled call; the first reading
             # after reset() starts the filter (previous = dq)
-            out = self._state.evaluate_parts([readings, readings[6:12] if self._dq is None else self._dq,
-                                              self._motion_torque])[0].copy()
-            self._dq = out[STATE_FILTERED_AT : STATE_FILTERED_AT + 6]
-            arm.take_terms(readings[:6], self._dq, out[STATE_FILTERED_AT + 6 :])
+            out = self._state.evaluate_parts([readings, readings[_READ["dq"]] if self._dq is None else self._dq,
+                                              self._motion_torque])[0].copy()  # STATE_IN
+            self._dq = out[_OUT_FILTERED]
+            arm.take_terms(readings[_READ["q"]], self._dq, out[_OUT_TERMS])
         else:
-            dq = readings[6:12]
+            dq = readings[_READ["dq"]]
             self._dq = (np.array(dq, dtype=float) if self._dq is None
                         else self._dq + self._velocity_gain * (dq - self._dq))
-            arm.update(readings[:6], self._dq)
-            out = self._state.evaluate_parts([arm.terms, self._dq, readings[12:18], self._motion_torque])[0].copy()
-        self._twist = out[TWIST_AT : TWIST_AT + 6]  # the grasp frame's, for the command
+            arm.update(readings[_READ["q"]], self._dq)
+            out = self._state.evaluate_parts([arm.terms, self._dq, readings[_READ["wrench_sensor"]],
+                                              self._motion_torque])[0].copy()  # STATE_TERMS_IN
+        self._twist = out[_OUT_TWIST]  # the grasp frame's, for the command
         return out
 
     def state_sx(self, terms: SX, dq: SX, wrench_sensor: SX, motion: SX) -> tuple:
-        """The state's arithmetic as a graph, in ArmState.vector()'s layout: (pose row by row, twist J dq, the
-        claw's wrench on the object, J row by row, torque_low, torque_high)."""
-        pose = pose_sx(terms[TERMS["pose"]])
-        jacobian = rows_matrix(terms[TERMS["jacobian"]], 6, 6)
+        """The state's arithmetic as a graph, ArmState.vector()'s parts (ARM_STATE): (pose row by row, twist J dq,
+        the claw's wrench on the object, J row by row, torque_low, torque_high)."""
+        t = TERMS.split(terms)
+        pose = pose_sx(t["pose"])
+        jacobian = rows_matrix(t["jacobian"], 6, 6)
         wrench = self.model.grasp_wrench_sx(rows_flat(pose[:3, :3]), wrench_sensor)
-        return (terms[TERMS["pose"]], jacobian @ dq, wrench, terms[TERMS["jacobian"]], ca.DM(self._low) - motion,
+        return (t["pose"], jacobian @ dq, wrench, t["jacobian"], ca.DM(self._low) - motion,
                 ca.DM(self._high) - motion)
 
     def _compile_state(self) -> Compiled:
-        packed = SX.sym("packed", TERMS_SIZE + 18)
-        terms, dq, sensor, motion = (packed[:TERMS_SIZE], packed[TERMS_SIZE : TERMS_SIZE + 6],
-                                     packed[TERMS_SIZE + 6 : TERMS_SIZE + 12], packed[TERMS_SIZE + 12 :])
-        state = ca.vertcat(*self.state_sx(terms, dq, sensor, motion))
+        """The state from the arm model's terms (Pinocchio called from Python): STATE_TERMS_IN -> STATE_OUT."""
+        packed, parts = STATE_TERMS_IN.sym("packed")
+        state = ARM_STATE.vertcat(*self.state_sx(parts["terms"], parts["dq"], parts["wrench_sensor"],
+                                                 parts["motion_torque"]))
         return Compiled(native(ca.Function(f"robot_state_{self.model.spec.name}", [packed],
-                                           [ca.vertcat(state, state_wire_sx(state))])))
+                                           [STATE_OUT.vertcat(state, state_wire_sx(state))])))
 
     def _compile_state_with_terms(self, terms_of: ca.Function) -> Compiled:
-        """The state from the raw readings: (q, dq, sensor, the previous filtered dq, motion torques) -> the
-        state graph's outputs, the filtered dq and the arm model's terms (Pinocchio's, as a graph)."""
-        packed = SX.sym("packed", 30)
-        q, dq, sensor = packed[0:6], packed[6:12], packed[12:STATE_IN_PREVIOUS_AT]
-        previous, motion = packed[STATE_IN_PREVIOUS_AT:STATE_IN_MOTION_AT], packed[STATE_IN_MOTION_AT:]
-        filtered = previous + self._velocity_gain * (dq - previous)
-        terms = terms_of(q, filtered)
-        state = ca.vertcat(*self.state_sx(terms, filtered, sensor, motion))
+        """The state from the raw readings: STATE_IN -> STATE_OUT_TERMS (the state, its body, the filtered dq and
+        the arm model's terms, Pinocchio's, as a graph)."""
+        packed, parts = STATE_IN.sym("packed")
+        readings, previous = READINGS.split(parts["readings"]), parts["previous_dq"]
+        filtered = previous + self._velocity_gain * (readings["dq"] - previous)
+        terms = terms_of(readings["q"], filtered)
+        state = ARM_STATE.vertcat(*self.state_sx(terms, filtered, readings["wrench_sensor"], parts["motion_torque"]))
         self.state_function = ca.Function(f"robot_state_pinocchio_{self.model.spec.name}", [packed],
-                                          [ca.vertcat(state, state_wire_sx(state), filtered, terms)])
+                                          [STATE_OUT_TERMS.vertcat(state, state_wire_sx(state), filtered, terms)])
         return Compiled(native(self.state_function))
 
     def command_sx(self, setpoint_pose, setpoint_twist, setpoint_acc, setpoint_wrench, pose, twist, jacobian, jdot_dq,
@@ -171,16 +197,16 @@ class RobotController:
 
     def _compile_command(self) -> Compiled:
         """Eqs. (14)-(15) from the setpoint as it travels (the ARM_SETPOINT body: the pose's quaternion turned
-        into its rotation in the graph), the model's terms, the twist and the integral."""
-        packed = SX.sym("packed", ARM_SETPOINT_WIRE_SIZE + TERMS_SIZE + 12)
-        setpoint = setpoint_from_wire_sx(packed[:ARM_SETPOINT_WIRE_SIZE])
-        sp_pose, sp_twist, sp_acc, sp_wrench = setpoint[:16], setpoint[16:22], setpoint[22:28], setpoint[28:34]
-        terms = packed[ARM_SETPOINT_WIRE_SIZE : ARM_SETPOINT_WIRE_SIZE + TERMS_SIZE]
-        twist, integral = packed[-12:-6], packed[-6:]
-        outs = self.command_sx(pose_sx(sp_pose), sp_twist, sp_acc, sp_wrench, pose_sx(terms[TERMS["pose"]]), twist,
-                               rows_matrix(terms[TERMS["jacobian"]], 6, 6), terms[TERMS["jdot_dq"]],
-                               rows_matrix(terms[TERMS["mass_matrix"]], 6, 6), terms[TERMS["bias"]], integral)
-        self.command_function = ca.Function(f"robot_command_{self.model.spec.name}", [packed], [ca.vertcat(*outs)])
+        into its rotation in the graph), the model's terms, the twist and the integral: COMMAND_IN -> COMMAND_OUT."""
+        packed, parts = COMMAND_IN.sym("packed")
+        sp = ARM_SETPOINT.split(setpoint_from_wire_sx(parts["setpoint"]))
+        terms = TERMS.split(parts["terms"])
+        outs = self.command_sx(pose_sx(sp["pose"]), sp["twist"], sp["acceleration"], sp["wrench"],
+                               pose_sx(terms["pose"]), parts["twist"], rows_matrix(terms["jacobian"], 6, 6),
+                               terms["jdot_dq"], rows_matrix(terms["mass_matrix"], 6, 6), terms["bias"],
+                               parts["integral"])
+        self.command_function = ca.Function(f"robot_command_{self.model.spec.name}", [packed],
+                                            [COMMAND_OUT.vertcat(*outs)])
         return Compiled(native(self.command_function))
 
     def command(self, setpoint: ArmSetpoint) -> np.ndarray:
@@ -188,9 +214,9 @@ class RobotController:
         return self.command_wire(setpoint.wire_body())
 
     def command_wire(self, setpoint: np.ndarray) -> np.ndarray:
-        """The same from a setpoint's message body (ARM_SETPOINT_WIRE_SIZE numbers), as it came."""
+        """The same from a setpoint's message body (ARM_SETPOINT_WIRE), as it came."""
         out = self._command.evaluate_parts([setpoint, self.model.terms, self._twist, self.integral])[0].copy()
-        self._motion_torque = out[COMMAND_MOTION_AT:COMMAND_INTEGRAL_AT]
-        self.integral = out[COMMAND_INTEGRAL_AT:COMMAND_SATURATED_AT]
-        self.saturated += int(out[COMMAND_SATURATED_AT])
-        return out[:COMMAND_MOTION_AT]
+        self._motion_torque = out[_MOTION]
+        self.integral = out[_INTEGRAL]
+        self.saturated += int(out[_SATURATED_AT])
+        return out[_TORQUES]

@@ -20,19 +20,9 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from clients.robot.arm_model import TERMS_SIZE
-from clients.robot.controller import (
-    COMMAND_INTEGRAL_AT,
-    COMMAND_MOTION_AT,
-    COMMAND_SATURATED_AT,
-    STATE_FILTERED_AT,
-    STATE_IN_MOTION_AT,
-    STATE_IN_PREVIOUS_AT,
-    TWIST_AT,
-)
+from clients.robot.controller import COMMAND_IN, COMMAND_OUT, STATE_IN, STATE_OUT_TERMS
 from service.codegen.native_code import address, native_enabled, shared_library
-from service.wire.messages import ARM_SETPOINT_WIRE_SIZE, ARM_STATE_SIZE, ARM_STATE_WIRE_SIZE
-from service.wire.protocol import ARM_PREFIX, HEADER, VERSION, Kind, message_floats, message_size
+from service.wire.protocol import ARM_PREFIX, HEADER, LAYOUTS, VERSION, Kind, message_size
 
 SOURCE = Path(__file__).with_name("robot_frames.c")
 
@@ -48,11 +38,11 @@ GRAPH_FAILED = 9
 """A graph's generated code returned an error (not expected: CasADi's SX code has none to give)."""
 
 _HEADER_AT = HEADER.size + ARM_PREFIX.size  # where an arm kind's body begins
-_TERMS_AT = STATE_FILTERED_AT + 6  # the state graph's outputs: state, body, filtered dq, terms
-_MOTION = slice(STATE_IN_MOTION_AT, STATE_IN_MOTION_AT + 6)  # in the state graph's input
-_COMMAND_TERMS_AT = ARM_SETPOINT_WIRE_SIZE  # the command graph's input: setpoint body, terms, twist, integral
-_COMMAND_TWIST_AT = _COMMAND_TERMS_AT + TERMS_SIZE
-_COMMAND_INTEGRAL_AT = _COMMAND_TWIST_AT + 6
+LAYOUT_DEFINES = {**STATE_IN.defines("STATE_IN"), **STATE_OUT_TERMS.defines("STATE_OUT"),
+                  **COMMAND_IN.defines("COMMAND_IN"), **COMMAND_OUT.defines("COMMAND_OUT"),
+                  **LAYOUTS[Kind.SENSOR_FRAME].defines("FRAME"), **LAYOUTS[Kind.TORQUE_COMMAND].defines("TORQUE")}
+"""The buffers' and messages' layouts as robot_frames.c reads them (Layout.defines: <BUFFER>_<PART>_AT and
+_N, nested parts' as <BUFFER>_<PART>_<INNER>_AT): the controller's graphs' and the protocol's own."""
 
 
 class _Struct(ctypes.Structure):
@@ -75,13 +65,7 @@ def _source(state: ca.Function, command: ca.Function) -> str:
         graphs = Path(generator.generate(tmp + os.sep)).read_text()
     defines = {
         "STATE_FN": state.name(), "COMMAND_FN": command.name(), "PROTOCOL_VERSION": VERSION,
-        "HEADER_AT": _HEADER_AT, "FRAME_N": message_floats(Kind.SENSOR_FRAME),
-        "SETPOINT_N": ARM_SETPOINT_WIRE_SIZE, "STATE_WIRE_N": ARM_STATE_WIRE_SIZE,
-        "STATE_WIRE_AT": ARM_STATE_SIZE, "FILTERED_AT": STATE_FILTERED_AT, "TERMS_AT": _TERMS_AT, "TERMS_N": TERMS_SIZE,
-        "TWIST_AT": TWIST_AT, "STATE_IN_PREVIOUS_AT": STATE_IN_PREVIOUS_AT, "STATE_IN_MOTION_AT": STATE_IN_MOTION_AT,
-        "COMMAND_MOTION_AT": COMMAND_MOTION_AT, "COMMAND_OUT_INTEGRAL_AT": COMMAND_INTEGRAL_AT,
-        "COMMAND_SATURATED_AT": COMMAND_SATURATED_AT, "COMMAND_TERMS_AT": _COMMAND_TERMS_AT, "COMMAND_TWIST_AT": _COMMAND_TWIST_AT,
-        "COMMAND_INTEGRAL_AT": _COMMAND_INTEGRAL_AT, "WORK_ARGS": max(state.sz_arg(), command.sz_arg()),
+        "HEADER_AT": _HEADER_AT, **LAYOUT_DEFINES, "WORK_ARGS": max(state.sz_arg(), command.sz_arg()),
         "WORK_RES": max(state.sz_res(), command.sz_res()),
         **{f"{k.name}_KIND": int(k) for k in (Kind.SENSOR_FRAME, Kind.ARM_STATE, Kind.ARM_SETPOINT,
                                               Kind.TORQUE_COMMAND)},
@@ -104,7 +88,8 @@ class NativeFrames:
     def __init__(self, library: Path, controller, arm: int):
         lib = ctypes.CDLL(str(library))
         pointer, text, size = ctypes.POINTER(_Struct), ctypes.c_char_p, ctypes.c_long
-        self._frame, self._setpoint, self._command = lib.tandem_robot_frame, lib.tandem_robot_setpoint, lib.tandem_robot_command
+        self._frame, self._setpoint = lib.tandem_robot_frame, lib.tandem_robot_setpoint
+        self._command = lib.tandem_robot_command
         for f, args in ((self._frame, [pointer, text, size]), (self._setpoint, [pointer, text, size]),
                         (self._command, [pointer, text])):
             f.argtypes, f.restype = args, ctypes.c_int
@@ -117,27 +102,31 @@ class NativeFrames:
         self._w = np.zeros(max(state.sz_w(), command.sz_w(), 1))
         self._state_msg = np.zeros(message_size(Kind.ARM_STATE), dtype=np.uint8)
         self._torque_msg = np.zeros(message_size(Kind.TORQUE_COMMAND), dtype=np.uint8)
+        state_in, state_out = STATE_IN.views(self.state_in), STATE_OUT_TERMS.views(self.state_out)
+        command_in = COMMAND_IN.views(self.command_in)
         started = controller._dq is not None
         if started:
-            self.state_out[STATE_FILTERED_AT : STATE_FILTERED_AT + 6] = controller._dq
-        self.state_in[_MOTION] = controller._motion_torque
-        self.command_in[_COMMAND_INTEGRAL_AT:] = controller.integral
-        self.command_in[_COMMAND_TERMS_AT:_COMMAND_TWIST_AT] = controller.model.terms
-        self.command_in[_COMMAND_TWIST_AT:_COMMAND_INTEGRAL_AT] = controller._twist
+            state_out["filtered_dq"][:] = controller._dq
+        state_in["motion_torque"][:] = controller._motion_torque
+        command_in["integral"][:] = controller.integral
+        command_in["terms"][:] = controller.model.terms
+        command_in["twist"][:] = controller._twist
         self._struct = _Struct(*(address(a) for a in (self.state_in, self.state_out, self.command_in,
                                                        self.command_out, self._iw, self._w, self._state_msg,
                                                        self._torque_msg)), 0, 0.0, arm, int(started), 0)
         self._pointer = ctypes.byref(self._struct)
         # the controller's state as views of the buffers (the arm model's terms: once the first frame is in)
-        controller._dq = self.state_out[STATE_FILTERED_AT : STATE_FILTERED_AT + 6]
-        controller._twist = self.command_in[_COMMAND_TWIST_AT:_COMMAND_INTEGRAL_AT]
-        controller.integral = self.command_in[_COMMAND_INTEGRAL_AT:]
-        controller._motion_torque = self.state_in[_MOTION]
+        controller._dq = state_out["filtered_dq"]
+        controller._twist = command_in["twist"]
+        controller.integral = command_in["integral"]
+        controller._motion_torque = state_in["motion_torque"]
         self._model = controller.model
+        self._q, self._filtered_dq = self.state_in[STATE_IN["readings.q"]], state_out["filtered_dq"]
+        self._terms = state_out["terms"]
         self._linked = False  # the model's q, dq and terms: views of what the C writes, from the first frame on
 
     @classmethod
-    def build(cls, controller, arm: int) -> "NativeFrames | None":
+    def build(cls, controller, arm: int) -> NativeFrames | None:
         """The C path for `controller` (arm index `arm`), or None where it cannot be built."""
         if (sys.byteorder != "little" or not native_enabled() or controller.state_function is None
                 or controller.command_function is None):
@@ -157,8 +146,7 @@ class NativeFrames:
             if self._linked:
                 self._model.terms_written()
             else:
-                self._model.take_terms(self.state_in[:6], self.state_out[STATE_FILTERED_AT:_TERMS_AT],
-                                       self.state_out[_TERMS_AT:])
+                self._model.take_terms(self._q, self._filtered_dq, self._terms)
                 self._linked = True
         return code
 

@@ -26,8 +26,10 @@ from pathlib import Path
 import numpy as np
 
 from clients.builders import build_robot
+from clients.robot.controller import READINGS_IN_FRAME
 from clients.robot.native_frames import OTHER_ARM, OUT_NONFINITE, REFUSED, SATURATED, NativeFrames
 from models.cell import Cell, CellConfig
+from service.cooperation.clock import SETPOINT_LAG, Clock
 from service.cooperation.task import TaskConfig
 from service.network.transport import (
     Endpoints,
@@ -46,7 +48,7 @@ from service.network.transport import (
     subscribed,
 )
 from service.wire.messages import SETPOINT_WIRE_WRENCH, ArmSetpoint, prepare_wire_codecs
-from service.wire.protocol import SETPOINT_LAG, CellMode, Decoder, Kind, ProtocolError, encode_body, key, query_key
+from service.wire.protocol import Decoder, Kind, ProtocolError, encode_body, key, query_key
 
 HOLD_ON_EXIT = 0.2
 """[s] a stopping controller keeps answering sensor frames with safe-hold torques before it exits."""
@@ -63,8 +65,11 @@ class RobotNodeConfig:
     hold_after: float = 1.0
     record: Path | None = None
     period: float = 0.001
-    mode: CellMode = "lockstep"
+    clock: Clock = Clock.LOCKSTEP
     rt_priority: int | None = None  # SCHED_FIFO priority of the process (realtime_priority), None: ordinary
+
+    def __post_init__(self):
+        self.clock = Clock(self.clock)  # a plain str names one too
 
 
 def _taken(decoder: Decoder, code: int, sending: str) -> bool:
@@ -122,7 +127,8 @@ class RobotProcess:
         self._last_setpoint = None  # the last one answered with: its grasp wrench is the one a hold keeps
         self.late = 0
         self.commands = 0
-        self.lag = SETPOINT_LAG.get(config.mode, 0)  # [ticks] the setpoint a frame's torques apply: tick - lag
+        self.realtime = config.clock == Clock.REALTIME  # each frame answered at once with the newest setpoint
+        self.lag = SETPOINT_LAG.get(config.clock, 0)  # [ticks] the setpoint a frame's torques apply: tick - lag
         # (in setpoint_form) realtime: the newest; pipelined: the newest, for the next frame
         self.setpoint: np.ndarray | bytes | None = None
         self.setpoint_tick = -1
@@ -148,9 +154,8 @@ class RobotProcess:
             if msg is None or msg.arm != self.index:
                 return None, None
             self.tick, self.time = msg.sequence, msg.sim_time
-            # the frame's body begins with q, dq, wrench_sensor (protocol FIELDS)
             state = encode_body(Kind.ARM_STATE, self.tick, self.time, self.index,
-                                self.controller.state_body_from(msg.body[:18]))
+                                self.controller.state_body_from(msg.body[READINGS_IN_FRAME]))
         else:
             code = native.frame(payload)
             if code == 0 or code == OUT_NONFINITE:  # the frame taken (as the Python path takes it before encoding)
@@ -162,7 +167,7 @@ class RobotProcess:
             self.sensor_latency_us.append((arrived - sent_ns) * 1e-3)
         if self.hold is not None:
             return state, self._answer(self._hold_setpoint)
-        if self.config.mode == "realtime" and self.setpoint is not None:
+        if self.realtime and self.setpoint is not None:
             self.setpoint_age.append(self.tick - self.setpoint_tick)
             return state, self._answer(self.setpoint)
         if self.lag and self.setpoint is not None and self.setpoint_tick == self._due_tick():
@@ -194,7 +199,7 @@ class RobotProcess:
             return None  # older than the one kept (each publisher's order is kept: not expected)
         if sequence < self.tick - self.lag:
             self.late += 1  # real time: the setpoint of an older tick, applied to the newest state
-        if self.config.mode == "realtime":
+        if self.realtime:
             self.setpoint, self.setpoint_tick = setpoint, sequence
             self.silent_since = time.monotonic()  # the safe hold counts from the newest setpoint
             return self._answer(setpoint) if self.answered < self.tick else None
@@ -256,7 +261,7 @@ class RobotProcess:
             "hold_reason": self.hold_reason, "hold_tick": self.hold_tick, "torque_saturated_cycles": self.controller.saturated,
             "refused": dict(self.sensors.refused + self.setpoints.refused),
             "loop": self.meter.report(),
-            "mode": self.config.mode,
+            "clock": self.config.clock,
             "setpoint_age_ticks": latency_stats(self.setpoint_age) if self.setpoint_age else None,
             "sensor_latency_us": latency_stats(self.sensor_latency_us),
             "setpoint_latency_us": latency_stats(self.setpoint_latency_us),

@@ -5,11 +5,24 @@
  * on the same numbers (tests/clients/test_robot_frames.py compares the two byte for byte).
  *
  * This file follows the CasADi code of the arm's two graphs (clients/robot/native_frames.py puts them
- * together, with the #defines of the layouts, STATE_FN and COMMAND_FN). Messages are little-endian
- * (docs/protocol.md); the Python side builds this only on a little-endian machine. */
+ * together, with STATE_FN, COMMAND_FN and the #defines of the layouts: <BUFFER>_<PART>_AT, the part's first
+ * float, and _N, its floats, from the controller's Layouts and the protocol's, in LAYOUT_DEFINES). Messages
+ * are little-endian (docs/protocol.md); the Python side builds this only on a little-endian machine. */
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
+
+/* what is copied from one buffer to another is the same size in both, and the readings are the frame's first
+ * fields, in order */
+_Static_assert(FRAME_Q_AT == STATE_IN_READINGS_Q_AT - STATE_IN_READINGS_AT
+               && FRAME_DQ_AT == STATE_IN_READINGS_DQ_AT - STATE_IN_READINGS_AT
+               && FRAME_WRENCH_SENSOR_AT == STATE_IN_READINGS_WRENCH_SENSOR_AT - STATE_IN_READINGS_AT,
+               "the state graph's readings are not the sensor frame's");
+_Static_assert(STATE_OUT_FILTERED_DQ_N == STATE_IN_PREVIOUS_DQ_N && STATE_IN_READINGS_DQ_N == STATE_IN_PREVIOUS_DQ_N
+               && STATE_OUT_TERMS_N == COMMAND_IN_TERMS_N && STATE_OUT_STATE_TWIST_N == COMMAND_IN_TWIST_N
+               && COMMAND_OUT_MOTION_TORQUE_N == STATE_IN_MOTION_TORQUE_N
+               && COMMAND_OUT_INTEGRAL_N == COMMAND_IN_INTEGRAL_N && COMMAND_OUT_TORQUES_N == TORQUE_N,
+               "the graphs' buffers do not fit each other");
 
 /* refusals: protocol.Decoder's reasons, in its order of checks */
 enum { OK = 0, SIZE = 1, MAGIC = 2, VERSION = 3, KIND = 4, NONFINITE = 5, OTHER_ARM = 6, OUT_NONFINITE = 7,
@@ -22,7 +35,7 @@ typedef struct {
   double* command_out; /* COMMAND_OUT: clipped torques, motion torques, integral, saturated (0 or 1) */
   long long* iw;       /* CasADi's integer and real work, for either graph */
   double* w;
-  char* state_msg;     /* the ARM_STATE message, HEADER_AT + 8 * STATE_WIRE_N bytes */
+  char* state_msg;     /* the ARM_STATE message, HEADER_AT + 8 * STATE_OUT_BODY_N bytes */
   char* torque_msg;    /* the TORQUE_COMMAND message */
   uint64_t tick;       /* of the last frame taken */
   double time;
@@ -84,43 +97,47 @@ int tandem_robot_frame(RobotFrames* s, const char* msg, long size) {
   int code = check(s, msg, size, SENSOR_FRAME_KIND, HEADER_AT + 8 * FRAME_N, FRAME_N, &sequence, &time);
   if (code != OK) return code;
   double* in = s->state_in;
-  memcpy(in, msg + HEADER_AT, 8 * STATE_IN_PREVIOUS_AT); /* q, dq, wrench_sensor */
+  memcpy(in + STATE_IN_READINGS_AT, msg + HEADER_AT + 8 * FRAME_Q_AT, 8 * STATE_IN_READINGS_N);
   /* the filtered dq before: the state graph's last, or this reading's dq at the first frame */
-  memcpy(in + STATE_IN_PREVIOUS_AT, s->started ? s->state_out + FILTERED_AT : in + 6, 8 * 6);
+  const double* previous = s->started ? s->state_out + STATE_OUT_FILTERED_DQ_AT : in + STATE_IN_READINGS_DQ_AT;
+  memcpy(in + STATE_IN_PREVIOUS_DQ_AT, previous, 8 * STATE_IN_PREVIOUS_DQ_N);
   s->started = 1;
   const double* arg[WORK_ARGS] = {in};
   double* res[WORK_RES] = {s->state_out};
   if (STATE_FN(arg, res, s->iw, s->w, 0) != 0) return GRAPH_FAILED;
   s->tick = sequence;
   s->time = time;
-  memcpy(s->command_in + COMMAND_TERMS_AT, s->state_out + TERMS_AT, 8 * TERMS_N);
-  memcpy(s->command_in + COMMAND_TWIST_AT, s->state_out + TWIST_AT, 8 * 6);
-  const double* wire = s->state_out + STATE_WIRE_AT;
-  if (!all_finite(wire, STATE_WIRE_N)) return OUT_NONFINITE;
+  memcpy(s->command_in + COMMAND_IN_TERMS_AT, s->state_out + STATE_OUT_TERMS_AT, 8 * COMMAND_IN_TERMS_N);
+  memcpy(s->command_in + COMMAND_IN_TWIST_AT, s->state_out + STATE_OUT_STATE_TWIST_AT, 8 * COMMAND_IN_TWIST_N);
+  const double* wire = s->state_out + STATE_OUT_BODY_AT;
+  if (!all_finite(wire, STATE_OUT_BODY_N)) return OUT_NONFINITE;
   header(s->state_msg, ARM_STATE_KIND, sequence, time, s->arm);
-  memcpy(s->state_msg + HEADER_AT, wire, 8 * STATE_WIRE_N);
+  memcpy(s->state_msg + HEADER_AT, wire, 8 * STATE_OUT_BODY_N);
   return OK;
 }
 
 /* A setpoint message checked (its sequence number kept in `sequence`); OTHER_ARM: valid, another arm's. */
 int tandem_robot_setpoint(RobotFrames* s, const char* msg, long size) {
   double time;
-  return check(s, msg, size, ARM_SETPOINT_KIND, HEADER_AT + 8 * SETPOINT_N, SETPOINT_N, &s->sequence, &time);
+  return check(s, msg, size, ARM_SETPOINT_KIND, HEADER_AT + 8 * COMMAND_IN_SETPOINT_N, COMMAND_IN_SETPOINT_N,
+               &s->sequence, &time);
 }
 
 /* The torques for the last frame from a checked setpoint message: the command graph run, the integral and
  * the motion torques kept for the next cycle, the TORQUE_COMMAND message written. OK, or SATURATED when the
  * torques were clipped; OUT_NONFINITE when a torque is not a number (nothing written). */
 int tandem_robot_command(RobotFrames* s, const char* setpoint_msg) {
-  memcpy(s->command_in, setpoint_msg + HEADER_AT, 8 * SETPOINT_N);
+  memcpy(s->command_in + COMMAND_IN_SETPOINT_AT, setpoint_msg + HEADER_AT, 8 * COMMAND_IN_SETPOINT_N);
   const double* arg[WORK_ARGS] = {s->command_in};
   double* res[WORK_RES] = {s->command_out};
   if (COMMAND_FN(arg, res, s->iw, s->w, 0) != 0) return GRAPH_FAILED;
   const double* out = s->command_out;
-  memcpy(s->state_in + STATE_IN_MOTION_AT, out + COMMAND_MOTION_AT, 8 * 6); /* the motion torques, for the next state */
-  memcpy(s->command_in + COMMAND_INTEGRAL_AT, out + COMMAND_OUT_INTEGRAL_AT, 8 * 6); /* the integral */
-  if (!all_finite(out, COMMAND_MOTION_AT)) return OUT_NONFINITE;
+  /* the motion torques, for the next state, and the integral */
+  memcpy(s->state_in + STATE_IN_MOTION_TORQUE_AT, out + COMMAND_OUT_MOTION_TORQUE_AT, 8 * COMMAND_OUT_MOTION_TORQUE_N);
+  memcpy(s->command_in + COMMAND_IN_INTEGRAL_AT, out + COMMAND_OUT_INTEGRAL_AT, 8 * COMMAND_OUT_INTEGRAL_N);
+  const double* torques = out + COMMAND_OUT_TORQUES_AT;
+  if (!all_finite(torques, COMMAND_OUT_TORQUES_N)) return OUT_NONFINITE;
   header(s->torque_msg, TORQUE_COMMAND_KIND, s->tick, s->time, s->arm);
-  memcpy(s->torque_msg + HEADER_AT, out, 8 * COMMAND_MOTION_AT);
-  return out[COMMAND_SATURATED_AT] != 0.0 ? SATURATED : OK;
+  memcpy(s->torque_msg + HEADER_AT + 8 * TORQUE_TORQUES_AT, torques, 8 * COMMAND_OUT_TORQUES_N);
+  return out[COMMAND_OUT_SATURATED_AT] != 0.0 ? SATURATED : OK;
 }

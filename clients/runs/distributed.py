@@ -26,9 +26,11 @@ import numpy as np
 from clients.runs.result import RunResult, derive_truth
 from models.cell import Cell, CellConfig
 from models.errors import TandemError
-from service.cooperation.task import TaskConfig, task_for_mode
+from service.cooperation.clock import Clock
+from service.cooperation.states import Phase
+from service.cooperation.task import TaskConfig, task_for_clock
 from service.network.transport import Endpoints, Inbox, open_session
-from service.wire.protocol import CellMode, Decoder, Kind, key
+from service.wire.protocol import Decoder, Kind, key
 
 STOP_WAIT = 2.0
 """[s] a process has to exit after SIGTERM before it is killed (and reported)."""
@@ -79,7 +81,7 @@ class Child:
 class DistributedCell:
     """The four processes of one run, started, watched and stopped by this launcher (use as a context manager)."""
 
-    def __init__(self, task: TaskConfig, folder: Path, cell: str = "cell", mode: CellMode = "lockstep",
+    def __init__(self, task: TaskConfig, folder: Path, cell: str = "cell", clock: Clock = Clock.LOCKSTEP,
                  noise: bool = True, mismatch: bool = True, seed: int = 0, autostart: bool = True,
                  extra: dict[str, list[str]] | None = None, router: str | None = None, rt_priority: int | None = None):
         """router: a Zenoh router's endpoint that every process connects to instead of the loopback mesh;
@@ -89,6 +91,7 @@ class DistributedCell:
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.cell = cell
+        self.clock = Clock(clock)
         self.arms = [s.name for s in Cell(CellConfig(grasp=task.grasp, wall=task.wall)).specs]
         roles = ["plant", *(f"robot/{a}" for a in self.arms), "service"]
         ports = free_ports(len(roles) + 1)
@@ -96,13 +99,13 @@ class DistributedCell:
         self.own_endpoint = f"tcp/127.0.0.1:{ports[-1]}"
         task_file = self.folder / "task.json"
         task_file.write_text(task.model_dump_json())
-        common = ["--task", str(task_file), "--cell", cell, "--record", str(self.folder)]
+        common = ["--task", str(task_file), "--cell", cell, "--record", str(self.folder), "--clock", self.clock.value]
         args = {
-            "plant": ["plant", *common, "--mode", mode, "--seed", str(seed),
+            "plant": ["plant", *common, "--seed", str(seed),
                       *([] if noise else ["--no-noise"]), *([] if mismatch else ["--no-mismatch"])],
-            "service": ["serve", *common, "--mode", mode, *(["--autostart"] if autostart else [])],
-            **{f"robot/{a}": ["robot", a, *common, "--mode", mode,
-                              "--hold-after", "0.1" if mode == "realtime" else "1.0"] for a in self.arms},
+            "service": ["serve", *common, *(["--autostart"] if autostart else [])],
+            **{f"robot/{a}": ["robot", a, *common,
+                              "--hold-after", "0.1" if self.clock == Clock.REALTIME else "1.0"] for a in self.arms},
         }
         if rt_priority is not None:
             for role in ("plant", *(f"robot/{a}" for a in self.arms)):
@@ -167,7 +170,7 @@ class DistributedCell:
             codes[role] = p.returncode
         return codes
 
-    def __enter__(self) -> "DistributedCell":
+    def __enter__(self) -> DistributedCell:
         self.start()
         return self
 
@@ -183,7 +186,7 @@ def follow(cell: DistributedCell, session, timeout: float,
     sub = session.declare_subscriber(key(cell.cell, Kind.STATUS), inbox.samples("status"))
     try:
         deadline = time.monotonic() + timeout
-        phase = "hold"
+        phase = Phase.HOLD
         while time.monotonic() < deadline:
             item = inbox.get(timeout=0.2)
             if item is not None:
@@ -192,7 +195,7 @@ def follow(cell: DistributedCell, session, timeout: float,
                     phase = msg.values["phase"]
                     if progress is not None:
                         progress(msg.sim_time, phase)
-                    if phase == "done":
+                    if phase == Phase.DONE:
                         return phase
             dead = cell.dead()
             if dead:
@@ -230,12 +233,13 @@ def merge_records(folder: Path, task: TaskConfig) -> RunResult:
                      saturated_cycles=saturated)
 
 
-def run_distributed(task: TaskConfig, folder: Path, mode: CellMode = "lockstep", noise: bool = True,
+def run_distributed(task: TaskConfig, folder: Path, clock: Clock = Clock.LOCKSTEP, noise: bool = True,
                     mismatch: bool = True, seed: int = 0, timeout: float = 1800.0,
                     progress: Callable[[float, str], None] | None = None,
                     rt_priority: int | None = None) -> tuple[RunResult, dict]:
     """Run `task` on four processes; the merged result and the processes' own reports (exit codes, counters)."""
-    cell = DistributedCell(task, folder, mode=mode, noise=noise, mismatch=mismatch, seed=seed, rt_priority=rt_priority)
+    cell = DistributedCell(task, folder, clock=clock, noise=noise, mismatch=mismatch, seed=seed,
+                           rt_priority=rt_priority)
     started = time.monotonic()
     with cell:
         with cell.session() as session:
@@ -248,5 +252,5 @@ def run_distributed(task: TaskConfig, folder: Path, mode: CellMode = "lockstep",
     plant = json.loads((folder / "plant.json").read_text())
     service_loop = json.loads((folder / "service.json").read_text())["loop"]  # the task's cycles, first to last
     report = {"wall_s": wall, "exit_codes": codes, "plant": plant, "service_loop": service_loop}
-    ran = task_for_mode(task, mode)[0]  # the gain the service lowered to
+    ran = task_for_clock(task, clock)[0]  # the gain the service lowered to
     return merge_records(folder, ran), report

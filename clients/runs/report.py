@@ -24,6 +24,7 @@ import numpy as np  # noqa: E402
 
 from clients.runs.result import RunResult  # noqa: E402
 from models.so3 import rotation_error  # noqa: E402
+from service.cooperation.states import Phase  # noqa: E402
 from service.coordination.force_estimation import make_estimator  # noqa: E402
 
 AXES = ("x", "y", "z")
@@ -38,7 +39,7 @@ def _stats(values: np.ndarray) -> dict[str, float]:
 
 def steady_window(log: dict, margin: float = 0.5) -> np.ndarray:
     """The motion phase without its first and last `margin` [s]: the steady sliding of the wall task."""
-    t, move = log["t"], log["phase"] == "move"
+    t, move = log["t"], log["phase"] == Phase.MOVE
     if not move.any():
         return move
     start, end = t[move][0] + margin, t[move][-1] - margin
@@ -48,7 +49,7 @@ def steady_window(log: dict, margin: float = 0.5) -> np.ndarray:
 def summarize(result: RunResult, run_dir: str | None) -> dict:
     """The summary of the issue's JSON form, from the motion phase's true values."""
     log = result.log
-    move = log["phase"] == "move"
+    move = log["phase"] == Phase.MOVE
     err = (log["true_position"] - log["ref_position"])[move] * 1e3
     rot = np.linalg.norm(log["ref_rotation_error"][move], axis=1) * 1e3
     internal = (log["squeeze_true"] - log["squeeze_desired"])[move]
@@ -72,7 +73,7 @@ def summarize(result: RunResult, run_dir: str | None) -> dict:
         "torque_saturated_cycles": [int(c) for c in result.saturated_cycles],
         "run_dir": run_dir,
     }
-    if result.task.mode == "contact":
+    if result.task.environment == "contact":
         steady = steady_window(log)
         normal = np.array(result.task.wall.normal)
         desired = log["env_command"][steady][:, :3] @ normal
@@ -104,7 +105,7 @@ def compare_estimators(result: RunResult, kinds=("eq5", "eq6", "filtered", "obse
         values = est.replay(pose6, log["measured_twist"], log["measured_rotation"], log["measured_object_wrench"],
                             dt)[:, 2]
         series[kind] = values
-        move = log["phase"] == "move"
+        move = log["phase"] == Phase.MOVE
         out[kind] = _stats((values - truth_z)[move])
     return {"force_z_error_N": out, "series": series, "truth": truth_z}
 
@@ -143,7 +144,7 @@ def plot_fig6(result: RunResult, path: Path) -> None:
     ax.axis("equal")
     ax.legend()
     ax = axes[0, 1]
-    move = log["phase"] == "move"
+    move = log["phase"] == Phase.MOVE
     err = (log["true_position"] - log["ref_position"]) * 1e3
     ax.plot(t, err[:, 1], label="y")
     ax.plot(t, err[:, 2], label="z")

@@ -11,9 +11,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from service.cooperation.states import Phase
 from service.cooperation.task import TaskConfig
-
-PHASES = ("hold", "squeeze", "move", "settle", "final_hold", "done", "stopped")
 
 PAUSE_TIME = 0.5
 """[s] over which a pause slows the task to a stop, and a resume brings it back to full speed."""
@@ -71,7 +70,7 @@ class TaskClock:
         self.real_time += period
 
 
-INTERNAL_WATCHED = ("move", "settle", "final_hold")
+INTERNAL_WATCHED = (Phase.MOVE, Phase.SETTLE, Phase.FINAL_HOLD)
 """The phases in which the internal force error is held to its limit (it is built up before)."""
 
 
@@ -83,32 +82,32 @@ class Supervisor:
     path_duration: float
     stop_reason: str | None = None
     stopped_at: float | None = None
-    boundaries: dict = field(default_factory=dict)
+    boundaries: dict[Phase, tuple[float, float]] = field(default_factory=dict)  # [s] each timed phase's span
     _phase_at: float = field(default=math.nan, repr=False)  # the instant of the last phase() answer
-    _phase: str = field(default="", repr=False)  # and that answer
+    _phase: Phase | None = field(default=None, repr=False)  # and that answer
 
     def __post_init__(self):
         p = self.task.phases
         t = 0.0
-        for name, length in (("hold", p.hold), ("squeeze", p.squeeze), ("move", self.path_duration),
-                             ("settle", p.settle), ("final_hold", p.final_hold)):
+        for name, length in ((Phase.HOLD, p.hold), (Phase.SQUEEZE, p.squeeze), (Phase.MOVE, self.path_duration),
+                             (Phase.SETTLE, p.settle), (Phase.FINAL_HOLD, p.final_hold)):
             self.boundaries[name] = (t, t + length)
             t += length
         self.total = t
 
-    def phase(self, t: float) -> str:
+    def phase(self, t: float) -> Phase:
         if t == self._phase_at:  # the cycle, its watch and the loop's `done` all ask at the cycle's instant
             return self._phase
         if self.stop_reason is not None:
-            phase = "stopped" if t < self.stopped_at + self.task.phases.final_hold else "done"
+            phase = Phase.STOPPED if t < self.stopped_at + self.task.phases.final_hold else Phase.DONE
         else:
-            phase = next((name for name, (a, b) in self.boundaries.items() if a <= t < b), "done")
+            phase = next((name for name, (a, b) in self.boundaries.items() if a <= t < b), Phase.DONE)
         self._phase_at, self._phase = t, phase
         return phase
 
     def path_time(self, t: float) -> float:
         """Time along the path [s] (0 before the move, its end after)."""
-        a, b = self.boundaries["move"]
+        a, b = self.boundaries[Phase.MOVE]
         return min(max(t - a, 0.0), b - a)
 
     def ramp(self, t: float) -> float:
@@ -118,7 +117,7 @@ class Supervisor:
         """
         if self.stopped_at is not None:
             t = min(t, self.stopped_at)
-        a, b = self.boundaries["squeeze"]
+        a, b = self.boundaries[Phase.SQUEEZE]
         return smooth_ramp((t - a) / (b - a))
 
     def stop(self, t: float, reason: str) -> None:

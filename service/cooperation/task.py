@@ -13,10 +13,12 @@ from typing import Annotated, Literal
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from models.cell import WallConfig
 from models.errors import ConfigError
+from service.cooperation.clock import Clock
+from solvers.priority import Priority
 
 Six = tuple[float, float, float, float, float, float]
 
@@ -126,16 +128,16 @@ setpoints delayed (tests/clients/test_closed_loop.py, docs/performance.md): the 
 internal-force limit with one tick of delay; 400 /s stays stable with a steady delay of up to 3 ticks."""
 
 
-def task_for_mode(task: "TaskConfig", mode: str) -> tuple["TaskConfig", str | None]:
-    """The task a cell in `mode` runs: as given in lockstep; pipelined and in real time, where setpoints apply
+def task_for_clock(task: TaskConfig, clock: Clock) -> tuple[TaskConfig, str | None]:
+    """The task a cell on `clock` runs: as given in lockstep; pipelined and in real time, where setpoints apply
     a tick late or more, with its internal-force integral gain at most REALTIME_INTERNAL_KI. And a line saying
     what was lowered (None when nothing was)."""
     ki = task.gains.internal_ki
-    if mode == "lockstep" or ki <= REALTIME_INTERNAL_KI:
+    if clock == Clock.LOCKSTEP or ki <= REALTIME_INTERNAL_KI:
         return task, None
     gains = task.gains.model_copy(update={"internal_ki": REALTIME_INTERNAL_KI})
     return (task.model_copy(update={"gains": gains}),
-            f"{mode}: internal_ki {ki:g} -> {REALTIME_INTERNAL_KI:g} /s (setpoints apply a tick late or more)")
+            f"{clock}: internal_ki {ki:g} -> {REALTIME_INTERNAL_KI:g} /s (setpoints apply a tick late or more)")
 
 
 class TaskConfig(_Strict):
@@ -143,7 +145,9 @@ class TaskConfig(_Strict):
 
     name: str = "rectangle"
     grasp: Literal["rigid", "frictional"] = "rigid"
-    mode: Literal["free", "contact"] = "free"
+    environment: Literal["free", "contact"] = Field(
+        default="free", validation_alias=AliasChoices("environment", "mode"),
+        description="free space, or contact with the wall (`mode` in older task files)")
     path: Annotated[RectanglePath | WaypointPath, Field(discriminator="kind")] = RectanglePath()
     selection: tuple[int, int, int, int, int, int] = Field(
         default=(1, 1, 1, 1, 1, 1), description="S: 1 position-controlled, 0 force-controlled, per direction"
@@ -151,7 +155,7 @@ class TaskConfig(_Strict):
     impedance: Impedance = Impedance()
     internal_force: float = Field(default=10.0, ge=0.0, le=100.0, description="[N] desired squeeze F_r^d")
     env_force: Six = Field(default=(0.0,) * 6, description="[N, N m] F_d, the commanded environment force")
-    priority: Literal["hic_first", "internal_first", "weighted", "switched"] = "hic_first"
+    priority: Priority = Priority.HIC_FIRST
     weight_hic: float = Field(default=1.0, gt=0.0, le=1e6)
     weight_internal: float = Field(default=1.0, gt=0.0, le=1e6)
     estimator: Literal["eq5", "eq6", "filtered", "observer"] = "observer"
@@ -169,11 +173,11 @@ class TaskConfig(_Strict):
         return v
 
     @model_validator(mode="after")
-    def _contact_needs_wall(self) -> "TaskConfig":
-        if self.mode == "contact" and self.wall is None:
-            raise ValueError("mode 'contact' needs a wall")
-        if self.mode == "free" and any(s == 0 for s in self.selection):
-            raise ValueError("mode 'free' has no environment: every selection entry must be 1")
+    def _contact_needs_wall(self) -> TaskConfig:
+        if self.environment == "contact" and self.wall is None:
+            raise ValueError("environment 'contact' needs a wall")
+        if self.environment == "free" and any(s == 0 for s in self.selection):
+            raise ValueError("environment 'free' has nothing to push on: every selection entry must be 1")
         return self
 
     @property
@@ -223,7 +227,7 @@ def builtin_task(name: str) -> TaskConfig:
     if name == "wall":
         return TaskConfig(
             name="wall",
-            mode="contact",
+            environment="contact",
             selection=(1, 1, 0, 1, 1, 1),
             env_force=(0.0, 0.0, 10.0, 0.0, 0.0, 0.0),  # the wall pushes up 10 N: the box presses down 10 N
             path=WaypointPath(points=[(2.0, 0.08, 0.0), (6.0, -0.08, 0.0), (8.0, 0.0, 0.0)]),
@@ -235,7 +239,7 @@ def builtin_task(name: str) -> TaskConfig:
         # than the rigid grasp) with the arms damping their relative motion, and a squeeze above what
         # carrying the box needs at the distributor's friction margin
         return TaskConfig(
-            name="frictional", grasp="frictional", priority="switched", internal_force=30.0,
+            name="frictional", grasp="frictional", priority=Priority.SWITCHED, internal_force=30.0,
             path=RectanglePath(width=0.10, height=0.08),
             gains=Gains(internal_kp=0.0, internal_ki=50.0, relative_damping=1.0),
         )

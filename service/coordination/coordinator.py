@@ -1,6 +1,6 @@
 """The coordination service: one control cycle of the paper's two-robot coordination layer.
 
-Each cycle (DESIGN.md, step 3): movement and force synthesizers -> planner
+Each cycle (docs/architecture.md, One cycle, step 3): movement and force synthesizers -> planner
 reference -> F_e estimate -> HIC (eqs. 3-4, 8) -> internal-force PI -> load
 distributor (QP) -> movement decomposer -> one setpoint per arm. The
 supervisor picks the phase and watches the errors. The service knows no
@@ -20,9 +20,10 @@ from models.box import BoxSpec
 from models.cell import Cell
 from models.errors import ConfigError
 from models.so3 import inverse_transform
+from service.cooperation.states import Phase, TaskState
 from service.cooperation.supervisor import Supervisor, TaskClock
 from service.cooperation.task import TaskConfig, task_from_dict
-from service.coordination.cycle_graph import LOGGED_SLICES, CycleGraph
+from service.coordination.cycle_graph import LOGGED_SLICES, CycleGraph, scalar_inputs
 from service.coordination.distributor import FrictionSpec, LoadDistributor
 from service.coordination.force_estimation import make_estimator
 from service.coordination.hic import HybridImpedanceController
@@ -32,6 +33,7 @@ from service.coordination.synthesizers import synthesize_motion
 from service.stability import stable_cycle_ticks
 from service.wire.messages import ARM_SETPOINT_WIRE_SIZE, SETPOINT_WIRE_WRENCH, ArmSetpoint, ArmState, StatesOfBodies
 from solvers.backends import make_backend
+from solvers.priority import Priority
 
 _NO_HOLD = np.eye(4)
 """The hold pose the cycle graph is given while the task is not stopped (unused then)."""
@@ -40,7 +42,7 @@ INTERNAL_TOLERANCE = 1e-3
 """[N] internal residual of the distribution past which the limits are said to bind (anti-windup)."""
 
 BLEND_TIME = 0.05
-"""[s] over which a change of priority mode blends the commanded wrenches, so that they never jump."""
+"""[s] over which a change of priority blends the commanded wrenches, so that they never jump."""
 
 SLIP_ON, SLIP_OFF = 0.8, 0.6
 """Switched priority: shares of the friction pyramid's slope where a pad is near slip, and safe again."""
@@ -66,10 +68,12 @@ class CycleRecord(NamedTuple):
     logged: the cycle graph's LOGGED output, whose parts (object_twist, object_wrench: W F_C from the sensors,
     env_estimate, ref_position, ref_rotation, env_command, grasp_measured (n, 6)) are views made when read: a
     service process reads them only when it writes its log.
+    phase, priority: the cycle's Phase and Priority as plain strs, equal to the members (a member is an object
+    the garbage collector tracks: it would keep the tuple tracked).
     """
 
     phase: str
-    mode: str
+    priority: str
     object_pose: np.ndarray  # 4x4, synthesized from the arms' states
     wrench_command: np.ndarray  # F_o^d
     grasp_command: np.ndarray  # (n, 6) F_Ci^d
@@ -94,7 +98,7 @@ class CycleRecord(NamedTuple):
     def columns(self) -> dict:
         """The record as the run log's named columns (one row per cycle)."""
         return {
-            "phase": self.phase, "mode": self.mode, "ref_position": self.ref_position,
+            "phase": self.phase, "priority": self.priority, "ref_position": self.ref_position,
             "ref_rotation": self.ref_rotation, "measured_position": self.object_position,
             "measured_rotation": self.object_rotation, "measured_twist": self.object_twist,
             "measured_object_wrench": self.object_wrench, "grasp_command": self.grasp_command,
@@ -104,6 +108,11 @@ class CycleRecord(NamedTuple):
             "qp_status": self.qp_status, "qp_iterations": self.qp_iterations, "qp_time_us": self.qp_time_us,
             "fallback": self.fallback,
         }
+
+
+def _in_force(priority: Priority) -> Priority:
+    """The priority a task set to `priority` starts at: switched starts with the HIC first."""
+    return Priority.HIC_FIRST if priority == Priority.SWITCHED else priority
 
 
 class CoordinationService:
@@ -126,11 +135,11 @@ class CoordinationService:
         self.friction = friction
         self.planner: PathPlanner | None = None
         self.supervisor: Supervisor | None = None
-        self.mode = task.priority if task.priority != "switched" else "hic_first"
-        self._blend_from: str | None = None
+        self.priority = _in_force(task.priority)  # this cycle's (switched: hic_first or internal_first)
+        self._blend_from: Priority | None = None
         self._blend_start = 0.0
         self._hold_pose: np.ndarray | None = None
-        self.clock = TaskClock()
+        self.task_clock = TaskClock()
         self._elapsed = 0.0  # [s] task time as of the last cycle
         # a cycle after skipped ticks integrates over them, up to what the target impedance stays stable for
         self.max_cycle_ticks = stable_cycle_ticks(imp.mass, imp.damping, imp.stiffness, period)
@@ -144,7 +153,7 @@ class CoordinationService:
         self.graph = CycleGraph(self)
 
     @classmethod
-    def for_cell(cls, task: TaskConfig, cell: Cell, period: float) -> "CoordinationService":
+    def for_cell(cls, task: TaskConfig, cell: Cell, period: float) -> CoordinationService:
         """The service for `task` on `cell`: its grasp frames, the arms' capacities and, for pads, friction."""
         friction = None
         if task.grasp == "frictional":
@@ -165,29 +174,29 @@ class CoordinationService:
         self.hic.reset(pose)
         self.estimator.reset()
         self.internal.reset()
-        self.clock = TaskClock(running)
+        self.task_clock = TaskClock(running)
         self._started = running
 
     @property
-    def state(self) -> str:
+    def state(self) -> TaskState:
         """waiting (for start), running, paused, stopped (safe stop, holding), done; idle before start()."""
         if self.supervisor is None:
-            return "idle"
-        if self.supervisor.phase(self._elapsed) == "done":
-            return "done"
+            return TaskState.IDLE
+        if self.supervisor.phase(self._elapsed) == Phase.DONE:
+            return TaskState.DONE
         if self.supervisor.stop_reason is not None:
-            return "stopped"
-        if not self.clock.running:
-            return "paused" if self._started else "waiting"
-        return "running"
+            return TaskState.STOPPED
+        if not self.task_clock.running:
+            return TaskState.PAUSED if self._started else TaskState.WAITING
+        return TaskState.RUNNING
 
-    def command(self, name: str) -> str:
+    def command(self, name: str) -> TaskState:
         """An operator's command between cycles: start, pause, resume or stop; the new state.
 
         ConfigError when the command does not apply to the current state (nothing changes then).
         """
-        allowed = {"start": ("waiting",), "pause": ("running",), "resume": ("paused",),
-                   "stop": ("waiting", "running", "paused")}
+        allowed = {"start": (TaskState.WAITING,), "pause": (TaskState.RUNNING,), "resume": (TaskState.PAUSED,),
+                   "stop": (TaskState.WAITING, TaskState.RUNNING, TaskState.PAUSED)}
         if name not in allowed:
             raise ConfigError(f"command must be one of {', '.join(allowed)}, got {name!r}")
         state = self.state
@@ -195,9 +204,9 @@ class CoordinationService:
             raise ConfigError(f"cannot {name}: the task is {state} ({name} applies when {' or '.join(allowed[name])})")
         if name == "stop":
             self.supervisor.stop(self._elapsed, "operator stop")
-            self.clock.set_running(True)  # the stopped task's final hold runs on the task clock
+            self.task_clock.set_running(True)  # the stopped task's final hold runs on the task clock
         else:
-            self.clock.set_running(name != "pause")
+            self.task_clock.set_running(name != "pause")
             self._started = True
         return self.state
 
@@ -240,17 +249,17 @@ class CoordinationService:
         if self.supervisor is not None:
             self.supervisor.task = task
         if task.priority != old_priority:
-            new_mode = task.priority if task.priority != "switched" else "hic_first"
-            if new_mode != self.mode:
-                self._blend_from, self._blend_start, self.mode = self.mode, self.clock.real_time, new_mode
+            new = _in_force(task.priority)
+            if new != self.priority:
+                self._blend_from, self._blend_start, self.priority = self.priority, self.task_clock.real_time, new
         return self.settings()
 
     @property
     def done(self) -> bool:
-        return self.supervisor is not None and self.supervisor.phase(self._elapsed) == "done"
+        return self.supervisor is not None and self.supervisor.phase(self._elapsed) == Phase.DONE
 
-    def _choose_mode(self, states: Sequence[ArmState], squeeze_desired: float, elapsed: float) -> str:
-        """The priority mode this cycle; for 'switched' the supervisor's choice from the grasp state.
+    def _choose_priority(self, states: Sequence[ArmState], squeeze_desired: float, elapsed: float) -> Priority:
+        """The priority this cycle; for switched the supervisor's choice from the grasp state.
 
         A frictional grasp near slip (a pad's tangential/normal force past SLIP_ON of the friction
         pyramid's slope) puts the internal force first, so that the motion yields and the grip keeps
@@ -258,9 +267,9 @@ class CoordinationService:
         first again below SLIP_OFF. With the HIC first the friction limits still take whatever squeeze
         carrying the box needs.
         """
-        if self.task.priority != "switched":
+        if self.task.priority != Priority.SWITCHED:
             return self.task.priority
-        wanted = self.mode
+        wanted = self.priority
         if self.friction is not None:
             slope = self.friction.mu / np.sqrt(2.0)
             worst, needed = 0.0, 0.0
@@ -273,12 +282,12 @@ class CoordinationService:
                     worst = max(worst, tangential / (slope * normal))
                 needed = max(needed, tangential / slope)
             if worst > SLIP_ON and squeeze_desired >= needed:
-                wanted = "internal_first"
+                wanted = Priority.INTERNAL_FIRST
             elif worst < SLIP_OFF or squeeze_desired < needed:
-                wanted = "hic_first"
-        if wanted != self.mode:
-            self._blend_from, self._blend_start, self.mode = self.mode, self.clock.real_time, wanted
-        return self.mode
+                wanted = Priority.HIC_FIRST
+        if wanted != self.priority:
+            self._blend_from, self._blend_start, self.priority = self.priority, self.task_clock.real_time, wanted
+        return self.priority
 
     def cycle(self, states: list[ArmState], ticks: int = 1) -> tuple[list[ArmSetpoint], CycleRecord]:
         """One control cycle (`cycle_bodies`): the arms' setpoints, each carrying its message body."""
@@ -305,7 +314,7 @@ class CoordinationService:
         the internal-force PI one period per cycle
         (service.coordination.cycle_graph.SCALAR_INPUTS says why). The arithmetic is one
         evaluation of the fused cycle graph (service.coordination.cycle_graph); what stays here is the task's logic: phase,
-        reference, priority mode, the QP when the fast path does not hold, and the blend between modes.
+        reference, priority, the QP when the fast path does not hold, and the blend between priorities.
         bodies: the arms' ARM_STATE bodies; states: the same as ArmStates, read only off the fast path.
         Returns the setpoints' message bodies (n x 25), their motion (n x 28: pose row by row, twist,
         acceleration), their grasp wrenches (n x 6) and the record.
@@ -320,23 +329,26 @@ class CoordinationService:
                 raise ValueError(f"ticks must be a whole number of periods >= 1, got {ticks!r}")
             ticks = min(sampled, self.max_cycle_ticks)
             self.lost_ticks += sampled - ticks
-            self.clock.advance((ticks - 1) * self.period)  # the ticks skipped since the last cycle
-        elapsed = self.clock.time
+            self.task_clock.advance((ticks - 1) * self.period)  # the ticks skipped since the last cycle
+        elapsed = self.task_clock.time
         self._elapsed = elapsed
         sup = self.supervisor
         phase = sup.phase(elapsed)
         ramp = sup.ramp(elapsed)
-        if phase == "stopped" and self._hold_pose is None:
+        stopped = phase == Phase.STOPPED
+        if stopped and self._hold_pose is None:
             self._hold_pose = synthesize_motion([s.pose for s in states], self.box_T_grasps, [s.twist for s in states],
                                                 self._grasp_T_boxes)[0]
-        rate, rate_dot = self.clock.rate() if phase == "move" else (1.0, 0.0)
+        rate, rate_dot = self.task_clock.rate() if phase == Phase.MOVE else (1.0, 0.0)
         squeeze_desired = ramp * self.task.internal_force
         last = self.distributor.last_result
         limited = last is not None and last.internal_residual > INTERNAL_TOLERANCE
         gains = self.task.gains
-        scalars = [sup.path_time(elapsed), rate, rate_dot, ramp, float(phase == "stopped"), squeeze_desired,
-                   float(limited), self.internal.kp, self.internal.ki, gains.relative_damping,
-                   ticks * self.period, sampled * self.period]  # SCALAR_INPUTS
+        scalars = scalar_inputs(path_time=sup.path_time(elapsed), rate=rate, rate_dot=rate_dot, ramp=ramp,
+                                stopped=float(stopped), squeeze_desired=squeeze_desired, hold_integral=float(limited),
+                                internal_kp=self.internal.kp, internal_ki=self.internal.ki,
+                                relative_damping=gains.relative_damping, dt=ticks * self.period,
+                                sample_dt=sampled * self.period)
         out = self.graph.evaluate(bodies, scalars, self._hold_pose if self._hold_pose is not None else _NO_HOLD,
                                   self.planner.origin, self.planner.rotation, self.hic.pose_s, self.hic.twist_s,
                                   self.estimator.state, self.internal.integral)
@@ -349,12 +361,12 @@ class CoordinationService:
         fast = (out.x, fits >= 1.0, r_hic, r_int)
         motion = out.setpoints.reshape(self.n, 28)
 
-        mode = self._choose_mode(states, squeeze_desired, elapsed)
+        priority = self._choose_priority(states, squeeze_desired, elapsed)
         weights = (self.task.weight_hic, self.task.weight_internal)
         wrenches, result, fallback = self.distributor.distribute(states, pose[:3, 3], hic_wrench, internal_target,
-                                                                 mode, weights, fast=fast)
+                                                                 priority, weights, fast=fast)
         if self._blend_from is not None:
-            alpha = (self.clock.real_time - self._blend_start) / BLEND_TIME
+            alpha = (self.task_clock.real_time - self._blend_start) / BLEND_TIME
             if alpha >= 1.0:
                 self._blend_from = None
             else:
@@ -370,8 +382,8 @@ class CoordinationService:
         self.last_errors = (pos_err, rot_err, internal_err)
         sup.watch(elapsed, pos_err, rot_err, internal_err)
         record = CycleRecord(  # positional, in the fields' order: the cheapest call
-            phase, mode, pose, hic_wrench, wrenches, out.logged, squeeze_desired, squeeze_measured,
+            str(phase), str(priority), pose, hic_wrench, wrenches, out.logged, squeeze_desired, squeeze_measured,
             result.status if result is not None else "error", result.iterations if result is not None else 0,
             result.solve_time_us if result is not None else 0.0, fallback)
-        self.clock.advance(self.period)
+        self.task_clock.advance(self.period)
         return setpoint_bodies, motion, wrenches, record

@@ -20,7 +20,12 @@ import casadi as ca
 import numpy as np
 
 from models.so3 import cross as cross_np
+from service.codegen.layout import Layout
 from service.codegen.symbolic import Compiled, cross, inverse_pose, pose_sx, rows_flat
+
+MOTION = Layout((("pose", 16), ("twist", 6), ("acceleration", 6)), "arm motion")
+"""One arm's motion setpoint as the graphs give it: the grasp frame's pose row by row, twist [m/s; rad/s] and
+acceleration [m/s^2; rad/s^2]."""
 
 
 def rigid_twist(twist: np.ndarray, center: np.ndarray, point: np.ndarray) -> np.ndarray:
@@ -61,11 +66,12 @@ def decompose_sx(object_pose_s, object_twist_s, object_acc_s, object_pose, objec
 def _decompose(n: int) -> Compiled:
     sym = ca.SX.sym
     pose_s, twist_s, acc_s, pose, twist = sym("pose_s", 16), sym("twist_s", 6), sym("acc_s", 6), sym("pose", 16), sym("twist", 6)
-    grasps, grasp_twists, damping = sym("grasp_poses", 16 * n), sym("grasp_twists", 6 * n), sym("relative_damping")
+    poses, twists = Layout.repeat("grasp_poses", 16, n), Layout.repeat("grasp_twists", 6, n)
+    grasps, grasp_twists = sym("grasp_poses", poses.size), sym("grasp_twists", twists.size)
+    damping = sym("relative_damping")
     arms = decompose_sx(pose_sx(pose_s), twist_s, acc_s, pose_sx(pose), twist,
-                        [pose_sx(grasps[16 * i : 16 * i + 16]) for i in range(n)],
-                        [grasp_twists[6 * i : 6 * i + 6] for i in range(n)], damping)
-    outs = [ca.vertcat(*[ca.vertcat(rows_flat(p), t, a) for p, t, a in arms])]
+                        [pose_sx(g) for g in poses.cut(grasps)], list(twists.cut(grasp_twists)), damping)
+    outs = [ca.vertcat(*[MOTION.vertcat(rows_flat(p), t, a) for p, t, a in arms])]
     return Compiled(ca.Function("decompose", [pose_s, twist_s, acc_s, pose, twist, grasps, grasp_twists, damping], outs))
 
 
@@ -77,5 +83,5 @@ def decompose(object_pose_s: np.ndarray, object_twist_s: np.ndarray, object_acc_
     (flat,) = _decompose(n)(object_pose_s, object_twist_s, object_acc_s, object_pose, object_twist,
                             np.concatenate([np.ravel(g) for g in grasp_poses]), np.concatenate(grasp_twists),
                             np.array([relative_damping]))
-    arms = flat.reshape(n, 28)
-    return [(a[:16].reshape(4, 4), a[16:22].copy(), a[22:28].copy()) for a in arms]
+    return [(pose.reshape(4, 4), twist.copy(), acc.copy())
+            for pose, twist, acc in map(MOTION.cut, flat.reshape(n, MOTION.size))]

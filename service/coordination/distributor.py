@@ -34,6 +34,7 @@ from solvers.distribution import (
     solve_distribution,
 )
 from solvers.errors import SolverError
+from solvers.priority import Priority
 
 _IDENTITY6 = np.eye(6)
 _Z, _Y = np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])
@@ -158,12 +159,12 @@ class LoadDistributor:
         return np.array(rows), np.array(lo), np.array(hi)
 
     def distribute(self, states: list[ArmState], center: np.ndarray, wrench_target: np.ndarray,
-                   internal_target: np.ndarray, mode: str, weights: tuple[float, float] = (1.0, 1.0),
+                   internal_target: np.ndarray, priority: Priority, weights: tuple[float, float] = (1.0, 1.0),
                    secondary: bool = False, fast: tuple | None = None
                    ) -> tuple[np.ndarray, DistributionResult | None, bool]:
         """Grasp wrenches (n x 6) for this cycle, the result behind them, and whether a fallback was used.
 
-        secondary: a second answer in the same cycle (the old mode while priorities blend): it neither
+        secondary: a second answer in the same cycle (the old priority while priorities blend): it neither
         counts nor becomes the last good answer. fast: the fast path's (x, fits, hic residual, internal
         residual) for these very arguments, when the caller's fused cycle has evaluated it already.
         """
@@ -182,7 +183,7 @@ class LoadDistributor:
         if result is None:
             points = np.array([s.pose[:3, 3] for s in states])
             W, a_int = grasp_matrix(points, center), self.internal_rows(points)
-            data = self._data(points, states, W, a_int, wrench_target, internal_target, mode, weights)
+            data = self._data(points, states, W, a_int, wrench_target, internal_target, priority, weights)
             try:
                 result = solve_distribution(data, self.backend, allow_fast_path=self.allow_fast_path)
             except SolverError:
@@ -209,20 +210,21 @@ class LoadDistributor:
         return x.reshape(self.n, 6), result, True
 
     def problem(self, states: list[ArmState], center: np.ndarray, wrench_target: np.ndarray,
-                internal_target: np.ndarray, mode: str, weights: tuple[float, float] = (1.0, 1.0)) -> DistributionData:
+                internal_target: np.ndarray, priority: Priority, weights: tuple[float, float] = (1.0, 1.0)
+                ) -> DistributionData:
         """The whole QP data of one cycle (what `distribute` solves when the fast path does not hold)."""
         points = np.array([s.pose[:3, 3] for s in states])
         return self._data(points, states, grasp_matrix(points, center), self.internal_rows(points), wrench_target,
-                          internal_target, mode, weights)
+                          internal_target, priority, weights)
 
     def _data(self, points: np.ndarray, states: list[ArmState], W: np.ndarray, a_int: np.ndarray,
-              wrench_target: np.ndarray, internal_target: np.ndarray, mode: str,
+              wrench_target: np.ndarray, internal_target: np.ndarray, priority: Priority,
               weights: tuple[float, float]) -> DistributionData:
         c, lo, hi = self.limits(states)
         return DistributionData(
             W=W, wrench_target=wrench_target,
             A_int=a_int, internal_target=internal_target, A_free=self.free_rows(points),
-            Q=self.Q, C=c, l=lo, u=hi, mode=mode, weight_hic=weights[0], weight_internal=weights[1],
+            Q=self.Q, C=c, l=lo, u=hi, priority=priority, weight_hic=weights[0], weight_internal=weights[1],
         )
 
     def _good(self, x: np.ndarray) -> np.ndarray:

@@ -7,23 +7,25 @@ joint-torque limit with the fast path's margin, and gives both objectives' resid
 CasADi's buffer interface it is one C call: the same arithmetic as two dozen numpy calls on 6-vectors
 costs several times as much (docs/performance.md).
 
-The packed input, per cycle: the object's centre [m] (3), F_o^d [N; N m] (6), the internal target t (4
-per pair), then arm by arm its state as one vector (ArmState.vector(): the grasp point p_i [m] is in its
-pose, the torque map J_i^T column by column, torque_low and torque_high [N m]; its twist and wrench go
+The packed input (`input_layout`), per cycle: the object's centre [m] (3), F_o^d [N; N m] (6), the internal
+target t (4 per pair), then arm by arm its state as one vector (ArmState.vector(): the grasp point p_i [m] is
+in its pose, the torque map J_i^T column by column, torque_low and torque_high [N m]; its twist and wrench go
 unused), then the diagonal of Q (6N) and the capacity box (6N) [N, N m], which stay bound from one call
 to the next.
-The output is one vector: x (6N), ok, |W x - F_o^d|, |A_int x - t|.
+The output is one vector (`output_layout`): x (6N), ok, |W x - F_o^d|, |A_int x - t|.
 """
 
 from __future__ import annotations
 
+import operator
 from functools import lru_cache
 
 import casadi as ca
 import numpy as np
 
-from service.codegen.symbolic import Compiled, native, skew
-from service.wire.messages import ARM_STATE_SIZE, ArmState
+from service.codegen.layout import Layout
+from service.codegen.symbolic import Compiled, native, pose_sx, skew
+from service.wire.messages import ARM_STATE, ArmState
 
 
 def spd_solve(a: ca.SX, b: ca.SX) -> ca.SX:
@@ -94,32 +96,43 @@ def fast_distribution_sx(points: list, center, wrench_target, internal_target, t
 
 
 def fast_distribution_function(n: int, margin: float) -> ca.Function:
-    """fast_distribution_sx of one packed input vector (the module's layout), Q and the capacities last: the
+    """fast_distribution_sx of one packed input vector (`input_layout`), Q and the capacities last: the
     function depends on N alone, so one compiled copy serves every distributor of N arms."""
-    layout = _layout(n)
-    head = sum(size for _, size in layout)
-    packed = ca.SX.sym("packed", head + 12 * n)
-    parts, at = {}, 0
-    for name, size in layout:
-        parts[name], at = packed[at : at + size], at + size
-    center, wrench_target, internal_target = parts["center"], parts["wrench_target"], parts["internal_target"]
+    packed, parts = input_layout(n).sym("packed")
     points, torque_maps, low, high = [], [], [], []
     for k in range(n):
-        arm = parts[f"states[{k}]"]
-        points.append(arm[[3, 7, 11]])  # the pose's last column, row by row
-        torque_maps.append(ca.reshape(arm[28:64], 6, 6))  # it arrives column by column
-        low.append(arm[64:70])
-        high.append(arm[70:76])
-    q_diag, capacity = packed[head : head + 6 * n], packed[head + 6 * n :]
-    outs = fast_distribution_sx(points, center, wrench_target, internal_target, torque_maps, low, high, q_diag,
-                                capacity, margin)
-    return ca.Function("fast_distribution", [packed], [ca.vertcat(*outs)])
+        arm = ARM_STATE.split(parts[f"states[{k}]"])
+        points.append(pose_sx(arm["pose"])[:3, 3])
+        torque_maps.append(ca.reshape(arm["torque_map"], 6, 6))  # it arrives column by column
+        low.append(arm["torque_low"])
+        high.append(arm["torque_high"])
+    outs = fast_distribution_sx(points, parts["center"], parts["wrench_target"], parts["internal_target"],
+                                torque_maps, low, high, parts["q_diag"], parts["capacity"], margin)
+    return ca.Function("fast_distribution", [packed], [output_layout(n).vertcat(*outs)])
 
 
-def _layout(n: int) -> list[tuple[str, int]]:
-    """The packed input's parts ahead of Q and the capacities, in order: (name, how many numbers)."""
-    return [("center", 3), ("wrench_target", 6), ("internal_target", 4 * (n - 1))] + [
-        (f"states[{k}]", ARM_STATE_SIZE) for k in range(n)]
+def _cycle_layout(n: int) -> Layout:
+    """The packed input's parts the caller fills each cycle, ahead of Q and the capacities."""
+    return Layout((("center", 3), ("wrench_target", 6), ("internal_target", 4 * (n - 1)),
+                   *((f"states[{k}]", ARM_STATE) for k in range(n))), f"fast distribution input for {n} arms")
+
+
+def _constants_layout(n: int) -> Layout:
+    """The packed input's last parts, bound once: the diagonal of Q and the capacity box [N, N m]."""
+    return Layout((("q_diag", 6 * n), ("capacity", 6 * n)), f"fast distribution constants for {n} arms")
+
+
+def input_layout(n: int) -> Layout:
+    """The packed input for N arms: the object's centre [m], F_o^d [N; N m], the internal target t (4 per
+    pair), each arm's ArmState.vector(), then the diagonal of Q and the capacity box [N, N m] (6N each)."""
+    return _cycle_layout(n) + _constants_layout(n)
+
+
+def output_layout(n: int) -> Layout:
+    """The output for N arms: the grasp wrenches x (6N), ok (1: finite and within every limit), and the
+    residuals |W x - F_o^d|, |A_int x - t| [N, N m]."""
+    return Layout((("x", 6 * n), ("ok", 1), ("hic_residual", 1), ("internal_residual", 1)),
+                  f"fast distribution output for {n} arms")
 
 
 @lru_cache(maxsize=16)
@@ -134,15 +147,16 @@ class FastDistribution:
     def __init__(self, n: int, q_diag: np.ndarray, capacity: np.ndarray, margin: float):
         self.n = n
         self.function = _function(n, float(margin))
-        self._compiled = Compiled(self.function, tail=np.concatenate([np.asarray(q_diag, dtype=float),
-                                                                      np.asarray(capacity, dtype=float)]))
-        self._x_size = 6 * n
+        self._compiled = Compiled(self.function, tail=_constants_layout(n).concatenate(q_diag, capacity))
         self._run, self._out = self._compiled.run, self._compiled.outputs[0]
         # the parts are copied into the bound input through a memoryview of it: a slice assignment is a
         # memcpy (0.25 us a part, measured), where np.concatenate(out=) costs 2 us whatever the parts
         self._input = memoryview(self._compiled.head)
-        ends = np.cumsum([size for _, size in _layout(n)]).tolist()
-        self._slots = [slice(a, b) for a, b in zip([0, *ends[:-1]], ends)]
+        cycle, out = _cycle_layout(n), output_layout(n)
+        self._target_slots = tuple(cycle[name] for name in ("center", "wrench_target", "internal_target"))
+        self._state_slots = [cycle[f"states[{k}]"] for k in range(n)]
+        self._x = out["x"]
+        self._scalars = operator.itemgetter(*(out.offset(name) for name in ("ok", "hic_residual", "internal_residual")))
 
     def __call__(self, states: list[ArmState], center: np.ndarray, wrench_target: np.ndarray,
                  internal_target: np.ndarray) -> tuple[np.ndarray, bool, float, float]:
@@ -152,10 +166,10 @@ class FastDistribution:
         first input of the wrong size."""
         if len(states) != self.n:
             raise ValueError(f"fast distribution for {self.n} arms: got {len(states)} states")
-        put, slots = self._input, self._slots
+        put, (at_center, at_wrench, at_internal) = self._input, self._target_slots
         try:
-            put[slots[0]], put[slots[1]], put[slots[2]] = center, wrench_target, internal_target
-            for slot, state in zip(slots[3:], states):
+            put[at_center], put[at_wrench], put[at_internal] = center, wrench_target, internal_target
+            for slot, state in zip(self._state_slots, states):
                 put[slot] = state.vector()
         except (ValueError, TypeError):  # another dtype, a list, or a wrong size: numpy's way, or the error
             parts = [center, wrench_target, internal_target, *[s.vector() for s in states]]
@@ -164,14 +178,14 @@ class FastDistribution:
             except ValueError as err:
                 raise ValueError(f"fast distribution for {self.n} arms: {_misfit(self.n, parts)}") from err
         self._run()
-        out, n6 = self._out, self._x_size
-        values = out.tolist()  # the three scalars in one conversion; x copied out of the reused buffer
-        return out[:n6].copy(), values[n6] >= 1.0, values[n6 + 1], values[n6 + 2]
+        out = self._out
+        ok, r_hic, r_int = self._scalars(out.tolist())  # the three in one conversion; x copied out of the buffer
+        return out[self._x].copy(), ok >= 1.0, r_hic, r_int
 
 
 def _misfit(n: int, parts: list) -> str:
     """Which input has the wrong number of numbers (for the error message)."""
-    for (name, size), value in zip(_layout(n), parts):
+    for (name, size), value in zip(_cycle_layout(n), parts):
         shape = np.shape(value)
         if shape != (size,):
             return f"{name} must be {size} numbers, got shape {shape}"

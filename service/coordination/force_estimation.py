@@ -21,7 +21,18 @@ import casadi as ca
 import numpy as np
 
 from models.arms import GRAVITY
+from service.codegen.layout import Layout
 from service.codegen.symbolic import Compiled, cross, rotation_sx
+
+EQ5_STATE = Layout((("twist", 6), ("seen", 1)), "eq5 state")
+"""Eq. (5)'s state: the previous twist [m/s; rad/s], samples seen (0 or 1)."""
+EQ6_STATE = Layout((("pose6", 6), ("pose6_before", 6), ("seen", 1), ("before_dt", 1)), "eq6 state")
+"""Eq. (6)'s state: the previous pose6 [m, rad], the one before, samples seen (0 to 2), the time between those
+two [s]."""
+FILTER_STATE = Layout((("y", 6), ("dy", 6), ("started", 1)), "filter state")
+"""The low-pass filter's state: its output y [N; N m], its rate, started (0 or 1)."""
+OBSERVER_STATE = Layout((("p0", 6), ("started", 1), ("integral", 6), ("r", 6)), "observer state")
+"""The momentum observer's state: the first momentum p(0), started (0 or 1), the integral, the last estimate r."""
 
 
 def object_bias(mass: float, inertia_world: np.ndarray, angular_velocity: np.ndarray) -> np.ndarray:
@@ -122,23 +133,28 @@ class FiniteDifference(GraphEstimator):
     (a service that skipped ticks). The acceleration is zero until enough samples.
     """
 
-    filter_state = 0  # numbers of state a subclass keeps after the differences'
+    filter_state: Layout | None = None  # the state a subclass keeps after the differences'
 
     def __init__(self, period: float, mass: float, inertia_body: np.ndarray, variant: str = "eq5"):
         if variant not in ("eq5", "eq6"):
             raise ValueError(f"variant must be 'eq5' or 'eq6', got {variant!r}")
         self.variant = variant
-        self.state_size = (7 if variant == "eq5" else 14) + self.filter_state
+        self.differences = EQ5_STATE if variant == "eq5" else EQ6_STATE
+        self.state_layout = (self.differences if self.filter_state is None
+                             else Layout((("differences", self.differences),)) + self.filter_state)
+        self.state_size = self.state_layout.size
         super().__init__(period, mass, inertia_body)
 
     def acceleration_sx(self, state, pose6, twist, dt) -> tuple:
+        s = self.differences.split(state)
         if self.variant == "eq5":
-            acc = ca.if_else(state[6] >= 1, (twist - state[:6]) / dt, ca.SX.zeros(6))
-            return acc, ca.vertcat(twist, 1.0)
-        before = state[13]
-        second = 2.0 * ((pose6 - state[:6]) / dt - (state[:6] - state[6:12]) / before) / (dt + before)
-        acc = ca.if_else(state[12] >= 2, second, ca.SX.zeros(6))
-        return acc, ca.vertcat(pose6, state[:6], ca.fmin(state[12] + 1.0, 2.0), dt)
+            acc = ca.if_else(s["seen"] >= 1, (twist - s["twist"]) / dt, ca.SX.zeros(6))
+            return acc, EQ5_STATE.vertcat(twist=twist, seen=1.0)
+        before = s["before_dt"]
+        second = 2.0 * ((pose6 - s["pose6"]) / dt - (s["pose6"] - s["pose6_before"]) / before) / (dt + before)
+        acc = ca.if_else(s["seen"] >= 2, second, ca.SX.zeros(6))
+        return acc, EQ6_STATE.vertcat(pose6=pose6, pose6_before=s["pose6"], seen=ca.fmin(s["seen"] + 1.0, 2.0),
+                                      before_dt=dt)
 
     def step_sx(self, state, pose6, twist, rotation, object_wrench, dt):
         inertia = world_inertia_sx(rotation, self.inertia_body)
@@ -154,21 +170,23 @@ class FilteredFiniteDifference(FiniteDifference):
     estimate starts the filter.
     """
 
-    filter_state = 13
+    filter_state = FILTER_STATE
 
     def __init__(self, period: float, mass: float, inertia_body: np.ndarray, cutoff: float = 60.0):
         self.cutoff = cutoff
         FiniteDifference.__init__(self, period, mass, inertia_body, "eq5")
 
     def step_sx(self, state, pose6, twist, rotation, object_wrench, dt):
-        raw, fd_state = FiniteDifference.step_sx(self, state[:7], pose6, twist, rotation, object_wrench, dt)
-        y, dy, started = state[7:13], state[13:19], state[19]
+        s = self.state_layout.split(state)
+        raw, fd_state = FiniteDifference.step_sx(self, s["differences"], pose6, twist, rotation, object_wrench, dt)
+        y, dy, started = s["y"], s["dy"], s["started"]
         w = self.cutoff
         # semi-implicit Euler of y'' = w^2 (u - y) - 2 w y'
         dy_next = dy + dt * (w * w * (raw - y) - 2.0 * w * dy)
         y_next = y + dt * dy_next
         out = ca.if_else(started >= 1, y_next, raw)
-        return out, ca.vertcat(fd_state, out, ca.if_else(started >= 1, dy_next, dy), 1.0)
+        return out, self.state_layout.vertcat(differences=fd_state, y=out, dy=ca.if_else(started >= 1, dy_next, dy),
+                                              started=1.0)
 
 
 class MomentumObserver(GraphEstimator):
@@ -177,7 +195,8 @@ class MomentumObserver(GraphEstimator):
     State: the first momentum p(0) (6), started (0 or 1), the integral (6), the last estimate r (6).
     """
 
-    state_size = 19
+    state_layout = OBSERVER_STATE
+    state_size = OBSERVER_STATE.size
 
     def __init__(self, period: float, mass: float, inertia_body: np.ndarray, gain: float = 50.0):
         self.gain = gain
@@ -185,12 +204,13 @@ class MomentumObserver(GraphEstimator):
 
     def step_sx(self, state, pose6, twist, rotation, object_wrench, dt):
         p = momentum_sx(self.mass, world_inertia_sx(rotation, self.inertia_body), twist)
-        p0 = ca.if_else(state[6] >= 1, state[:6], p)
+        s = OBSERVER_STATE.split(state)
+        p0 = ca.if_else(s["started"] >= 1, s["p0"], p)
         weight = ca.DM([0.0, 0.0, self.mass * GRAVITY, 0.0, 0.0, 0.0])
         # d/dt [m v; I w] = W F_C + F_e + [m g; 0]: the gyroscopic term of C_o is part of d(I w)/dt
-        integral = state[7:13] + dt * (object_wrench - weight + state[13:19])
+        integral = s["integral"] + dt * (object_wrench - weight + s["r"])
         r = self.gain * (p - p0 - integral)
-        return r, ca.vertcat(p0, 1.0, integral, r)
+        return r, OBSERVER_STATE.vertcat(p0=p0, started=1.0, integral=integral, r=r)
 
 
 def make_estimator(kind: str, period: float, mass: float, inertia_body: np.ndarray):

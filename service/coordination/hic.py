@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from service.codegen.layout import Layout
 from service.codegen.symbolic import Compiled, make_pose, pose_sx, rotation_sx, rows_flat, so3_exp, so3_log
 from service.coordination.force_estimation import momentum_sx, object_bias_sx, world_inertia_sx
 from service.coordination.planner import Reference
@@ -56,15 +57,15 @@ def expected_acceleration(S, mass, damping, stiffness, ref_acc, ref_twist, pose_
     return s * ref_acc + drive / mass
 
 
-REFERENCE_SIZE = 3 + 3 + 3 + 9 + 3 + 3 + 6
-"""A Reference as the graphs take it: position, velocity, acceleration, rotation (row by row), angular
-velocity and acceleration, the commanded environment force F_d."""
+REFERENCE = Layout((("position", 3), ("velocity", 3), ("acceleration", 3), ("rotation", 9), ("angular_velocity", 3),
+                    ("angular_acceleration", 3), ("env_force", 6)), "reference")
+"""A Reference as the graphs take it, its fields' names and units: position [m], velocity, acceleration,
+rotation (row by row), angular velocity [rad/s] and acceleration, the commanded environment force F_d [N; N m]."""
 
 
 def reference_flat(ref: Reference) -> np.ndarray:
-    """A Reference's numbers in the graphs' order (REFERENCE_SIZE)."""
-    return np.concatenate([ref.position, ref.velocity, ref.acceleration, ref.rotation.ravel(), ref.angular_velocity,
-                           ref.angular_acceleration, ref.env_force])
+    """A Reference's numbers in the graphs' order (REFERENCE)."""
+    return REFERENCE.concatenate(**{name: getattr(ref, name) for name in REFERENCE.names})
 
 
 class HybridImpedanceController:
@@ -83,8 +84,8 @@ class HybridImpedanceController:
         self.twist_s = np.zeros(6)
         self.last_error = np.zeros(6)  # r_o^d - r_o of the last update [m, rad]
         sym = ca.SX.sym
-        ref, pose, twist, env = sym("reference", REFERENCE_SIZE), sym("pose", 16), sym("twist", 6), sym("env_estimate", 6)
-        pose_s, twist_s = sym("pose_s", 16), sym("twist_s", 6)
+        ref, pose, twist = sym("reference", REFERENCE.size), sym("pose", 16), sym("twist", 6)
+        env, pose_s, twist_s = sym("env_estimate", 6), sym("pose_s", 16), sym("twist_s", 6)
         outs = self.step_sx(ref, pose_sx(pose), twist, env, pose_sx(pose_s), twist_s)
         self._step = Compiled(ca.Function("hic", [ref, pose, twist, env, pose_s, twist_s],
                                           [rows_flat(outs[0]), *outs[1:]]))
@@ -97,20 +98,22 @@ class HybridImpedanceController:
     def step_sx(self, ref, pose, twist, env_estimate, pose_s, twist_s, dt=None) -> tuple:
         """One cycle as a graph: (pose_s' 4x4, twist_s', acceleration, F_o^d, r_o^d - r_o).
 
-        ref: REFERENCE_SIZE numbers; pose, pose_s: 4x4; twist, twist_s, env_estimate: 6; dt [s]: the time
+        ref: REFERENCE's numbers; pose, pose_s: 4x4; twist, twist_s, env_estimate: 6; dt [s]: the time
         this cycle integrates over (None: one period; more when the service skipped ticks).
         """
-        rotation = pose[:3, :3]
-        error = ca.vertcat(ref[0:3] - pose[:3, 3], so3_log(rotation_sx(ref[9:18]) @ rotation.T))
-        ref_twist = ca.vertcat(ref[3:6], ref[18:21])
-        ref_acc = ca.vertcat(ref[6:9], ref[21:24])
+        rotation, r = pose[:3, :3], REFERENCE.split(ref)
+        error = ca.vertcat(r["position"] - pose[:3, 3], so3_log(rotation_sx(r["rotation"]) @ rotation.T))
+        ref_twist = ca.vertcat(r["velocity"], r["angular_velocity"])
+        ref_acc = ca.vertcat(r["acceleration"], r["angular_acceleration"])
         acc = expected_acceleration(ca.DM(np.diagonal(self.S)), ca.DM(self.m_d), ca.DM(self.b_d), ca.DM(self.k_d),
-                                    ref_acc, ref_twist, error, twist, ref[24:30], env_estimate)  # eq. (4)
+                                    ref_acc, ref_twist, error, twist, r["env_force"], env_estimate)  # eq. (4)
         dt = self.period if dt is None else dt
         new_twist = twist_s + dt * acc  # eq. (3), integrated once ...
-        new_pose = make_pose(so3_exp(dt * new_twist[3:]) @ pose_s[:3, :3], pose_s[:3, 3] + dt * new_twist[:3])  # ... twice
+        new_pose = make_pose(so3_exp(dt * new_twist[3:]) @ pose_s[:3, :3],
+                             pose_s[:3, 3] + dt * new_twist[:3])  # ... twice
         inertia = world_inertia_sx(rotation, self.inertia_body)
-        wrench = momentum_sx(self.mass, inertia, acc) + object_bias_sx(self.mass, inertia, twist[3:]) - env_estimate  # (8)
+        wrench = (momentum_sx(self.mass, inertia, acc) + object_bias_sx(self.mass, inertia, twist[3:])
+                  - env_estimate)  # eq. (8)
         return new_pose, new_twist, acc, wrench, error
 
     def update(self, ref: Reference, pose: np.ndarray, twist: np.ndarray, env_estimate: np.ndarray) -> HICOutput:

@@ -21,7 +21,9 @@ import numpy as np
 
 from models.cell import Cell, CellConfig
 from models.errors import ConfigError
-from service.cooperation.task import REALTIME_INTERNAL_KI, TaskConfig, task_for_mode
+from service.cooperation.clock import Clock
+from service.cooperation.states import Phase
+from service.cooperation.task import REALTIME_INTERNAL_KI, TaskConfig, task_for_clock
 from service.coordination.coordinator import CoordinationService, CycleRecord
 from service.network.transport import (
     WHO,
@@ -43,7 +45,7 @@ from service.network.transport import (
 )
 from service.recording.run_log import RunLog
 from service.wire.messages import ArmState, prepare_wire_codecs
-from service.wire.protocol import CellMode, Decoder, Kind, encode, encode_body, key, query_key
+from service.wire.protocol import Decoder, Kind, encode, encode_body, key, query_key
 
 STATUS_EVERY = 50
 """Cycles between two status messages (and at every phase change)."""
@@ -72,7 +74,10 @@ class ServeConfig:
     record: Path | None = None
     period: float = 0.001
     owner_timeout: float = 1.0  # [s] at most, to learn whether the cell already has a service (check_owner)
-    mode: CellMode = "lockstep"  # pipelined, realtime: the gain for late setpoints (task_for_mode)
+    clock: Clock = Clock.LOCKSTEP  # pipelined, realtime: the gain for late setpoints (task_for_clock)
+
+    def __post_init__(self):
+        self.clock = Clock(self.clock)  # a plain str names one too
 
 
 class ServiceProcess:
@@ -82,7 +87,7 @@ class ServiceProcess:
         self.config = config
         cell = Cell(CellConfig(grasp=config.task.grasp, wall=config.task.wall))
         self.arms = [s.name for s in cell.specs]
-        task, note = task_for_mode(config.task, config.mode)
+        task, note = task_for_clock(config.task, config.clock)
         if note is not None:
             print(note, flush=True)
         self.service = CoordinationService.for_cell(task, cell, config.period)
@@ -93,6 +98,7 @@ class ServiceProcess:
         self.pending: list[dict[int, tuple[float, np.ndarray]]] = [{} for _ in self.arms]
         self.current: list[np.ndarray | None] = [None] * len(self.arms)
         self._tick: int | None = None  # the tick ready() found for the next cycle
+        self._newest = config.clock == Clock.REALTIME  # ready() takes the newest complete tick, not the oldest
         self.dropped_states = 0  # states dropped unused: one arm more than PENDING_TICKS ahead of another
         self.lost: set[int] = set()
         self.last_tick = -1
@@ -131,7 +137,7 @@ class ServiceProcess:
         common = set(self.pending[live[0]])
         for k in live[1:]:
             common.intersection_update(self.pending[k])
-        self._tick = (max(common) if self.config.mode == "realtime" else min(common)) if common else None
+        self._tick = (max(common) if self._newest else min(common)) if common else None
         return self._tick is not None
 
     def cycle(self, publishers: list) -> None:
@@ -178,7 +184,7 @@ class ServiceProcess:
         return {
             "role": "service", "pid": os.getpid(), "cpu_s": time.process_time(), "host": socket.gethostname(), "cell": self.config.cell,
             "task": s.task.name, "state": s.state, "phase": sup.phase(s._elapsed) if sup else "idle",
-            "task_time_s": s.clock.time, "mode": s.mode, "priority": s.task.priority,
+            "task_time_s": s.task_clock.time, "active_priority": s.priority, "priority": s.task.priority,
             "stop_reason": sup.stop_reason if sup else None, "lost_arms": [self.arms[k] for k in sorted(self.lost)],
             "cycles": self.cycles, "last_tick": self.last_tick, "lost_ticks": s.lost_ticks,
             "dropped_states": self.dropped_states, "loop": self.meter.report(),
@@ -199,10 +205,10 @@ class ServiceProcess:
     def status_message(self) -> bytes:
         s = self.service
         sup = s.supervisor
-        phase = sup.phase(s._elapsed) if sup else "hold"
+        phase = sup.phase(s._elapsed) if sup else Phase.HOLD
         c = s.distributor.counters
         self.status_sequence += 1
-        return encode(Kind.STATUS, self.status_sequence, s.clock.real_time, phase=phase, mode=s.task.priority,
+        return encode(Kind.STATUS, self.status_sequence, s.task_clock.real_time, phase=phase, priority=s.task.priority,
                       solves=c.solves, failures=c.failures, fallbacks=c.fallbacks,
                       position_error=s.last_errors[0], orientation_error=s.last_errors[1],
                       internal_force_error=s.last_errors[2])
@@ -238,11 +244,11 @@ class ServiceProcess:
         boundary; pipelined and in real time the internal-force integral gain stays within what late setpoints
         tolerate."""
         gains = request.get("gains") if isinstance(request, dict) else None
-        if self.config.mode != "lockstep" and isinstance(gains, dict):
+        if self.config.clock != Clock.LOCKSTEP and isinstance(gains, dict):
             ki = gains.get("internal_ki")
             if isinstance(ki, (int, float)) and ki > REALTIME_INTERNAL_KI:
-                raise ConfigError(f"settings: gains.internal_ki must be at most {REALTIME_INTERNAL_KI:g} /s in "
-                                  f"{self.config.mode} mode (setpoints apply a tick late or more), got {ki:g}")
+                raise ConfigError(f"settings: gains.internal_ki must be at most {REALTIME_INTERNAL_KI:g} /s on the "
+                                  f"{self.config.clock} clock (setpoints apply a tick late or more), got {ki:g}")
         settings = self.service.change_settings(request)
         self.events.append(f"settings changed: {json.dumps(request)}")
         return settings

@@ -466,16 +466,18 @@ class LoopMeter:
 
     SAMPLE_EVERY = 64
 
-    def __init__(self, clock=time.monotonic):
-        """clock: the wall clock [s] read at each tick (a test's fake clock; Python's monotonic clock otherwise)."""
+    def __init__(self, clock=time.monotonic, cpu_clock=None):
+        """clock: the wall clock [s] read at each tick; cpu_clock: () -> (process CPU [s], main-thread CPU [s]).
+        Both are the system's unless a test passes fakes."""
         self.cycles = 0
         self._clock = clock
+        self._cpu = cpu_clock if cpu_clock is not None else self._system_cpu
         self._wall0 = self._last = None
         # the main thread's own clock, whichever thread ticks (a robot's handlers run on Zenoh's)
         self._main_clock = time.pthread_getcpuclockid(threading.main_thread().ident)
         self._sampled = None  # (cycles, process CPU, main-thread CPU) at the last sample
 
-    def _cpu(self) -> tuple[float, float]:
+    def _system_cpu(self) -> tuple[float, float]:
         return time.process_time(), time.clock_gettime(self._main_clock)
 
     def tick(self) -> None:

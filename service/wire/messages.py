@@ -14,12 +14,13 @@ give `wire=None` with the change, or the graphs read the old numbers.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from functools import lru_cache
+from functools import cache
 from typing import NamedTuple
 
 import casadi as ca
 import numpy as np
 
+from service.codegen.layout import Layout
 from service.codegen.symbolic import (
     SX,
     Compiled,
@@ -30,10 +31,25 @@ from service.codegen.symbolic import (
     rows_flat,
     rows_matrix,
 )
-from service.wire.protocol import Kind, field_slice, message_floats
+from service.wire.protocol import LAYOUTS, Kind
 
-ARM_STATE_SIZE = 76
-"""Numbers in `ArmState.vector()`."""
+ARM_STATE = Layout((("pose", 16), ("twist", 6), ("wrench", 6), ("torque_map", 36), ("torque_low", 6),
+                    ("torque_high", 6)), "arm state")
+"""`ArmState.vector()`: the pose row by row, twist, wrench, J^T column by column (J row by row), torque_low,
+torque_high (ArmState's fields, in its units)."""
+ARM_SETPOINT = Layout((("pose", 16), ("twist", 6), ("acceleration", 6), ("wrench", 6)), "arm setpoint")
+"""`ArmSetpoint.vector()`: the pose row by row, twist, acceleration, grasp wrench (ArmSetpoint's fields)."""
+ARM_STATE_WIRE, ARM_SETPOINT_WIRE = LAYOUTS[Kind.ARM_STATE], LAYOUTS[Kind.ARM_SETPOINT]
+"""The ARM_STATE and ARM_SETPOINT messages' bodies (service/wire/protocol.py FIELDS)."""
+POSE_WIRE = Layout((("position", 3), ("quaternion", 4)), "pose as it travels")
+"""A pose in a message body: position [m], then the unit quaternion [w, x, y, z]."""
+ARM_STATE_SIZE, ARM_SETPOINT_SIZE = ARM_STATE.size, ARM_SETPOINT.size
+"""Numbers in `ArmState.vector()` and `ArmSetpoint.vector()`."""
+ARM_STATE_WIRE_SIZE, ARM_SETPOINT_WIRE_SIZE = ARM_STATE_WIRE.size, ARM_SETPOINT_WIRE.size
+"""Numbers in the ARM_STATE and ARM_SETPOINT messages' bodies."""
+SETPOINT_WIRE_WRENCH = ARM_SETPOINT_WIRE["wrench"]
+"""The grasp wrench F_Ci^d in an ARM_SETPOINT body."""
+_STATE_PARTS, _SETPOINT_PARTS = ARM_STATE.cut, ARM_SETPOINT.cut
 
 
 class ArmState(NamedTuple):
@@ -58,11 +74,11 @@ class ArmState(NamedTuple):
     wire: np.ndarray | None = None
 
     @classmethod
-    def from_vector(cls, packed: np.ndarray, wire: np.ndarray | None = None) -> "ArmState":
+    def from_vector(cls, packed: np.ndarray, wire: np.ndarray | None = None) -> ArmState:
         """The state whose fields are views of `packed` (ARM_STATE_SIZE numbers in `vector()`'s layout);
         wire: its message body, if the caller has it."""
-        return cls(packed[:16].reshape(4, 4), packed[16:22], packed[22:28], packed[28:64].reshape(6, 6).T,
-                   packed[64:70], packed[70:76], packed, wire)
+        pose, twist, wrench, torque_map, low, high = _STATE_PARTS(packed)
+        return cls(pose.reshape(4, 4), twist, wrench, torque_map.reshape(6, 6).T, low, high, packed, wire)
 
     def vector(self) -> np.ndarray:
         """The state as one vector (what the fast path reads, called on its own): the pose row by row (16), twist,
@@ -79,7 +95,7 @@ class ArmState(NamedTuple):
         return _codec("state_to_wire")(self.vector())
 
     @classmethod
-    def from_wire_body(cls, body: np.ndarray) -> "ArmState":
+    def from_wire_body(cls, body: np.ndarray) -> ArmState:
         """The state of an ARM_STATE message's body (Message.body), which it keeps as `wire`."""
         return cls.from_vector(_codec("state_from_wire")(body), body)
 
@@ -120,10 +136,11 @@ class ArmSetpoint(NamedTuple):
     wire: np.ndarray | None = None
 
     @classmethod
-    def from_vector(cls, packed: np.ndarray, wire: np.ndarray | None = None) -> "ArmSetpoint":
+    def from_vector(cls, packed: np.ndarray, wire: np.ndarray | None = None) -> ArmSetpoint:
         """The setpoint whose fields are views of `packed` (ARM_SETPOINT_SIZE numbers in `vector()`'s layout);
         wire: its message body, if the caller has it."""
-        return cls(packed[:16].reshape(4, 4), packed[16:22], packed[22:28], packed[28:34], packed, wire)
+        pose, twist, acceleration, wrench = _SETPOINT_PARTS(packed)
+        return cls(pose.reshape(4, 4), twist, acceleration, wrench, packed, wire)
 
     def vector(self) -> np.ndarray:
         """The setpoint as one vector: the pose row by row (16),
@@ -139,43 +156,53 @@ class ArmSetpoint(NamedTuple):
         return _codec("setpoint_to_wire")(self.vector())
 
     @classmethod
-    def from_wire_body(cls, body: np.ndarray) -> "ArmSetpoint":
+    def from_wire_body(cls, body: np.ndarray) -> ArmSetpoint:
         """The setpoint of an ARM_SETPOINT message's body (Message.body), which it keeps as `wire`."""
         return cls.from_vector(_codec("setpoint_from_wire")(body), body)
 
 
-ARM_SETPOINT_SIZE = 34
-"""Numbers in `ArmSetpoint.vector()`."""
-ARM_STATE_WIRE_SIZE = message_floats(Kind.ARM_STATE)
-ARM_SETPOINT_WIRE_SIZE = message_floats(Kind.ARM_SETPOINT)
-"""Numbers in the ARM_STATE and ARM_SETPOINT messages' bodies (service/wire/protocol.py FIELDS)."""
-SETPOINT_WIRE_WRENCH = field_slice(Kind.ARM_SETPOINT, "wrench")
-"""The grasp wrench F_Ci^d in an ARM_SETPOINT body."""
-
-
 def pose_wire_sx(pose: SX) -> SX:
-    """A pose (4x4) as it travels: position, then the unit quaternion [w, x, y, z]."""
-    return ca.vertcat(pose[:3, 3], quaternion_sx(pose[:3, :3]))
+    """A pose (4x4) as it travels (POSE_WIRE): position, then the unit quaternion [w, x, y, z]."""
+    return POSE_WIRE.vertcat(position=pose[:3, 3], quaternion=quaternion_sx(pose[:3, :3]))
 
 
 def _pose_rows_sx(wire: SX) -> SX:
-    rotation = rotation_from_quaternion_sx(wire[3:7])
-    return rows_flat(ca.vertcat(ca.horzcat(rotation, wire[:3]), ca.DM([[0.0, 0.0, 0.0, 1.0]])))
+    pose = POSE_WIRE.split(wire)
+    rotation = rotation_from_quaternion_sx(pose["quaternion"])
+    return rows_flat(ca.vertcat(ca.horzcat(rotation, pose["position"]), ca.DM([[0.0, 0.0, 0.0, 1.0]])))
+
+
+def _transposed_sx(flat: SX) -> SX:
+    """A 6x6 matrix's entries row by row -> its transpose's (J row by row <-> J^T row by row)."""
+    return rows_flat(rows_matrix(flat, 6, 6).T)
 
 
 def state_wire_sx(v: SX) -> SX:
-    """ArmState.vector() (ARM_STATE_SIZE) -> the ARM_STATE body, as a graph (J row by row in, J^T out)."""
-    return ca.vertcat(pose_wire_sx(pose_sx(v[:16])), v[16:28], rows_flat(rows_matrix(v[28:64], 6, 6).T), v[64:76])
+    """ArmState.vector() (ARM_STATE) -> the ARM_STATE body (ARM_STATE_WIRE), as a graph (J row by row in, J^T
+    out)."""
+    state = ARM_STATE.split(v)
+    return ARM_STATE_WIRE.vertcat(**(state | {"pose": pose_wire_sx(pose_sx(state["pose"])),
+                                              "torque_map": _transposed_sx(state["torque_map"])}))
 
 
 def state_from_wire_sx(body: SX) -> SX:
-    """The ARM_STATE body -> ArmState.vector() (ARM_STATE_SIZE), as a graph (J^T row by row in, J out)."""
-    return ca.vertcat(_pose_rows_sx(body[:7]), body[7:19], rows_flat(rows_matrix(body[19:55], 6, 6).T), body[55:67])
+    """The ARM_STATE body (ARM_STATE_WIRE) -> ArmState.vector() (ARM_STATE), as a graph (J^T row by row in, J
+    out)."""
+    wire = ARM_STATE_WIRE.split(body)
+    return ARM_STATE.vertcat(**(wire | {"pose": _pose_rows_sx(wire["pose"]),
+                                        "torque_map": _transposed_sx(wire["torque_map"])}))
+
+
+def setpoint_wire_sx(v: SX) -> SX:
+    """ArmSetpoint.vector() (ARM_SETPOINT) -> the ARM_SETPOINT body (ARM_SETPOINT_WIRE), as a graph."""
+    setpoint = ARM_SETPOINT.split(v)
+    return ARM_SETPOINT_WIRE.vertcat(**(setpoint | {"pose": pose_wire_sx(pose_sx(setpoint["pose"]))}))
 
 
 def setpoint_from_wire_sx(body: SX) -> SX:
-    """The ARM_SETPOINT body -> ArmSetpoint.vector() (ARM_SETPOINT_SIZE), as a graph."""
-    return ca.vertcat(_pose_rows_sx(body[:7]), body[7:25])
+    """The ARM_SETPOINT body (ARM_SETPOINT_WIRE) -> ArmSetpoint.vector() (ARM_SETPOINT), as a graph."""
+    wire = ARM_SETPOINT_WIRE.split(body)
+    return ARM_SETPOINT.vertcat(**(wire | {"pose": _pose_rows_sx(wire["pose"])}))
 
 
 def _codec_function(name: str) -> ca.Function:
@@ -187,7 +214,7 @@ def _codec_function(name: str) -> ca.Function:
         out = state_from_wire_sx(v)
     elif name == "setpoint_to_wire":
         v = SX.sym("setpoint", ARM_SETPOINT_SIZE)
-        out = ca.vertcat(pose_wire_sx(pose_sx(v[:16])), v[16:34])
+        out = setpoint_wire_sx(v)
     else:
         v = SX.sym("body", ARM_SETPOINT_WIRE_SIZE)
         out = setpoint_from_wire_sx(v)
@@ -201,7 +228,7 @@ def prepare_wire_codecs() -> None:
         _codec(name)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _codec(name: str):
     """One of the four conversions, compiled once per process: a vector in, a fresh vector out."""
     compiled = Compiled(native(_codec_function(name)))

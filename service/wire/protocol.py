@@ -20,35 +20,17 @@ import math
 import struct
 from collections import Counter
 from enum import IntEnum
-from typing import Literal, get_args
 
 import numpy as np
 
-from models.errors import ConfigError, TandemError
+from models.errors import TandemError
+from service.codegen.layout import Layout
+from service.cooperation.states import Phase
+from solvers.priority import Priority
 
 MAGIC = b"TNDM"
 VERSION = 1
 HEADER = struct.Struct("<4sHHQd")
-
-
-CellMode = Literal["lockstep", "pipelined", "realtime"]
-"""How the cell's processes keep time (docs/protocol.md, One cycle):
-
-lockstep: the plant is the clock, and tick k's torques apply the setpoints of tick k (four hops a tick);
-pipelined: the plant is the clock, and tick k's torques apply the setpoints of tick k - 1 (tick 0's its
-own), so the service's cycle runs while the plant steps, as in real time, but deterministically;
-realtime: the plant steps on the wall clock every period; each frame is answered with the newest setpoint.
-"""
-CELL_MODES: tuple[str, ...] = get_args(CellMode)
-SETPOINT_LAG = {"lockstep": 0, "pipelined": 1}
-"""[ticks] between the setpoint and the torques that apply it, in the modes where it is fixed."""
-
-
-def cell_mode(mode: str) -> CellMode:
-    """`mode` checked against CELL_MODES (ConfigError naming what is allowed)."""
-    if mode not in CELL_MODES:
-        raise ConfigError(f"mode must be one of {', '.join(CELL_MODES)}, got {mode!r}")
-    return mode  # type: ignore[return-value]
 
 
 class Kind(IntEnum):
@@ -70,21 +52,26 @@ FIELDS: dict[Kind, tuple[tuple[str, int], ...]] = {
     Kind.OBJECT_STATE: (("pose", 7), ("twist", 6), ("wrench", 6), ("env_estimate", 6)),
 }
 """Each arm-indexed kind's body after the arm index: float64 fields in this order."""
+LAYOUTS: dict[Kind, Layout] = {kind: Layout(fields, f"{kind.name} body") for kind, fields in FIELDS.items()}
+"""The same bodies as Layouts (service/codegen/layout.py): where each field lies among the body's floats."""
 
 ARM_PREFIX = struct.Struct("<I4x")
 STATUS_BODY = struct.Struct("<IIQQQddd")
-"""phase code, mode code, QP solves, failures, fallbacks, position error [m], orientation error [rad],
-internal force error [N]."""
+"""phase code, priority code, QP solves, failures, fallbacks, position error [m], orientation error [rad],
+internal force error [N]. A code is the member's index in its enum's order (Phase, Priority)."""
 
-PHASES = ("hold", "squeeze", "move", "settle", "final_hold", "done", "stopped")
-MODES = ("hic_first", "internal_first", "weighted", "switched")
+_PHASES, _PRIORITIES = tuple(Phase), tuple(Priority)
+"""The members by code."""
+_PHASE_CODE = {p: code for code, p in enumerate(_PHASES)}
+_PRIORITY_CODE = {p: code for code, p in enumerate(_PRIORITIES)}
+"""The codes by member (its value as a plain str finds it too)."""
 
 
 def body_size(kind: Kind) -> int:
     """Bytes after the header for `kind`."""
     if kind == Kind.STATUS:
         return STATUS_BODY.size
-    return ARM_PREFIX.size + 8 * sum(n for _, n in FIELDS[kind])
+    return ARM_PREFIX.size + 8 * LAYOUTS[kind].size
 
 
 def message_size(kind: Kind) -> int:
@@ -98,24 +85,19 @@ def message_floats(kind: Kind) -> int:
 
 def field_slice(kind: Kind, name: str) -> slice:
     """Where field `name` lies in the body of an arm kind (its floats, FIELDS order)."""
-    for field, at, n in _LAYOUT[kind]:
-        if field == name:
-            return slice(at, at + n)
-    raise ValueError(f"{Kind(kind).name} has no field {name!r}")
+    layout = LAYOUTS[kind]
+    if name not in layout.sizes:
+        raise ValueError(f"{Kind(kind).name} has no field {name!r}")
+    return layout.slice(name)
 
 
 _SIZE = {kind: HEADER.size + body_size(kind) for kind in Kind}
 _KINDS = {kind.value: kind for kind in Kind}
-_LAYOUT: dict[Kind, tuple[tuple[str, int, int], ...]] = {}
+_LAYOUT: dict[Kind, tuple[tuple[str, int, int], ...]] = {
+    kind: tuple((name, layout.offset(name), n) for name, n in layout) for kind, layout in LAYOUTS.items()}
 """Per arm kind: (field, first float, number of floats) in body order."""
-for _kind, _fields in FIELDS.items():
-    _at, _rows = 0, []
-    for _name, _n in _fields:
-        _rows.append((_name, _at, _n))
-        _at += _n
-    _LAYOUT[_kind] = tuple(_rows)
 _BODY_AT = HEADER.size + ARM_PREFIX.size
-_FLOATS = {kind: sum(n for _, n in fields) for kind, fields in FIELDS.items()}
+_FLOATS = {kind: layout.size for kind, layout in LAYOUTS.items()}
 _F8 = np.dtype("<f8")  # made once: a dtype given as a string is parsed at every call
 _SIZE_BY_CODE = {int(kind): size for kind, size in _SIZE.items()}
 _FLOATS_BY_CODE = {int(kind): n for kind, n in _FLOATS.items()}
@@ -175,14 +157,22 @@ class Message:
         return self._values
 
 
+def _code(codes: dict, field: str, value) -> int:
+    """A status field's code (ProtocolError naming the values allowed)."""
+    code = codes.get(value)
+    if code is None:
+        raise ProtocolError(f"status: {field} must be one of {', '.join(codes)}, got {value!r}")
+    return code
+
+
 def encode(kind: Kind, sequence: int, sim_time: float, arm: int = 0, **values) -> bytes:
     """Bytes of one message; every field of the kind must be given, with its length, all finite."""
     kind = _KINDS[int(kind)]
     if kind == Kind.STATUS:
         header = HEADER.pack(MAGIC, VERSION, kind, sequence, sim_time)
-        fields = [PHASES.index(values["phase"]), MODES.index(values["mode"]), values["solves"], values["failures"],
-                  values["fallbacks"], values["position_error"], values["orientation_error"],
-                  values["internal_force_error"]]
+        fields = [_code(_PHASE_CODE, "phase", values["phase"]), _code(_PRIORITY_CODE, "priority", values["priority"]),
+                  values["solves"], values["failures"], values["fallbacks"], values["position_error"],
+                  values["orientation_error"], values["internal_force_error"]]
         if not all(np.isfinite(fields[5:])) or not np.isfinite(sim_time):
             raise ProtocolError("status: every number must be finite")
         return header + STATUS_BODY.pack(*fields)
@@ -266,13 +256,14 @@ class Decoder:
         if not math.isfinite(sim_time):
             return self._refuse("nonfinite")
         if code == _STATUS:
-            phase, mode, solves, failures, fallbacks, pos, rot, internal = STATUS_BODY.unpack_from(data, HEADER.size)
-            if phase >= len(PHASES) or mode >= len(MODES):
+            status = STATUS_BODY.unpack_from(data, HEADER.size)
+            phase, priority, solves, failures, fallbacks, pos, rot, internal = status
+            if phase >= len(_PHASES) or priority >= len(_PRIORITIES):
                 return self._refuse("kind")
             if not (math.isfinite(pos) and math.isfinite(rot) and math.isfinite(internal)):
                 return self._refuse("nonfinite")
-            values = {"phase": PHASES[phase], "mode": MODES[mode], "solves": solves, "failures": failures,
-                      "fallbacks": fallbacks, "position_error": pos, "orientation_error": rot,
+            values = {"phase": _PHASES[phase], "priority": _PRIORITIES[priority], "solves": solves,
+                      "failures": failures, "fallbacks": fallbacks, "position_error": pos, "orientation_error": rot,
                       "internal_force_error": internal}
             self.accepted += 1
             return Message(kind, sequence, sim_time, 0, values)

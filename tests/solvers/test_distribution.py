@@ -10,6 +10,7 @@ from service.wire.messages import ArmState
 from solvers.backends import ProxSuiteBackend, available_backends, make_backend
 from solvers.distribution import DistributionData, solve_distribution
 from solvers.errors import BackendError
+from solvers.priority import Priority
 from solvers.problem import QPProblem, kkt_residuals
 
 POINTS = np.array([[-0.065, 0.0, 0.42], [0.065, 0.0, 0.42]])
@@ -52,8 +53,8 @@ def test_objectives_met_when_no_limit_binds(backend, fast):
     dist = _distributor(backend, fast=fast)
     wrench = np.array([0.5, -1.0, 13.0, 0.02, -0.01, 0.03])
     target = np.array([10.0, 0.0, 0.0, 0.0])
-    for mode in ("hic_first", "internal_first", "weighted"):
-        x, result, fallback = dist.distribute(_states(), CENTER, wrench, target, mode)
+    for priority in (Priority.HIC_FIRST, Priority.INTERNAL_FIRST, Priority.WEIGHTED):
+        x, result, fallback = dist.distribute(_states(), CENTER, wrench, target, priority)
         assert not fallback and result.ok
         np.testing.assert_allclose(grasp_matrix(POINTS, CENTER) @ x.ravel(), wrench, atol=1e-4)
         np.testing.assert_allclose(_internal(x), target, atol=1e-4)
@@ -64,19 +65,19 @@ def test_rigid_body_motion_squeezes_nothing_and_load_follows_capacity():
     # the box accelerating along every axis: no internal force commanded
     for accel in np.eye(3):
         wrench = np.r_[1.3 * accel + [0, 0, 1.3 * 9.81], 0, 0, 0]
-        x, result, _ = dist.distribute(_states(), CENTER, wrench, np.zeros(4), "hic_first")
+        x, result, _ = dist.distribute(_states(), CENTER, wrench, np.zeros(4), Priority.HIC_FIRST)
         np.testing.assert_allclose(_internal(x), 0.0, atol=1e-9)
     # the shear left free is shared by capacity: the UP6 (6 kg) lifts more than the SV3X (3 kg); not
     # twice as much, since unequal lifts at symmetric grasps cost grasp torques, which the regulariser weighs too
-    x, _, _ = dist.distribute(_states(), CENTER, np.r_[0, 0, 12.753, 0, 0, 0], np.zeros(4), "hic_first")
+    x, _, _ = dist.distribute(_states(), CENTER, np.r_[0, 0, 12.753, 0, 0, 0], np.zeros(4), Priority.HIC_FIRST)
     assert x[:, 2].sum() == pytest.approx(12.753)
     assert 1.4 * x[0, 2] < x[1, 2] < 2.0 * x[0, 2]
     equal = _distributor(capacities=(3.0, 3.0))
-    x_equal, _, _ = equal.distribute(_states(), CENTER, np.r_[0, 0, 12.753, 0, 0, 0], np.zeros(4), "hic_first")
+    x_equal, _, _ = equal.distribute(_states(), CENTER, np.r_[0, 0, 12.753, 0, 0, 0], np.zeros(4), Priority.HIC_FIRST)
     assert x_equal[0, 2] == pytest.approx(x_equal[1, 2])
 
 
-def _conflict(mode):
+def _conflict(priority):
     """Neither objective attainable, and each taking what the other needs.
 
     Capacity boxes of 1 kg (9.81 N a force axis) and a torque headroom that
@@ -93,7 +94,7 @@ def _conflict(mode):
     return DistributionData(W=grasp_matrix(POINTS, CENTER), wrench_target=np.r_[0, 0, 25.0, 0, 0, 0],
                             A_int=dist.internal_rows(POINTS), internal_target=np.r_[30.0, 0, 0, 0],
                             A_free=dist.free_rows(POINTS), Q=dist.Q,
-                            C=c, l=lo, u=hi, mode=mode)
+                            C=c, l=lo, u=hi, priority=priority)
 
 
 def _alone_residual(rows, target, data, backend):
@@ -108,8 +109,8 @@ def _alone_residual(rows, target, data, backend):
 
 @pytest.mark.parametrize("backend", CONFLICT_BACKENDS)
 def test_strict_priority_keeps_the_higher_objective_as_if_alone(backend):
-    for mode, higher in (("hic_first", "hic"), ("internal_first", "internal")):
-        data = _conflict(mode)
+    for priority, higher in ((Priority.HIC_FIRST, "hic"), (Priority.INTERNAL_FIRST, "internal")):
+        data = _conflict(priority)
         both = solve_distribution(data, make_backend(backend))
         assert both.ok and not both.fast_path
         rows, target = (data.W, data.wrench_target) if higher == "hic" else (data.A_int, data.internal_target)
@@ -118,17 +119,17 @@ def test_strict_priority_keeps_the_higher_objective_as_if_alone(backend):
         assert res_alone > 1.0  # the problem really conflicts
         assert res_both == pytest.approx(res_alone, abs=1e-3)
         # and the lower objective does worse than when it comes first
-        other = solve_distribution(_conflict("internal_first" if mode == "hic_first" else "hic_first"),
-                                   make_backend(backend))
+        swapped = Priority.INTERNAL_FIRST if priority == Priority.HIC_FIRST else Priority.HIC_FIRST
+        other = solve_distribution(_conflict(swapped), make_backend(backend))
         lower_here = both.internal_residual if higher == "hic" else both.hic_residual
         lower_there = other.internal_residual if higher == "hic" else other.hic_residual
         assert lower_here > lower_there + 1.0
 
 
-@pytest.mark.parametrize("mode", ["hic_first", "internal_first", "weighted"])
+@pytest.mark.parametrize("priority", [Priority.HIC_FIRST, Priority.INTERNAL_FIRST, Priority.WEIGHTED])
 @pytest.mark.parametrize("backend", CONFLICT_BACKENDS)
-def test_kkt_residuals_and_backends_agree(mode, backend):
-    data = _conflict(mode)
+def test_kkt_residuals_and_backends_agree(priority, backend):
+    data = _conflict(priority)
     reference = solve_distribution(data, make_backend("proxsuite", "high"))
     result = solve_distribution(data, make_backend(backend))
     assert result.ok, result.status
@@ -137,13 +138,21 @@ def test_kkt_residuals_and_backends_agree(mode, backend):
     np.testing.assert_allclose(result.x, reference.x, atol=2e-3)
 
 
+def test_switched_is_never_solved_at():
+    """switched is the coordinator's choice between hic_first and internal_first: the QP refuses it."""
+    with pytest.raises(ValueError, match="priority must be one of hic_first, internal_first, weighted, got 'switched'"):
+        solve_distribution(_conflict(Priority.SWITCHED), ProxSuiteBackend(), allow_fast_path=False)
+
+
 def test_infeasible_problem_falls_back_flagged_counted_and_finite():
     dist = _distributor()
     states = _states()
-    x_good, _, _ = dist.distribute(states, CENTER, np.r_[0, 0, 12.75, 0, 0, 0], np.r_[10.0, 0, 0, 0], "hic_first")
+    x_good, _, _ = dist.distribute(states, CENTER, np.r_[0, 0, 12.75, 0, 0, 0], np.r_[10.0, 0, 0, 0],
+                                   Priority.HIC_FIRST)
     # an arm whose torque headroom excludes zero: no wrench satisfies it
     bad = [ArmState(s.pose, s.twist, s.wrench, s.torque_map, np.full(6, 5.0), np.full(6, -5.0)) for s in states]
-    x, result, fallback = dist.distribute(bad, CENTER, np.r_[0, 0, 12.75, 0, 0, 0], np.r_[10.0, 0, 0, 0], "hic_first")
+    x, result, fallback = dist.distribute(bad, CENTER, np.r_[0, 0, 12.75, 0, 0, 0], np.r_[10.0, 0, 0, 0],
+                                          Priority.HIC_FIRST)
     assert fallback and dist.counters.fallbacks == 1 and dist.counters.failures == 1
     np.testing.assert_allclose(x, x_good)  # the last good answer, within its hold time
     assert np.all(np.isfinite(x))
@@ -155,7 +164,7 @@ def test_unknown_backend_is_refused():
 
 
 def test_kkt_residuals_detect_a_wrong_answer():
-    data = _conflict("hic_first")
+    data = _conflict(Priority.HIC_FIRST)
     result = solve_distribution(data, ProxSuiteBackend())
     sol = result.stages[0]
     sol.x = sol.x + 0.1
@@ -168,7 +177,7 @@ def test_the_fast_path_gives_way_to_the_solver_when_a_limit_would_bind(limit):
     wrench = np.array([0.0, 0.0, 13.0, 0.0, 0.0, 0.0])
     target = np.array([10.0, 0.0, 0.0, 0.0])
     dist = _distributor()
-    free, result, _ = dist.distribute(_states(), CENTER, wrench, target, "hic_first")
+    free, result, _ = dist.distribute(_states(), CENTER, wrench, target, Priority.HIC_FIRST)
     assert result.fast_path
     states = _states()
     capacities = (3.0, 6.0)
@@ -190,7 +199,7 @@ def test_the_fast_path_gives_way_to_the_solver_when_a_limit_would_bind(limit):
         s = states[k]
         states[k] = ArmState(s.pose, s.twist, s.wrench, s.torque_map, low, high)
     dist = _distributor(capacities=capacities)
-    x, result, _ = dist.distribute(states, CENTER, wrench, target, "hic_first")
+    x, result, _ = dist.distribute(states, CENTER, wrench, target, Priority.HIC_FIRST)
     assert not result.fast_path and result.ok
     c, lo, hi = dist.limits(states)
     assert np.all(c @ x.ravel() <= hi + 1e-6) and np.all(c @ x.ravel() >= lo - 1e-6)

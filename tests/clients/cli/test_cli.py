@@ -1,6 +1,7 @@
 """The command line: `tandem models fk`, bad input, `tandem run hold --json`."""
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -10,6 +11,7 @@ import pytest
 
 from models.arms import ARMS
 from models.dh import forward_kinematics
+from service.cooperation.clock import Clock
 
 
 def tandem(*args):
@@ -141,30 +143,38 @@ final_hold = 0.05
 
 
 def test_run_pipelined_in_process_is_the_run_with_setpoints_a_tick_late(tmp_path):
-    """`tandem run --mode pipelined` without --distributed: what the pipelined cell does, in one process (the
+    """`tandem run --clock pipelined` without --distributed: what the pipelined cell does, in one process (the
     lowered gain, the setpoints applied one tick late), so a distributed pipelined run can be checked by hand."""
     from clients.builders import plant_config_for
     from clients.runs.in_process import InProcessCell
     from clients.runs.report import summarize
-    from service.cooperation.task import load_task, task_for_mode
+    from service.cooperation.task import load_task, task_for_clock
 
     path = tmp_path / "short.toml"
     path.write_text(SHORT_TASK)
-    result = tandem("run", str(path), "--mode", "pipelined", "--json", "--out", str(tmp_path / "runs"))
+    result = tandem("run", str(path), "--clock", "pipelined", "--json", "--out", str(tmp_path / "runs"))
     assert result.returncode == 0, result.stderr
     out = json.loads(result.stdout)
-    task = task_for_mode(load_task(str(path)), "pipelined")[0]
+    task = task_for_clock(load_task(str(path)), Clock.PIPELINED)[0]
     expected = summarize(InProcessCell(task, plant_config_for(task), setpoint_delay=1).run(), None)
-    assert out["mode"] == "pipelined" and out["cycles"] == expected["cycles"]
+    assert out["clock"] == "pipelined" and out["cycles"] == expected["cycles"]
     assert out["internal_force_error_N"]["max"] == pytest.approx(expected["internal_force_error_N"]["max"], rel=1e-12)
 
 
-@pytest.mark.parametrize("args, words", [
-    (["--mode", "realtime"], "mode realtime needs --distributed"),
-    (["--mode", "fast"], "mode must be one of lockstep, pipelined, realtime, got 'fast'"),
-])
-def test_run_mode_refused_in_one_line(args, words):
-    result = tandem("run", "rectangle", *args, "--json")
+def test_run_clock_refused_naming_what_is_allowed():
+    """realtime in one process: our one line; a clock that is none: typer's refusal, naming the clocks (and
+    --help lists them), for every process's verb."""
+    result = tandem("run", "rectangle", "--clock", "realtime", "--json")
     assert result.returncode == 2 and result.stdout == ""
     lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and words in lines[0], result.stderr
+    assert len(lines) == 1 and "clock realtime needs --distributed" in lines[0], result.stderr
+    wide = {**os.environ, "COLUMNS": "200"}  # rich wraps its panels to the terminal's width
+    for verb in (["run", "rectangle"], ["plant"], ["robot", "up6"], ["serve"]):
+        bad = subprocess.run([sys.executable, "-m", "clients.cli.main", *verb, "--clock", "fast"], capture_output=True,
+                             text=True, timeout=120, env=wide)
+        assert bad.returncode == 2 and bad.stdout == ""
+        assert "'fast' is not one of 'lockstep', 'pipelined', 'realtime'" in bad.stderr, bad.stderr
+        usage = subprocess.run([sys.executable, "-m", "clients.cli.main", *verb[:1], "--help"], capture_output=True,
+                               text=True, timeout=120, env=wide)
+        assert "--clock" in usage.stdout and "lockstep|pipelined|realtime" in usage.stdout, usage.stdout
+        assert "--mode" not in usage.stdout

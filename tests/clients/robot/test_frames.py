@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from clients.plant.node import PlantNodeConfig, PlantProcess
 from clients.robot.node import RobotNodeConfig, RobotProcess
+from service.cooperation.clock import Clock
 from service.cooperation.task import builtin_task
 from service.network.transport import MemoryPublisher
 from service.wire.messages import ArmSetpoint
@@ -19,11 +20,11 @@ from service.wire.protocol import HEADER, Decoder, Kind, ProtocolError, encode_b
 TASK = builtin_task("rectangle")
 
 
-def _pair(mode: str = "lockstep", arm: str = "up6") -> tuple[RobotProcess, RobotProcess]:
-    c = RobotProcess(RobotNodeConfig(task=TASK, arm=arm, mode=mode), native=True)
+def _pair(clock: Clock = Clock.LOCKSTEP, arm: str = "up6") -> tuple[RobotProcess, RobotProcess]:
+    c = RobotProcess(RobotNodeConfig(task=TASK, arm=arm, clock=clock), native=True)
     if c.native is None:
         pytest.skip("no C compiler here: the C path does not build")
-    return c, RobotProcess(RobotNodeConfig(task=TASK, arm=arm, mode=mode), native=False)
+    return c, RobotProcess(RobotNodeConfig(task=TASK, arm=arm, clock=clock), native=False)
 
 
 def _setpoint(robot: RobotProcess, tick: int, wrench_z: float = -6.4) -> bytes:
@@ -34,9 +35,9 @@ def _setpoint(robot: RobotProcess, tick: int, wrench_z: float = -6.4) -> bytes:
     return encode_body(Kind.ARM_SETPOINT, tick, tick * 1e-3, robot.index, sp.wire_body())
 
 
-@pytest.mark.parametrize("mode", ["lockstep", "pipelined"])
-def test_the_c_path_sends_the_python_paths_bytes_over_a_closed_loop(mode):
-    c, py = _pair(mode)
+@pytest.mark.parametrize("clock", [Clock.LOCKSTEP, Clock.PIPELINED])
+def test_the_c_path_sends_the_python_paths_bytes_over_a_closed_loop(clock):
+    c, py = _pair(clock)
     plant = PlantProcess(PlantNodeConfig(task=TASK))
     frames = [MemoryPublisher(), MemoryPublisher()]
     k = c.index

@@ -6,6 +6,7 @@ import pytest
 
 from clients.plant.node import PlantNodeConfig, PlantProcess
 from clients.robot.node import RobotNodeConfig, RobotProcess
+from service.cooperation.clock import Clock
 from service.cooperation.task import builtin_task
 from service.network.transport import MemoryPublisher
 from service.wire.messages import ArmSetpoint
@@ -30,11 +31,11 @@ def _torques(message: bytes | None) -> np.ndarray | None:
 
 
 class _Cell:
-    """A plant process, the arm's controller process in `mode`, and a twin controller applied by hand."""
+    """A plant process, the arm's controller process on `clock`, and a twin controller applied by hand."""
 
-    def __init__(self, mode: str, native: bool):
+    def __init__(self, clock: Clock, native: bool):
         self.plant = PlantProcess(PlantNodeConfig(task=TASK))
-        self.robot = RobotProcess(RobotNodeConfig(task=TASK, arm="sv3x", mode=mode), native=native)
+        self.robot = RobotProcess(RobotNodeConfig(task=TASK, arm="sv3x", clock=clock), native=native)
         if native and self.robot.native is None:
             pytest.skip("no C compiler here: the C path does not build")
         self.twin = RobotProcess(RobotNodeConfig(task=TASK, arm="sv3x"), native=False).controller
@@ -59,7 +60,7 @@ NATIVE = pytest.mark.parametrize("native", [True, False], ids=["c", "python"])
 
 @NATIVE
 def test_pipelined_torques_of_tick_k_apply_the_setpoint_of_tick_k_minus_one_whichever_comes_first(native):
-    cell = _Cell("pipelined", native)
+    cell = _Cell(Clock.PIPELINED, native)
     robot = cell.robot
     setpoints = {}
     assert cell.frame() is None, "tick 0 waits for its own setpoint"
@@ -95,7 +96,7 @@ def test_pipelined_torques_of_tick_k_apply_the_setpoint_of_tick_k_minus_one_whic
 
 @NATIVE
 def test_lockstep_torques_of_tick_k_apply_the_setpoint_of_tick_k(native):
-    cell = _Cell("lockstep", native)
+    cell = _Cell(Clock.LOCKSTEP, native)
     robot = cell.robot
     for tick in range(3):
         assert cell.frame() is None
@@ -107,13 +108,13 @@ def test_lockstep_torques_of_tick_k_apply_the_setpoint_of_tick_k(native):
 
 
 @NATIVE
-@pytest.mark.parametrize("mode", ["pipelined", "lockstep"])
-def test_a_frame_whose_setpoint_never_comes_starts_the_hold_clock(mode, native):
-    cell = _Cell(mode, native)
+@pytest.mark.parametrize("clock", [Clock.PIPELINED, Clock.LOCKSTEP])
+def test_a_frame_whose_setpoint_never_comes_starts_the_hold_clock(clock, native):
+    cell = _Cell(clock, native)
     robot = cell.robot
     assert cell.frame() is None
     message, _ = _setpoint(0, robot)
     cell.step(_torques(robot.on_setpoint(message, None)))
-    if mode == "pipelined":
+    if clock == Clock.PIPELINED:
         cell.step(cell.frame())  # tick 1 applies tick 0's setpoint
     assert cell.frame() is None and robot.silent_since is not None

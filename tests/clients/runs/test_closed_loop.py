@@ -9,6 +9,7 @@ import pytest
 from clients.builders import plant_config_for
 from clients.runs.in_process import InProcessCell
 from clients.runs.report import summarize
+from service.cooperation.clock import Clock
 from service.cooperation.task import Limits, Phases, RectanglePath, TaskConfig, WaypointPath, builtin_task
 
 
@@ -78,16 +79,16 @@ def test_supervisor_stops_safely_and_holds_the_box():
 
 def test_setpoints_applied_late_need_the_real_time_gain():
     """Real time applies each setpoint a tick late or more: the default internal-force gain does not survive
-    one tick, REALTIME_INTERNAL_KI survives three, and task_for_mode lowers a task's gain to it there."""
-    from service.cooperation.task import REALTIME_INTERNAL_KI, task_for_mode
+    one tick, REALTIME_INTERNAL_KI survives three, and task_for_clock lowers a task's gain to it there."""
+    from service.cooperation.task import REALTIME_INTERNAL_KI, task_for_clock
 
     task = TaskConfig(path=RectanglePath(width=0.06, height=0.04))
     late = InProcessCell(task, plant_config_for(task), setpoint_delay=1).run()
     assert late.stop_reason is not None and "internal force" in late.stop_reason
-    tolerant, note = task_for_mode(task, "realtime")
+    tolerant, note = task_for_clock(task, Clock.REALTIME)
     assert tolerant.gains.internal_ki == REALTIME_INTERNAL_KI and "1300 -> 400" in note
-    assert task_for_mode(tolerant, "realtime") == (tolerant, None)
-    assert task_for_mode(task, "lockstep") == (task, None)
+    assert task_for_clock(tolerant, Clock.REALTIME) == (tolerant, None)
+    assert task_for_clock(task, Clock.LOCKSTEP) == (task, None)
     result = InProcessCell(tolerant, plant_config_for(tolerant), setpoint_delay=3).run()
     assert result.stop_reason is None
     assert summarize(result, None)["internal_force_error_N"]["max"] <= 2.5
@@ -116,10 +117,10 @@ def test_the_internal_force_loop_holds_when_the_service_misses_half_the_ticks_an
     """The internal-force PI integrates one period per cycle, so its gain per second falls with the service's
     rate. Integrating over the missed ticks instead, this run (one tick in two missed, setpoints two cycles
     late, the real-time gain) passed the 10 N limit at 0.5 s."""
-    from service.cooperation.task import task_for_mode
+    from service.cooperation.task import task_for_clock
 
-    task, _ = task_for_mode(TaskConfig(path=RectanglePath(width=0.06, height=0.04), phases=Phases(hold=0.2, squeeze=0.3)),
-                            "realtime")
+    task, _ = task_for_clock(TaskConfig(path=RectanglePath(width=0.06, height=0.04),
+                                        phases=Phases(hold=0.2, squeeze=0.3)), Clock.REALTIME)
     result = InProcessCell(task, plant_config_for(task), setpoint_delay=2, skip_every=2).run()
     assert result.stop_reason is None
     summary = summarize(result, None)

@@ -17,9 +17,9 @@ from clients.builders import plant_config_for
 from clients.runs.distributed import DistributedCell, merge_records, run_distributed
 from clients.runs.in_process import InProcessCell
 from clients.runs.report import summarize
-from service.cooperation.task import Phases, RectanglePath, TaskConfig, builtin_task, task_for_mode
+from service.cooperation.clock import SETPOINT_LAG, Clock
+from service.cooperation.task import Phases, RectanglePath, TaskConfig, builtin_task, task_for_clock
 from service.network.transport import STAMP_EVERY, query
-from service.wire.protocol import SETPOINT_LAG
 
 pytestmark = pytest.mark.multiprocess
 
@@ -27,7 +27,7 @@ SHORT = TaskConfig(name="short", path=RectanglePath(width=0.04, height=0.03, pea
                    phases=Phases(hold=0.05, squeeze=0.1, settle=0.05, final_hold=0.05))
 """A 40 x 30 mm rectangle: three seconds of simulated time, every phase visited."""
 
-EXACT = ("t", "phase", "mode", "squeeze_desired", "env_command", "qp_status", "qp_iterations", "fallback")
+EXACT = ("t", "phase", "priority", "squeeze_desired", "env_command", "qp_status", "qp_iterations", "fallback")
 
 
 def assert_same_run(a: dict, b: dict) -> None:
@@ -58,10 +58,10 @@ def assert_same_summary(a: dict, b: dict, path: str = "") -> None:
             assert a[k] == b[k], f"{path}.{k}"
 
 
-def _compare_with_in_process(task: TaskConfig, folder: Path, mode: str = "lockstep") -> None:
-    """The distributed run in `mode` against the in-process run with the same setpoint lag (pipelined: one
+def _compare_with_in_process(task: TaskConfig, folder: Path, clock: Clock = Clock.LOCKSTEP) -> None:
+    """The distributed run on `clock` against the in-process run with the same setpoint lag (pipelined: one
     tick, and the gain the service lowers to for it)."""
-    distributed, report = run_distributed(task, folder, mode=mode)
+    distributed, report = run_distributed(task, folder, clock=clock)
     assert report["exit_codes"] == {"service": 0, "robot/sv3x": 0, "robot/up6": 0, "plant": 0}
     assert sum(report["plant"]["misses"].values()) == 0
     for arm in ("sv3x", "up6"):  # no setpoint late, no hold before the task's last tick (one on exit is fine)
@@ -71,16 +71,16 @@ def _compare_with_in_process(task: TaskConfig, folder: Path, mode: str = "lockst
         # latency from the stamped ticks only (every STAMP_EVERY-th): frames of ticks 0..tick, setpoints of the cycles
         assert robot["sensor_latency_us"]["count"] == robot["tick"] // STAMP_EVERY + 1, arm
         assert robot["setpoint_latency_us"]["count"] == -(-distributed.cycles // STAMP_EVERY), arm
-    task = task_for_mode(task, mode)[0]
-    local = InProcessCell(task, plant_config_for(task), setpoint_delay=SETPOINT_LAG[mode]).run()
+    task = task_for_clock(task, clock)[0]
+    local = InProcessCell(task, plant_config_for(task), setpoint_delay=SETPOINT_LAG[clock]).run()
     assert distributed.cycles == local.cycles
     assert_same_run(local.log, distributed.log)
     assert_same_summary(summarize(local, None), summarize(distributed, None))
 
 
-@pytest.mark.parametrize("mode", ["lockstep", "pipelined"])
-def test_a_short_run_equals_the_in_process_run(tmp_path, mode):
-    _compare_with_in_process(SHORT, tmp_path, mode)
+@pytest.mark.parametrize("clock", [Clock.LOCKSTEP, Clock.PIPELINED])
+def test_a_short_run_equals_the_in_process_run(tmp_path, clock):
+    _compare_with_in_process(SHORT, tmp_path, clock)
 
 
 @pytest.mark.slow
@@ -134,7 +134,8 @@ def test_operator_verbs_on_real_processes(tmp_path):
                                   capture_output=True, text=True, timeout=60)
             assert good.returncode == 0, good.stderr
             assert json.loads(good.stdout)["settings"]["priority"] == "weighted"
-            assert _status(session, cell, "service")["priority"] == "weighted"
+            weighted = _status(session, cell, "service")
+            assert weighted["priority"] == "weighted" and weighted["active_priority"] == "weighted"
 
             # a second service for the same cell is refused
             second = subprocess.run([*cli, "serve", "--task", str(tmp_path / "task.json"), "--cell", "ops",
@@ -207,9 +208,9 @@ def test_a_silent_service_puts_the_arms_in_safe_hold_and_a_lost_arm_stops_the_ta
         _assert_all_exited(cell)
 
 
-def test_real_time_mode_keeps_the_wall_clock(tmp_path):
+def test_real_time_keeps_the_wall_clock(tmp_path):
     """1 kHz of wall time whatever the others do: ticks follow the clock; lateness is counted, not waited for."""
-    cell = DistributedCell(SHORT, tmp_path, cell="rt", mode="realtime", extra={"plant": ["--max-seconds", "2.0"]})
+    cell = DistributedCell(SHORT, tmp_path, cell="rt", clock=Clock.REALTIME, extra={"plant": ["--max-seconds", "2.0"]})
     try:
         cell.start()
         plant = cell.children["plant"].process
@@ -225,7 +226,7 @@ def test_real_time_mode_keeps_the_wall_clock(tmp_path):
         cell.stop()
         for arm in ("sv3x", "up6"):
             robot = json.loads((tmp_path / f"robot-{arm}.json").read_text())
-            assert robot["mode"] == "realtime" and robot["commands"] > 0
+            assert robot["clock"] == "realtime" and robot["commands"] > 0
         service = json.loads((tmp_path / "service.json").read_text())  # the gain for late setpoints
         assert any("internal_ki 1300 -> 400" in event for event in service["events"]), service["events"]
     finally:
@@ -236,7 +237,8 @@ def test_real_time_mode_keeps_the_wall_clock(tmp_path):
 def test_real_time_counts_no_lateness_for_an_arm_whose_controller_is_gone(tmp_path):
     """A stopped controller sends nothing more: the plant stops counting its ticks late once its token goes
     (it used to count every tick of a stopping cell's last moments)."""
-    cell = DistributedCell(SHORT, tmp_path, cell="gone", mode="realtime", extra={"plant": ["--max-seconds", "4.0"]})
+    cell = DistributedCell(SHORT, tmp_path, cell="gone", clock=Clock.REALTIME,
+                           extra={"plant": ["--max-seconds", "4.0"]})
     try:
         cell.start()
         with cell.session() as session:

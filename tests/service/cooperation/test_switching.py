@@ -7,12 +7,13 @@ from service.cooperation.task import builtin_task
 from service.coordination.coordinator import BLEND_TIME, CoordinationService
 from service.coordination.distributor import FrictionSpec
 from service.wire.messages import ArmState
+from solvers.priority import Priority
 
 PERIOD = 0.001
 
 
-class ModeStub:
-    """A distributor whose answer says which mode asked: zeros for hic_first, ones for internal_first."""
+class PriorityStub:
+    """A distributor whose answer says which priority asked: zeros for hic_first, ones for internal_first."""
 
     def __init__(self):
         from service.coordination.distributor import DistributorCounters
@@ -20,8 +21,9 @@ class ModeStub:
         self.counters = DistributorCounters()
         self.last_result = None
 
-    def distribute(self, states, center, wrench, internal, mode, weights=(1.0, 1.0), secondary=False, fast=None):
-        value = 0.0 if mode == "hic_first" else 1.0
+    def distribute(self, states, center, wrench, internal, priority, weights=(1.0, 1.0), secondary=False,
+                   fast=None):
+        value = 0.0 if priority == Priority.HIC_FIRST else 1.0
         return np.full((len(states), 6), value), None, False
 
 
@@ -40,12 +42,12 @@ SLOPE = 0.6 / np.sqrt(2.0)
 
 
 def _service(task):
-    """A coordination service for the frictional cell whose distributor says which mode asked."""
+    """A coordination service for the frictional cell whose distributor says which priority asked."""
     cell = Cell(CellConfig(grasp="frictional"))
     friction = FrictionSpec(mu=0.6, torsion=0.01, pad_half_size=0.03, min_normal=2.0)
     service = CoordinationService(task, cell.box, [cell.box_T_grasp(k) for k in range(2)], [3.0, 6.0], PERIOD,
                                   friction)
-    service.distributor = ModeStub()
+    service.distributor = PriorityStub()
     return cell, service
 
 
@@ -55,18 +57,18 @@ def test_near_slip_switches_to_internal_first_and_blends():
     slope = SLOPE
     safe, near_slip = _states(cell, 0.3 * slope * 20.0), _states(cell, 0.9 * slope * 20.0)
     service.start(safe)
-    commands, modes = [], []
+    commands, priorities = [], []
     for k in range(1200):
         states = safe if k < 700 else near_slip  # the squeeze phase is over by then: desired 30 N
         _, rec = service.cycle(states)
         commands.append(rec.grasp_command[0, 0])
-        modes.append(rec.mode)
-    assert modes[699] == "hic_first" and modes[-1] == "internal_first"
+        priorities.append(rec.priority)
+    assert priorities[699] == Priority.HIC_FIRST and priorities[-1] == Priority.INTERNAL_FIRST
     steps = np.abs(np.diff(commands))
     # from 0 to 1 over BLEND_TIME, never more than one cycle's share at once
     assert commands[699] == 0.0 and commands[-1] == 1.0
     assert steps.max() <= PERIOD / BLEND_TIME + 1e-9
-    switch = modes.index("internal_first")
+    switch = priorities.index(Priority.INTERNAL_FIRST)
     assert 0.3 <= commands[switch + int(BLEND_TIME / PERIOD) // 2] <= 0.7  # half-way through the blend
 
 
@@ -78,4 +80,4 @@ def test_no_switch_when_the_desired_squeeze_is_below_what_the_load_needs():
     service.start(near_slip)
     for k in range(800):
         _, rec = service.cycle(near_slip)
-    assert rec.mode == "hic_first"  # putting a 5 N squeeze first would drop the box
+    assert rec.priority == Priority.HIC_FIRST  # putting a 5 N squeeze first would drop the box

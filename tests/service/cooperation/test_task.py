@@ -4,6 +4,7 @@ import pytest
 
 from models.errors import ConfigError
 from service.cooperation.task import TaskConfig, builtin_task, load_task, task_from_dict
+from solvers.priority import Priority
 
 
 def test_toml_and_yaml_task_files_load(tmp_path):
@@ -25,7 +26,9 @@ def test_toml_and_yaml_task_files_load(tmp_path):
         ({"selection": [1, 1, 2, 1, 1, 1]}, ["selection", "0 (force) or 1 (position)"]),
         ({"impedance": {"mass": [0, 1, 1, 1, 1, 1]}}, ["impedance.mass", "(0, 1e4]"]),
         ({"priority": "fastest"}, ["priority", "hic_first"]),
+        ({"environment": "contact"}, ["needs a wall"]),
         ({"mode": "contact"}, ["needs a wall"]),
+        ({"environment": "nearby"}, ["environment", "'free' or 'contact'"]),
         ({"gains": {"internal_ki": 5000}}, ["gains.internal_ki", "less than or equal to 1500"]),
         ({"colour": "red"}, ["colour", "Extra inputs are not permitted"]),
     ],
@@ -55,6 +58,22 @@ def test_unreadable_and_malformed_files(tmp_path):
 def test_builtin_tasks():
     assert builtin_task("rectangle") == TaskConfig()
     wall = builtin_task("wall")
-    assert wall.mode == "contact" and wall.selection[2] == 0 and wall.env_force[2] == 10.0
+    assert wall.environment == "contact" and wall.selection[2] == 0 and wall.env_force[2] == 10.0
+    assert builtin_task("frictional").priority is Priority.SWITCHED
     with pytest.raises(ConfigError, match="unknown task"):
         builtin_task("circle")
+
+
+def test_a_task_file_of_the_old_spelling_loads(tmp_path):
+    """`mode = "contact"` (the field's old name) still reads as environment; a task saved today reads back."""
+    wall = builtin_task("wall")
+    old = tmp_path / "old.toml"
+    old.write_text('name = "wall"\nmode = "contact"\nselection = [1, 1, 0, 1, 1, 1]\nenv_force = [0, 0, 10, 0, 0, 0]\n'
+                   '[path]\nkind = "waypoints"\npoints = [[2.0, 0.08, 0.0], [6.0, -0.08, 0.0], [8.0, 0.0, 0.0]]\n'
+                   '[wall]\nnormal = [0, 0, 1]\npoint = [0, 0, 0.355]\nstiffness = 5000.0\ndamping = 50.0\n'
+                   'friction = 0.0\n')
+    assert load_task(old) == wall
+    saved = tmp_path / "saved.json"
+    saved.write_text(wall.model_dump_json())
+    assert '"environment":"contact"' in saved.read_text() and load_task(saved) == wall
+    assert task_from_dict({"priority": "weighted"}).priority is Priority.WEIGHTED

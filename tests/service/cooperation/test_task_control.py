@@ -5,11 +5,14 @@ import pytest
 
 from models.cell import Cell, CellConfig
 from models.errors import ConfigError
+from service.cooperation.clock import Clock
+from service.cooperation.states import TaskState
 from service.cooperation.supervisor import PAUSE_TIME, TaskClock
 from service.cooperation.task import TaskConfig, builtin_task
 from service.coordination.coordinator import CoordinationService
 from service.coordination.planner import PathPlanner, rectangle_moves, time_scaled
 from service.wire.messages import ArmSetpoint, ArmState, StatesOfBodies
+from solvers.priority import Priority
 
 PERIOD = 0.001
 
@@ -74,20 +77,20 @@ def _service(task=None):
 def test_commands_follow_the_task_state():
     service, states = _service()
     service.start(states, running=False)
-    assert service.state == "waiting"
+    assert service.state == TaskState.WAITING
     for _ in range(50):
         service.cycle(states)
-    assert service.clock.time == 0.0, "waiting, the task clock stands still"
+    assert service.task_clock.time == 0.0, "waiting, the task clock stands still"
     with pytest.raises(ConfigError, match="cannot pause: the task is waiting"):
         service.command("pause")
     with pytest.raises(ConfigError, match="command must be one of"):
         service.command("jump")
-    assert service.command("start") == "running"
-    assert service.command("pause") == "paused"
+    assert service.command("start") == TaskState.RUNNING
+    assert service.command("pause") == TaskState.PAUSED
     with pytest.raises(ConfigError, match="cannot start"):
         service.command("start")
-    assert service.command("resume") == "running"
-    assert service.command("stop") == "stopped"
+    assert service.command("resume") == TaskState.RUNNING
+    assert service.command("stop") == TaskState.STOPPED
     assert service.supervisor.stop_reason.startswith("operator stop")
     with pytest.raises(ConfigError, match="cannot stop: the task is stopped"):
         service.command("stop")
@@ -156,7 +159,7 @@ def test_the_records_logged_parts_are_what_they_name():
 def test_a_cycle_on_bodies_equals_the_cycle_on_states_through_qps_a_blend_and_a_stop():
     """Off the fast path the service process's cycle reads ArmStates made from the bodies (StatesOfBodies):
     the same setpoints as the in-process cycle through QPs (torque limits that bind), the blend of a change
-    of priority mode, and a stop."""
+    of priority, and a stop."""
     on_states, states = _service()
     on_bodies, _ = _service()
     tight = [ArmState(s.pose, s.twist, s.wrench, s.torque_map, -np.full(6, 4.0), np.full(6, 4.0)) for s in states]
@@ -166,17 +169,17 @@ def test_a_cycle_on_bodies_equals_the_cycle_on_states_through_qps_a_blend_and_a_
     for k in range(120):
         for service in (on_states, on_bodies):
             if k == 20:
-                service.change_settings({"priority": "internal_first"})
+                service.change_settings({"priority": Priority.INTERNAL_FIRST})
             if k == 60:
                 service.command("stop")
         setpoints, record = on_states.cycle(tight)
         sent, record_of_bodies = on_bodies.cycle_bodies([s.wire_body() for s in tight])
         blended += on_bodies._blend_from is not None
         np.testing.assert_allclose(sent, np.array([sp.wire for sp in setpoints]), rtol=0.0, atol=1e-12)
-        assert record_of_bodies.qp_status == record.qp_status and record_of_bodies.mode == record.mode
+        assert record_of_bodies.qp_status == record.qp_status and record_of_bodies.priority == record.priority
     solved = on_bodies.distributor.counters
     assert solved.solves - solved.fast > 0 and on_bodies.supervisor.stop_reason is not None
-    assert blended > 10 and record.mode == "internal_first"
+    assert blended > 10 and record.priority == Priority.INTERNAL_FIRST
 
 
 def test_states_of_bodies_are_made_when_first_read():
@@ -194,26 +197,26 @@ def test_settings_change_is_validated_and_all_or_nothing():
     before = service.settings()
     with pytest.raises(ConfigError, match=r"settings: gains.internal_ki: .*less than or equal to 1500"):
         service.change_settings({"priority": "weighted", "gains": {"internal_ki": 5000.0}})
-    assert service.settings() == before and service.task.priority == "hic_first", "nothing half-applied"
+    assert service.settings() == before and service.task.priority == Priority.HIC_FIRST, "nothing half-applied"
     with pytest.raises(ConfigError, match="gains.kp cannot change while the task runs"):
         service.change_settings({"gains": {"kp": 10.0}})
     with pytest.raises(ConfigError, match="grasp cannot change"):
         service.change_settings({"grasp": "frictional"})
     after = service.change_settings({"priority": "weighted", "gains": {"internal_ki": 400.0}})
     assert after["priority"] == "weighted" and after["gains"]["internal_ki"] == 400.0
-    assert service.internal.ki == 400.0 and service.mode == "weighted"
-    assert service._blend_from == "hic_first", "a priority change blends the commanded wrenches"
+    assert service.internal.ki == 400.0 and service.priority == Priority.WEIGHTED
+    assert service._blend_from == Priority.HIC_FIRST, "a priority change blends the commanded wrenches"
 
 
 def test_a_real_time_service_keeps_the_internal_gain_late_setpoints_tolerate():
     from service.cooperation.task import REALTIME_INTERNAL_KI
     from service.network.node import ServeConfig, ServiceProcess
 
-    proc = ServiceProcess(ServeConfig(task=TaskConfig(), mode="realtime"))
+    proc = ServiceProcess(ServeConfig(task=TaskConfig(), clock=Clock.REALTIME))
     assert proc.service.task.gains.internal_ki == REALTIME_INTERNAL_KI  # lowered from the task's 1300
     assert any("1300 -> 400" in event for event in proc.events)
     before = proc.service.settings()
-    with pytest.raises(ConfigError, match=r"internal_ki must be at most 400 /s in realtime mode.*got 1300"):
+    with pytest.raises(ConfigError, match=r"internal_ki must be at most 400 /s on the realtime clock.*got 1300"):
         proc.change_settings({"priority": "weighted", "gains": {"internal_ki": 1300.0}})
     assert proc.service.settings() == before, "nothing half-applied"
     after = proc.change_settings({"gains": {"internal_ki": 300.0}})
@@ -239,7 +242,7 @@ def test_a_cycle_after_skipped_ticks_integrates_over_them():
             squeeze = (1 - 2 * k) * np.r_[3.0, 2.0, 1.0, 0.0, 0.0, 0.0]  # opposed: an internal force the PI integrates
             moved.append(ArmState(pose, s.twist, squeeze, s.torque_map, s.torque_low, s.torque_high))
         service.cycle(moved, ticks)
-        assert service.clock.time == pytest.approx(ticks * PERIOD, rel=1e-12)
+        assert service.task_clock.time == pytest.approx(ticks * PERIOD, rel=1e-12)
         changes[ticks] = (service.hic.twist_s.copy(), service.internal.integral.copy())
     (twist_1, integral_1), (twist_3, integral_3) = changes[1], changes[3]
     assert np.linalg.norm(twist_1) > 1e-6 and np.linalg.norm(integral_1) > 1e-6
@@ -251,7 +254,7 @@ def test_a_cycle_after_skipped_ticks_integrates_over_them():
     assert service.max_cycle_ticks == 5  # the default impedance (omega_n 30 rad/s, xi 1) at T = 1 ms
     service.cycle(states, service.max_cycle_ticks + 4)
     assert service.lost_ticks == 4
-    assert service.clock.time == pytest.approx(service.max_cycle_ticks * PERIOD, rel=1e-12)
+    assert service.task_clock.time == pytest.approx(service.max_cycle_ticks * PERIOD, rel=1e-12)
     # the states moved over all nine ticks: eq. (6) keeps that spacing, not the HIC's capped one
     assert service.estimator.state[13] == pytest.approx((service.max_cycle_ticks + 4) * PERIOD, rel=1e-12)
     service.cycle(states, np.int64(2))  # a numpy integer is a whole number too

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from models.cell import Cell, CellConfig
+from service.cooperation.clock import Clock
 from service.cooperation.task import builtin_task
 from service.network.node import ServeConfig, ServiceProcess
 from service.network.transport import MemoryPublisher
@@ -21,7 +22,7 @@ def test_the_service_cycles_on_the_newest_tick_every_arm_has_never_on_a_mix():
     """In real time one arm's state can come before the other's. A cycle on arm 0's tick 2 and arm 1's tick 1
     would synthesize the object from grasps a tick apart (at 0.1 m/s, 0.1 mm: eq. (6) read 100 N of it)."""
     task = builtin_task("rectangle")
-    proc = ServiceProcess(ServeConfig(task=task, autostart=True, mode="realtime"))
+    proc = ServiceProcess(ServeConfig(task=task, autostart=True, clock=Clock.REALTIME))
     cell = Cell(CellConfig(grasp=task.grasp, wall=task.wall))
     publishers = [MemoryPublisher(), MemoryPublisher()]
     sequences = Decoder(Kind.ARM_SETPOINT)
@@ -44,10 +45,10 @@ def test_the_service_cycles_on_the_newest_tick_every_arm_has_never_on_a_mix():
     feed(0, 3, 4, 5)
     feed(1, 5)
     assert proc.ready()
-    before = proc.service.clock.time
+    before = proc.service.task_clock.time
     proc.cycle(publishers)
     assert proc.last_tick == 5 and proc.cycles == 3
-    assert proc.service.clock.time - before == pytest.approx(0.003, abs=1e-12), "the task clock counts the three ticks"
+    assert proc.service.task_clock.time - before == pytest.approx(0.003, abs=1e-12), "the task clock counts 3 ticks"
     feed(0, 4)  # older than the last cycle: dropped
     feed(1, 4)
     assert not proc.ready()
@@ -79,13 +80,13 @@ def test_a_lost_arm_stands_in_with_its_last_state_and_stops_the_task():
     assert not never.ready()
 
 
-@pytest.mark.parametrize("mode", ["lockstep", "pipelined"])
-def test_with_the_plant_as_clock_the_service_cycles_on_every_tick_in_order(mode):
+@pytest.mark.parametrize("clock", [Clock.LOCKSTEP, Clock.PIPELINED])
+def test_with_the_plant_as_clock_the_service_cycles_on_every_tick_in_order(clock):
     """Pipelined, tick k + 1's states can come before tick k's cycle (the robots' torques of tick k + 1 apply
     the setpoint of tick k): taking the newest tick would skip tick k, whose setpoint the robots wait for."""
     task = builtin_task("rectangle")
     cell = Cell(CellConfig(grasp=task.grasp, wall=task.wall))
-    proc = ServiceProcess(ServeConfig(task=task, autostart=True, mode=mode))
+    proc = ServiceProcess(ServeConfig(task=task, autostart=True, clock=clock))
     publishers = [MemoryPublisher(), MemoryPublisher()]
     sequences = Decoder(Kind.ARM_SETPOINT)
     for arm in (0, 1):

@@ -236,22 +236,26 @@ def test_the_loop_meter_times_the_main_thread_whoever_ticks():
 
 
 def test_the_loop_meter_ends_at_the_last_cycle_not_at_the_report():
-    """A process reports at exit, after the cell's shutdown and its record's writing: that time is not the
-    loop's (a 4.5 s lockstep run read about a fifth slower to its exit)."""
+    """A process reports at exit, after the cell's shutdown and its record's writing: neither that wall time
+    nor that CPU time is the loop's."""
     from service.network.transport import LoopMeter
 
-    now = [100.0]
-    meter = LoopMeter(clock=lambda: now[0])
+    now, cpu = [100.0], [5.0, 2.0]
+    meter = LoopMeter(clock=lambda: now[0], cpu_clock=lambda: (cpu[0], cpu[1]))
     for _ in range(129):
         meter.tick()
         now[0] += 0.001  # a 1 ms cycle
+        cpu[0] += 0.0005  # 500 us of the process's CPU a cycle
+        cpu[1] += 0.0003  # 300 us of it on the main thread
     now[0] += 0.3  # the shutdown and the record, after the last cycle
+    cpu[0] += 0.05
+    cpu[1] += 0.05
     report = meter.report()
     assert report["cycles"] == 128
     assert report["wall_s"] == pytest.approx(0.128, abs=1e-9)
     assert report["cycles_per_s"] == pytest.approx(1000.0, rel=1e-9)
-    assert report["cycles_per_s"] > 128 / 0.2
-    assert 400.0 < report["cpu_us_per_cycle"] < 650.0  # not the 50 ms of the record spread over the cycles
+    assert report["cpu_us_per_cycle"] == pytest.approx(500.0, rel=1e-9)
+    assert report["main_thread_cpu_us_per_cycle"] == pytest.approx(300.0, rel=1e-9)
 
 
 def test_a_process_keeps_the_newest_samples_only():

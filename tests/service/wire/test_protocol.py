@@ -7,10 +7,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from service.cooperation.states import Phase
 from service.wire.protocol import (
     FIELDS,
     HEADER,
     MAGIC,
+    STATUS_BODY,
     VERSION,
     Decoder,
     Kind,
@@ -19,6 +21,7 @@ from service.wire.protocol import (
     key,
     message_size,
 )
+from solvers.priority import Priority
 
 ARM_KINDS = list(FIELDS)
 
@@ -28,7 +31,7 @@ def _values(kind, rng):
 
 
 def _status():
-    return {"phase": "move", "mode": "hic_first", "solves": 10, "failures": 1, "fallbacks": 1,
+    return {"phase": Phase.MOVE, "priority": Priority.HIC_FIRST, "solves": 10, "failures": 1, "fallbacks": 1,
             "position_error": 1e-4, "orientation_error": 2e-4, "internal_force_error": 0.3}
 
 
@@ -143,6 +146,28 @@ def test_encoder_refuses_bad_input():
         encode(Kind.TORQUE_COMMAND, 0, 0.0, torques=np.r_[np.zeros(5), np.nan])
     with pytest.raises(ProtocolError, match="missing field 'dq'"):
         encode(Kind.SENSOR_FRAME, 0, 0.0, q=np.zeros(6))
+
+
+def test_status_codes_are_the_documented_ones():
+    """The status message's phase and priority codes (docs/protocol.md): each member's index in its enum, a
+    member or its value as a plain str encoding alike, and decoding to the member."""
+    phases = ("hold", "squeeze", "move", "settle", "final_hold", "done", "stopped")
+    priorities = ("hic_first", "internal_first", "weighted", "switched")
+    assert tuple(Phase) == phases and tuple(Priority) == priorities
+    decoder = Decoder(Kind.STATUS)
+    for code, phase in enumerate(phases):
+        for other, priority in enumerate(priorities):
+            values = {**_status(), "phase": phase, "priority": priority}
+            data = encode(Kind.STATUS, 7, 1.25, **values)
+            assert data == encode(Kind.STATUS, 7, 1.25, **{**values, "phase": Phase(phase),
+                                                            "priority": Priority(priority)})
+            assert data[HEADER.size:] == STATUS_BODY.pack(code, other, 10, 1, 1, 1e-4, 2e-4, 0.3)
+            msg = decoder.decode(data)
+            assert msg.values["phase"] is Phase(phase) and msg.values["priority"] is Priority(priority)
+    with pytest.raises(ProtocolError, match="phase must be one of hold, squeeze, .*got 'resting'"):
+        encode(Kind.STATUS, 7, 1.25, **{**_status(), "phase": "resting"})
+    with pytest.raises(ProtocolError, match="priority must be one of hic_first, .*got 'fastest'"):
+        encode(Kind.STATUS, 7, 1.25, **{**_status(), "priority": "fastest"})
 
 
 def test_keys():
