@@ -26,7 +26,7 @@ class BoxSpec:
 
     @property
     def wall(self) -> float:
-        """Wall thickness [m] that gives `mass` at `density` (about 4.8 mm for the paper's box)."""
+        """Wall thickness [m] that gives `mass` at `density` (about 5.1 mm for the paper's box, the default)."""
         a = self.side
         solid = self.density * a**3
         if self.mass >= solid:

@@ -86,10 +86,12 @@ class CellConfig(_Strict):
 
     arms: tuple[ArmPlacement, ArmPlacement] = (
         ArmPlacement(
-            arm="sv3x", base_position=(-0.72, 0.0, 0.0), base_yaw=0.0, posture_hint=(0.0, 0.32, 0.41, 0.0, -0.72, 3.14)
+            arm="sv3x", base_position=(-0.72, 0.0, 0.0), base_yaw=0.0,
+            posture_hint=(0.0, 0.32, 0.41, 0.0, -0.72, 3.14),
         ),
         ArmPlacement(
-            arm="up6", base_position=(0.90, 0.50, 0.0), base_yaw=np.pi, posture_hint=(0.66, 0.51, 0.63, -2.43, -0.33, -3.42)
+            arm="up6", base_position=(0.90, 0.50, 0.0), base_yaw=np.pi,
+            posture_hint=(0.66, 0.51, 0.63, -2.43, -0.33, -3.42),
         ),
     )
     box_center: Vector3 = (0.0, 0.0, 0.42)
@@ -216,9 +218,18 @@ class Cell:
             )
         sensors = "\n".join(arm_sensors(spec, prefix) for spec, prefix in zip(self.specs, self.prefixes))
         actuators = "\n".join(arm_actuators(spec, prefix) for spec, prefix in zip(self.specs, self.prefixes))
+        noslip = ' noslip_iterations="10"' if frictional else ""
+        option = (
+            f'<option timestep="{fmt(timestep)}" gravity="0 0 {fmt(-GRAVITY)}" integrator="implicitfast" '
+            f'cone="elliptic" impratio="10"{noslip}>'
+        )
+        box_geom = (
+            f'<geom name="box_geom" type="box" size="{fmt([box.half] * 3)}" density="0" {box_class} '
+            f'friction="{fmt(cfg.pad_friction)} 0.01 0.0001" rgba="0.7 0.7 0.75 1"/>'
+        )
         return f"""<mujoco model="tandem_cell">
 <compiler angle="radian" autolimits="true"/>
-<option timestep="{fmt(timestep)}" gravity="0 0 {fmt(-GRAVITY)}" integrator="implicitfast" cone="elliptic" impratio="10"{' noslip_iterations="10"' if frictional else ''}>
+{option}
 <flag island="disable"{'' if frictional else ' contact="disable"'}/>
 </option>
 <default>{defaults}</default>
@@ -229,7 +240,7 @@ class Cell:
 <body name="box" pos="{fmt(cfg.box_center)}">
 <freejoint name="box/free"/>
 <inertial pos="0 0 0" mass="{fmt(box.mass)}" diaginertia="{fmt(box.inertia)}"/>
-<geom name="box_geom" type="box" size="{fmt([box.half] * 3)}" density="0" {box_class} friction="{fmt(cfg.pad_friction)} 0.01 0.0001" rgba="0.7 0.7 0.75 1"/>
+{box_geom}
 <site name="box/center"/>
 {grasp_sites}
 </body>

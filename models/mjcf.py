@@ -154,7 +154,8 @@ def arm_actuators(spec: ArmSpec, prefix: str) -> str:
     for i in range(1, spec.dof + 1):
         tau = spec.torque_limits[i - 1]
         lines.append(
-            f'<motor name="{prefix}motor{i}" joint="{prefix}j{i}" gear="1" ctrlrange="{fmt(-tau)} {fmt(tau)}" ctrllimited="true"/>'
+            f'<motor name="{prefix}motor{i}" joint="{prefix}j{i}" gear="1" '
+            f'ctrlrange="{fmt(-tau)} {fmt(tau)}" ctrllimited="true"/>'
         )
     return "\n".join(lines)
 

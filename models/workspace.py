@@ -52,7 +52,9 @@ def rectangle_points(size_y: float, size_z: float, per_edge: int) -> np.ndarray:
     return np.array(points)
 
 
-def rectangle_report(config: CellConfig, size_y: float = 0.20, size_z: float = 0.15, per_edge: int = 10) -> WorkspaceReport:
+def rectangle_report(
+    config: CellConfig, size_y: float = 0.20, size_z: float = 0.15, per_edge: int = 10
+) -> WorkspaceReport:
     """Track both arms' IK around the rectangle and report conditioning and joint-limit margins."""
     cell = Cell(config)
     arms = []
@@ -65,7 +67,8 @@ def rectangle_report(config: CellConfig, size_y: float = 0.20, size_z: float = 0
             pose[2, 3] += dz
             q = cell.grasp_ik(k, pose, q)
             path.append(q)
-            worst_cond = max(worst_cond, scaled_condition(geometric_jacobian(spec.dh, q, cell.flange_T_grasp(k)), CONDITION_LENGTH))
+            jacobian = geometric_jacobian(spec.dh, q, cell.flange_T_grasp(k))
+            worst_cond = max(worst_cond, scaled_condition(jacobian, CONDITION_LENGTH))
             margins = np.minimum(q - spec.lower, spec.upper - q)
             if margins.min() < min_margin:
                 min_margin, min_joint = float(margins.min()), int(np.argmin(margins)) + 1

@@ -208,14 +208,16 @@ def plot_regions(periods: list[float], path: str, delay_steps: int = LOOP_DELAY,
     xis = np.linspace(0.05, 3.0, 120) if xis is None else xis
     fig, axes = plt.subplots(1, len(periods), figsize=(4.2 * len(periods), 4.2), squeeze=False)
     styles = {"paper": ("k--", "paper, eq. (13)"), "routh_hurwitz": ("C0-", "Routh-Hurwitz, all conditions"),
-              "exact_delay": ("C1-", "exact delay e^{-2Ts}"), "discrete": ("C2-", f"sampled loop, delay {delay_steps} T")}
+              "exact_delay": ("C1-", "exact delay e^{-2Ts}"),
+              "discrete": ("C2-", f"sampled loop, delay {delay_steps} T")}
     for ax, T in zip(axes[0], periods):
         bounds = {m: np.array([omega_max_by(m, xi, T, delay_steps) for xi in xis]) for m in METHODS}
         ax.fill_between(xis, 0, bounds["discrete"], color="C2", alpha=0.15, label="stable as it runs")
         for m in METHODS:
             style, label = styles[m]
             ax.plot(xis, bounds[m], style, label=label)
-        ax.set(xlabel="xi_d", ylabel="omega_n [rad/s]", title=f"T = {T * 1e3:g} ms", ylim=(0, 1.1 * bounds["paper"].max()))
+        ax.set(xlabel="xi_d", ylabel="omega_n [rad/s]", title=f"T = {T * 1e3:g} ms",
+               ylim=(0, 1.1 * bounds["paper"].max()))
         ax.legend(fontsize=7)
     fig.suptitle("Stability region of the target impedance (the paper's Fig. 4, corrected)")
     fig.tight_layout()

@@ -30,7 +30,7 @@ class ProxSuiteBackend:
     """ProxSuite's dense ProxQP, warm-started with the previous result on a short budget, retried cold.
 
     A warm start from a different active set can stall: on the recorded frictional problems it ran the
-    whole budget (200 x 200 iterations, up to 0.77 s) where a cold start takes 19-46 iterations. So the
+    whole budget (200 x 200 iterations, far too long for the loop) where a cold start takes a few tens. So the
     warm attempt gets `warm_max_iter` outer and inner iterations and the cold retry the whole budget (then,
     where even that fails, the warm start with the whole budget: the loop's frictional run needs it twice).
     The preconditioner is recomputed at every update: the limits' rows change with the arms' poses.
@@ -58,13 +58,13 @@ class ProxSuiteBackend:
                 qp.settings.verbose = False
                 qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
                 qp.init(problem.H, problem.g, _or_none(problem.A), _or_none(problem.b), _or_none(problem.C),
-                        _or_none(problem.l), _or_none(problem.u))
+                        _or_none(problem.lower), _or_none(problem.u))
                 self._qps[key] = qp
                 qp.solve()
                 warm = False
             else:
                 qp.update(problem.H, problem.g, _or_none(problem.A), _or_none(problem.b), _or_none(problem.C),
-                          _or_none(problem.l), _or_none(problem.u), update_preconditioner=True)
+                          _or_none(problem.lower), _or_none(problem.u), update_preconditioner=True)
                 previous = (qp.results.x.copy(), qp.results.y.copy(), qp.results.z.copy())
                 qp.settings.max_iter = qp.settings.max_iter_in = self.warm_max_iter
                 qp.solve()
@@ -125,7 +125,7 @@ class OSQPBackend:
     def solve(self, problem: QPProblem) -> Solution:
         key = (problem.name, problem.n, problem.n_eq, problem.n_in)
         a = np.vstack([problem.A, problem.C]) if problem.n_eq + problem.n_in else np.zeros((0, problem.n))
-        lo = np.concatenate([problem.b, problem.l])
+        lo = np.concatenate([problem.b, problem.lower])
         hi = np.concatenate([problem.b, problem.u])
         p_full = np.triu(problem.H)
         solver = self._solvers.get(key)
@@ -173,16 +173,16 @@ class OSQPBackend:
 
 
 def _split_inequalities(problem: QPProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """l <= C x <= u as G x <= h, finite sides only; returns G, h and the row and sign of each G row."""
+    """lower <= C x <= u as G x <= h, finite sides only; returns G, h and the row and sign of each G row."""
     rows, signs = [], []
     for i in range(problem.n_in):
         if np.isfinite(problem.u[i]):
             rows.append(i), signs.append(1.0)
-        if np.isfinite(problem.l[i]):
+        if np.isfinite(problem.lower[i]):
             rows.append(i), signs.append(-1.0)
     rows, signs = np.array(rows, dtype=int), np.array(signs)
     g = problem.C[rows] * signs[:, None] if rows.size else np.zeros((0, problem.n))
-    h = np.where(signs > 0, problem.u[rows], -problem.l[rows]) if rows.size else np.zeros(0)
+    h = np.where(signs > 0, problem.u[rows], -problem.lower[rows]) if rows.size else np.zeros(0)
     return g, h, rows, signs
 
 
@@ -256,7 +256,7 @@ class CasadiBackend:
 
         key = (problem.name, problem.n, problem.n_eq, problem.n_in)
         a = np.vstack([problem.A, problem.C]) if problem.n_eq + problem.n_in else np.zeros((0, problem.n))
-        lo = np.concatenate([problem.b, problem.l])
+        lo = np.concatenate([problem.b, problem.lower])
         hi = np.concatenate([problem.b, problem.u])
         t0 = time.perf_counter()
         try:

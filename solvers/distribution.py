@@ -16,7 +16,7 @@ QPs: the lower objective is optimised with the higher one's attained value
 held within a band); weighted is one QP with weights. In every stage the
 objectives below the stage's own enter with the small weight
 SECONDARY_WEIGHT, which keeps each QP well conditioned and breaks ties in the
-lower objectives' favour. Inequalities l <= C x <= u hold in every stage.
+lower objectives' favour. Inequalities lower <= C x <= u hold in every stage.
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ class DistributionData:
     A_free: np.ndarray
     Q: np.ndarray
     C: np.ndarray
-    l: np.ndarray
+    lower: np.ndarray
     u: np.ndarray
     priority: Priority = Priority.HIC_FIRST
     weight_hic: float = 1.0
@@ -116,7 +116,7 @@ def equality_rows_solution(W: np.ndarray, wrench_target: np.ndarray, A_int: np.n
 def _fits(data: DistributionData, x: np.ndarray) -> bool:
     cx = data.C @ x
     slack = FAST_PATH_MARGIN * (1.0 + np.abs(cx))
-    return bool((cx + slack <= data.u).all() and (cx - slack >= data.l).all())
+    return bool((cx + slack <= data.u).all() and (cx - slack >= data.lower).all())
 
 
 def _stage(name: str, blocks: list[tuple[np.ndarray, np.ndarray, float]], data: DistributionData,
@@ -133,7 +133,7 @@ def _stage(name: str, blocks: list[tuple[np.ndarray, np.ndarray, float]], data: 
     for rows, target, weight in blocks:
         h += weight * rows.T @ rows
         g -= weight * rows.T @ target
-    c, lo, hi = data.C, data.l, data.u
+    c, lo, hi = data.C, data.lower, data.u
     if keep_rows is not None:
         band = PRIORITY_BAND * (1.0 + np.abs(keep_values))
         c = np.vstack([c, keep_rows])

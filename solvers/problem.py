@@ -1,7 +1,7 @@
 """A quadratic program and its solution, in one form every backend takes.
 
     minimize    1/2 x^T H x + g^T x
-    subject to  A x = b,  l <= C x <= u
+    subject to  A x = b,  lower <= C x <= u
 
 `Solution` carries the answer with its KKT residuals, so any caller can check
 an answer without trusting the backend that produced it.
@@ -23,7 +23,7 @@ class QPProblem:
     A: np.ndarray
     b: np.ndarray
     C: np.ndarray
-    l: np.ndarray
+    lower: np.ndarray
     u: np.ndarray
     name: str = "qp"
 
@@ -68,14 +68,15 @@ def kkt_residuals(problem: QPProblem, solution: Solution) -> dict[str, float]:
     p = problem
     eq = p.A @ x - p.b if p.n_eq else np.zeros(0)
     cx = p.C @ x if p.n_in else np.zeros(0)
-    viol = np.maximum(cx - p.u, 0.0) + np.maximum(p.l - cx, 0.0) if p.n_in else np.zeros(0)
+    viol = np.maximum(cx - p.u, 0.0) + np.maximum(p.lower - cx, 0.0) if p.n_in else np.zeros(0)
     primal = float(np.max(np.abs(np.concatenate([eq, viol])), initial=0.0))
     grad = p.H @ x + p.g + (p.A.T @ y if p.n_eq else 0.0) + (p.C.T @ z if p.n_in else 0.0)
     dual = float(np.max(np.abs(grad), initial=0.0))
     if p.n_in:
         upper_gap = np.where(np.isfinite(p.u), p.u - cx, 0.0)
-        lower_gap = np.where(np.isfinite(p.l), cx - p.l, 0.0)
-        comp = float(np.max(np.abs(np.maximum(z, 0.0) * upper_gap) + np.abs(np.minimum(z, 0.0) * lower_gap), initial=0.0))
+        lower_gap = np.where(np.isfinite(p.lower), cx - p.lower, 0.0)
+        gaps = np.abs(np.maximum(z, 0.0) * upper_gap) + np.abs(np.minimum(z, 0.0) * lower_gap)
+        comp = float(np.max(gaps, initial=0.0))
     else:
         comp = 0.0
     return {"primal": primal, "dual": dual, "complementarity": comp}

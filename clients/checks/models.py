@@ -285,7 +285,9 @@ def check_workspace() -> list[CheckResult]:
     plant_cell = PlantConfig().cell
     results = []
     for arm in rectangle_report(plant_cell).arms:
-        results.append(_at_most(f"{arm.name}: worst Jacobian condition on the rectangle", arm.worst_condition, 50.0, "1"))
+        results.append(
+            _at_most(f"{arm.name}: worst Jacobian condition on the rectangle", arm.worst_condition, 50.0, "1")
+        )
         results.append(
             CheckResult(
                 f"{arm.name}: smallest joint-limit margin on the rectangle",

@@ -65,8 +65,10 @@ def validation_report(periods=(0.001, 0.002), factors=(0.9, 1.1), path: str | No
         for ax, T in zip(axes[0], periods):
             for run in (r for r in runs if r["T"] == T):
                 verdict = "settles" if run["settled"] else "diverges"
-                ax.plot(run["t"], run["error_mm"], label=f"{run['factor']:g} x omega_max = {run['omega_n']:.0f} rad/s: {verdict}")
-            ax.set(xlabel="t [s]", ylabel="object error y [mm]", title=f"T = {T * 1e3:g} ms, xi = 1", ylim=(-0.05, 0.05))
+                label = f"{run['factor']:g} x omega_max = {run['omega_n']:.0f} rad/s: {verdict}"
+                ax.plot(run["t"], run["error_mm"], label=label)
+            ax.set(xlabel="t [s]", ylabel="object error y [mm]", title=f"T = {T * 1e3:g} ms, xi = 1",
+                   ylim=(-0.05, 0.05))
             ax.legend(fontsize=8)
         fig.tight_layout()
         fig.savefig(path, dpi=110)

@@ -18,6 +18,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from clients.cli.common import fail, task_config
 from clients.cli.network import register as register_network
 from clients.cli.network import rt_priority_option
 from service.cooperation.clock import Clock
@@ -30,12 +31,6 @@ app.add_typer(bench_app, name="bench")
 register_network(app)
 
 console = Console()
-
-
-def fail(message: str) -> None:
-    """One line on stderr, exit status 2."""
-    print(f"tandem: {message}", file=sys.stderr)
-    raise typer.Exit(code=2)
 
 
 def emit_report(report: dict, out: str | None, as_json: bool) -> bool:
@@ -117,11 +112,11 @@ def models_fk(
     console.print(table)
 
 
-@models_app.command("check")
+@models_app.command("check", help="Run the model checks (compilation, MuJoCo vs Pinocchio vs DH, Jacobians, holding, "
+                                  "statics, friction, workspace).")
 def models_check(
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
 ) -> None:
-    """Run the model checks (compilation, MuJoCo vs Pinocchio vs DH, Jacobians, holding, statics, friction, workspace)."""
     from clients.checks.models import ALL_CHECKS
 
     results = []
@@ -138,7 +133,8 @@ def models_check(
             table.add_column(col)
         for r in results:
             mark = "[green]pass[/green]" if r.passed else "[red]FAIL[/red]"
-            table.add_row(r.name + (f" ({r.detail})" if r.detail else ""), f"{r.value:.3g}", f"{r.limit:.3g}", r.unit, mark)
+            table.add_row(r.name + (f" ({r.detail})" if r.detail else ""), f"{r.value:.3g}", f"{r.limit:.3g}", r.unit,
+                          mark)
         console.print(table)
     if not passed:
         raise typer.Exit(code=1)
@@ -199,21 +195,10 @@ def _run_hold(seconds: float, noise: bool, as_json: bool) -> None:
     table.add_row("cycles (1 ms)", str(report.cycles))
     table.add_row(escape("box drift [mm]"), f"{summary['box_drift_mm']:.4f}")
     table.add_row(escape("grasp-frame drift [mm]"), f"{summary['grasp_drift_mm']:.4f}")
-    table.add_row(escape("sensors' vertical force sum [N]"), f"{report.vertical_force_sum:.3f} (box weight {weight:.3f})")
+    table.add_row(escape("sensors' vertical force sum [N]"),
+                  f"{report.vertical_force_sum:.3f} (box weight {weight:.3f})")
     table.add_row("largest torque / limit", f"{report.max_torque_ratio:.3f}")
     console.print(table)
-
-
-def _task(name: str):
-    from models.errors import ConfigError
-    from service.cooperation.task import builtin_task, load_task
-
-    try:
-        if name in ("rectangle", "wall", "frictional"):
-            return builtin_task(name)
-        return load_task(name)
-    except ConfigError as err:
-        fail(str(err))
 
 
 def print_summary(summary: dict) -> None:
@@ -413,11 +398,13 @@ def bench_protocol_cmd(
 
 @app.command("run")
 def run_cmd(
-    task: Annotated[str, typer.Argument(help="rectangle, wall, frictional, hold, or a task file (.toml, .yaml)")] = "rectangle",
+    task: Annotated[str, typer.Argument(help="rectangle, wall, frictional, hold, or a task file (.toml, "
+                                             ".yaml)")] = "rectangle",
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
     out: Annotated[str, typer.Option(help="folder under which the run folder is written")] = "runs",
     noise: Annotated[bool, typer.Option(help="sensor noise, bias and quantization")] = True,
-    mismatch: Annotated[bool, typer.Option(help="plant differs from the controllers' models (10 % mass, friction)")] = True,
+    mismatch: Annotated[bool, typer.Option(help="plant differs from the controllers' models (10 % mass, "
+                                                "friction)")] = True,
     seed: Annotated[int, typer.Option(help="seed of the sensors' noise", min=0)] = 0,
     seconds: Annotated[float, typer.Option(help="hold only: how long [s]", min=0.01, max=600.0)] = 3.0,
     distributed: Annotated[bool, typer.Option(help="plant, robot controllers and service as separate processes "
@@ -446,7 +433,7 @@ def run_cmd(
     from service.cooperation.clock import SETPOINT_LAG
     from service.cooperation.task import task_for_clock
 
-    config, note = task_for_clock(_task(task), clock)
+    config, note = task_for_clock(task_config(task), clock)
     if note is not None and not as_json:
         console.print(note)
     # pipelined in process: the setpoints applied one tick late, as the distributed pipelined run applies them
@@ -482,7 +469,7 @@ def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: 
     from clients.runs.distributed import LaunchError, run_distributed
     from clients.runs.report import write_run
 
-    config = _task(task)
+    config = task_config(task)
     if not as_json:
         from service.cooperation.task import task_for_clock
 
@@ -516,7 +503,8 @@ def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: 
     p = processes["plant"]
     console.print(f"distributed ({clock}): {processes['wall_s']:.1f} s of wall time, "
                   f"{processes['service_loop']['cycles_per_s']:.0f} cycles/s over the task "
-                  f"({p['loop']['cycles_per_s']:.0f} at the plant, to its stop); misses {p['misses']}, late {p['late']}")
+                  f"({p['loop']['cycles_per_s']:.0f} at the plant, to its stop); misses {p['misses']}, "
+                  f"late {p['late']}")
 
 
 stability_app = typer.Typer(no_args_is_help=True, help="Stability of the target impedance (the paper's section 4).")

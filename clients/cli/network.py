@@ -21,6 +21,7 @@ from rich.live import Live
 from rich.markup import escape
 from rich.table import Table
 
+from clients.cli.common import fail, task_config
 from service.cooperation.clock import Clock
 
 console = Console()
@@ -37,11 +38,6 @@ TaskOpt = Annotated[str, typer.Option("--task", help="rectangle, wall, frictiona
 Record = Annotated[Path | None, typer.Option(help="folder to write this process's record to at exit")]
 
 
-def _fail(message: str) -> None:
-    print(f"tandem: {message}", file=sys.stderr)
-    raise typer.Exit(code=2)
-
-
 def endpoints(listen, connect, multicast, mode: str = "peer", lowlatency: bool = False):
     from models.errors import ConfigError
     from service.network.transport import Endpoints, zenoh_config
@@ -51,18 +47,8 @@ def endpoints(listen, connect, multicast, mode: str = "peer", lowlatency: bool =
     try:
         zenoh_config(e)
     except ConfigError as err:
-        _fail(str(err))
+        fail(str(err))
     return e
-
-
-def _task(name: str):
-    from models.errors import ConfigError
-    from service.cooperation.task import builtin_task, load_task
-
-    try:
-        return builtin_task(name) if name in ("rectangle", "wall", "frictional") else load_task(name)
-    except ConfigError as err:
-        _fail(str(err))
 
 
 def rt_priority_option(what: str):
@@ -81,174 +67,179 @@ def _run_process(main, config) -> None:
     try:
         code = main(config)
     except TandemError as err:
-        _fail(str(err))
+        fail(str(err))
     raise typer.Exit(code=code)
 
 
-def register(app: typer.Typer) -> None:
-    """Add the network verbs to the `tandem` app."""
+def plant_cmd(
+    task: TaskOpt = "rectangle", cell: Cell = "cell", listen: Listen = None, connect: Connect = None,
+    multicast: Multicast = None, lowlatency: LowLatency = False,
+    clock: Annotated[Clock, typer.Option(help="lockstep or pipelined (the plant is the clock; the same for the "
+                                              "plant) or realtime (1 kHz wall clock)")]
+    = Clock.LOCKSTEP,
+    noise: Annotated[bool, typer.Option(help="sensor noise, bias and quantization")] = True,
+    mismatch: Annotated[bool, typer.Option(help="plant differs from the controllers' models")] = True,
+    seed: Annotated[int, typer.Option(help="seed of the sensors' noise", min=0)] = 0,
+    deadline: Annotated[float, typer.Option(help="lockstep, pipelined: [s] to wait for an arm's torques (a miss "
+                                                 "after)",
+                                            min=0.001, max=60.0)] = 2.0,
+    startup_timeout: Annotated[float, typer.Option(help="[s] to wait for the other processes", min=0.1)] = 60.0,
+    max_seconds: Annotated[float, typer.Option(help="[s] of simulated time, then exit", min=0.001)] = 600.0,
+    record: Record = None, rt_priority: RtPriority = None,
+) -> None:
+    """The simulated cell (MuJoCo): sensor frames out, torques in."""
+    from clients.plant.node import PlantNodeConfig, main
 
-    @app.command("plant")
-    def plant_cmd(
-        task: TaskOpt = "rectangle", cell: Cell = "cell", listen: Listen = None, connect: Connect = None,
-        multicast: Multicast = None, lowlatency: LowLatency = False,
-        clock: Annotated[Clock, typer.Option(help="lockstep or pipelined (the plant is the clock; the same for the "
-                                                  "plant) or realtime (1 kHz wall clock)")]
-        = Clock.LOCKSTEP,
-        noise: Annotated[bool, typer.Option(help="sensor noise, bias and quantization")] = True,
-        mismatch: Annotated[bool, typer.Option(help="plant differs from the controllers' models")] = True,
-        seed: Annotated[int, typer.Option(help="seed of the sensors' noise", min=0)] = 0,
-        deadline: Annotated[float, typer.Option(help="lockstep, pipelined: [s] to wait for an arm's torques (a miss "
-                                                     "after)",
-                                                min=0.001, max=60.0)] = 2.0,
-        startup_timeout: Annotated[float, typer.Option(help="[s] to wait for the other processes", min=0.1)] = 60.0,
-        max_seconds: Annotated[float, typer.Option(help="[s] of simulated time, then exit", min=0.001)] = 600.0,
-        record: Record = None, rt_priority: RtPriority = None,
-    ) -> None:
-        """The simulated cell (MuJoCo): sensor frames out, torques in."""
-        from clients.plant.node import PlantNodeConfig, main
+    _run_process(main, PlantNodeConfig(
+        task=task_config(task), cell=cell, endpoints=endpoints(listen, connect, multicast, lowlatency=lowlatency),
+        clock=clock, noise=noise,
+        mismatch=mismatch, seed=seed, deadline=deadline, startup_timeout=startup_timeout, record=record,
+        max_seconds=max_seconds, rt_priority=rt_priority))
 
-        _run_process(main, PlantNodeConfig(
-            task=_task(task), cell=cell, endpoints=endpoints(listen, connect, multicast, lowlatency=lowlatency),
-            clock=clock, noise=noise,
-            mismatch=mismatch, seed=seed, deadline=deadline, startup_timeout=startup_timeout, record=record,
-            max_seconds=max_seconds, rt_priority=rt_priority))
 
-    @app.command("robot")
-    def robot_cmd(
-        arm: Annotated[str, typer.Argument(help="the arm: sv3x or up6")],
-        task: TaskOpt = "rectangle", cell: Cell = "cell", listen: Listen = None, connect: Connect = None,
-        multicast: Multicast = None, lowlatency: LowLatency = False,
-        hold_after: Annotated[float, typer.Option(help="[s] without a setpoint before the safe hold",
-                                                  min=0.002, max=60.0)] = 1.0,
-        clock: Annotated[Clock, typer.Option(help="lockstep (answer each setpoint), pipelined (answer frame k "
-                                                  "with setpoint k - 1) or realtime (answer each frame with the "
-                                                  "newest setpoint)")] = Clock.LOCKSTEP,
-        record: Record = None, rt_priority: RtPriority = None,
-    ) -> None:
-        """One arm's controller (eqs. 14-15): sensor frames and setpoints in, arm state and torques out."""
-        from clients.robot.node import RobotNodeConfig, main
+def robot_cmd(
+    arm: Annotated[str, typer.Argument(help="the arm: sv3x or up6")],
+    task: TaskOpt = "rectangle", cell: Cell = "cell", listen: Listen = None, connect: Connect = None,
+    multicast: Multicast = None, lowlatency: LowLatency = False,
+    hold_after: Annotated[float, typer.Option(help="[s] without a setpoint before the safe hold",
+                                              min=0.002, max=60.0)] = 1.0,
+    clock: Annotated[Clock, typer.Option(help="lockstep (answer each setpoint), pipelined (answer frame k "
+                                              "with setpoint k - 1) or realtime (answer each frame with the "
+                                              "newest setpoint)")] = Clock.LOCKSTEP,
+    record: Record = None, rt_priority: RtPriority = None,
+) -> None:
+    """One arm's controller (eqs. 14-15): sensor frames and setpoints in, arm state and torques out."""
+    from clients.robot.node import RobotNodeConfig, main
 
-        config = _task(task)
-        names = ("sv3x", "up6")
-        if arm not in names:
-            _fail(f"arm must be one of {', '.join(names)}, got {arm!r}")
-        _run_process(main, RobotNodeConfig(task=config, arm=arm, cell=cell,
-                                           endpoints=endpoints(listen, connect, multicast, lowlatency=lowlatency),
-                                           hold_after=hold_after,
-                                           record=record, clock=clock, rt_priority=rt_priority))
-
-    @app.command("serve")
-    def serve_cmd(
-        task: TaskOpt = "rectangle", cell: Cell = "cell", listen: Listen = None, connect: Connect = None,
-        multicast: Multicast = None, lowlatency: LowLatency = False,
-        autostart: Annotated[bool, typer.Option(help="start the task at once (else: tandem task start)")] = False,
-        record: Record = None,
-        clock: Annotated[Clock, typer.Option(help="lockstep, or pipelined or realtime (the robots apply setpoints "
-                                                  "a tick late or more: the internal-force gain is lowered to "
-                                                  "tolerate it)")]
-        = Clock.LOCKSTEP,
-    ) -> None:
-        """The coordination service: arm states in, setpoints out; status, config and command queries."""
-        from service.network.node import ServeConfig, main
-
-        _run_process(main, ServeConfig(task=_task(task), cell=cell,
+    config = task_config(task)
+    names = ("sv3x", "up6")
+    if arm not in names:
+        fail(f"arm must be one of {', '.join(names)}, got {arm!r}")
+    _run_process(main, RobotNodeConfig(task=config, arm=arm, cell=cell,
                                        endpoints=endpoints(listen, connect, multicast, lowlatency=lowlatency),
-                                       autostart=autostart, record=record, clock=clock))
+                                       hold_after=hold_after,
+                                       record=record, clock=clock, rt_priority=rt_priority))
 
-    @app.command("router")
-    def router_cmd(
-        listen: Listen = None, connect: Connect = None, multicast: Multicast = None, lowlatency: LowLatency = False,
-    ) -> None:
-        """A Zenoh router, for processes on several machines (clients and peers connect to it)."""
-        from service.network.transport import run_router
 
-        e = endpoints(listen or ["tcp/0.0.0.0:7447"], connect, multicast if multicast is not None else False,
-                      mode="router", lowlatency=lowlatency)
-        console.print(f"zenoh router listening on {', '.join(e.listen)}; Ctrl-C stops it")
-        raise typer.Exit(code=run_router(e))
+def serve_cmd(
+    task: TaskOpt = "rectangle", cell: Cell = "cell", listen: Listen = None, connect: Connect = None,
+    multicast: Multicast = None, lowlatency: LowLatency = False,
+    autostart: Annotated[bool, typer.Option(help="start the task at once (else: tandem task start)")] = False,
+    record: Record = None,
+    clock: Annotated[Clock, typer.Option(help="lockstep, or pipelined or realtime (the robots apply setpoints "
+                                              "a tick late or more: the internal-force gain is lowered to "
+                                              "tolerate it)")]
+    = Clock.LOCKSTEP,
+) -> None:
+    """The coordination service: arm states in, setpoints out; status, config and command queries."""
+    from service.network.node import ServeConfig, main
 
-    @app.command("status")
-    def status_cmd(
-        cell: Cell = "cell", connect: Connect = None, multicast: Multicast = None, lowlatency: LowLatency = False,
-        as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
-        timeout: Annotated[float, typer.Option(help="[s] to wait for answers", min=0.05, max=60.0)] = 5.0,
-    ) -> None:
-        """What every process of the cell says of itself: task state, phase, errors, counters, rates."""
-        wiring = endpoints(None, connect, multicast, mode=_verb_mode(connect), lowlatency=lowlatency)
-        answers = _ask(cell, wiring, "**", "status", None,
-                       timeout)
-        if not answers:
-            _fail(f"no process of cell {cell!r} answered within {timeout:g} s")
-        if as_json:
-            print(json.dumps({"cell": cell, "processes": answers}))
-            return
-        now = time.monotonic()
-        console.print(_status_table(cell, {a.get("role", "?"): (a, now) for a in answers}, now))
+    _run_process(main, ServeConfig(task=task_config(task), cell=cell,
+                                   endpoints=endpoints(listen, connect, multicast, lowlatency=lowlatency),
+                                   autostart=autostart, record=record, clock=clock))
 
-    @app.command("task")
-    def task_cmd(
-        command: Annotated[str, typer.Argument(help="start, pause, resume or stop")],
-        cell: Cell = "cell", connect: Connect = None, multicast: Multicast = None, lowlatency: LowLatency = False,
-        timeout: Annotated[float, typer.Option(help="[s] to wait for the service", min=0.05, max=60.0)] = 5.0,
-    ) -> None:
-        """Start, pause (slow to a stop on the path), resume or stop (safe hold) the cell's task."""
-        if command not in ("start", "pause", "resume", "stop"):
-            _fail(f"task command must be start, pause, resume or stop, got {command!r}")
-        wiring = endpoints(None, connect, multicast, mode=_verb_mode(connect), lowlatency=lowlatency)
-        answer = _ask_service(cell, wiring, "command",
-                              {"command": command}, timeout)
-        console.print(f"task {command}: the task is now {answer['state']}")
 
-    @app.command("config")
-    def config_cmd(
-        changes: Annotated[list[str] | None, typer.Argument(help="FIELD=VALUE to change, e.g. priority=weighted "
-                                                                 "gains.internal_ki=400")] = None,
-        cell: Cell = "cell", connect: Connect = None, multicast: Multicast = None, lowlatency: LowLatency = False,
-        as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
-        timeout: Annotated[float, typer.Option(help="[s] to wait for the service", min=0.05, max=60.0)] = 5.0,
-    ) -> None:
-        """Read the service's changeable settings, or change some (validated; applied at a cycle boundary)."""
-        request = _parse_changes(changes or [])
-        wiring = endpoints(None, connect, multicast, mode=_verb_mode(connect), lowlatency=lowlatency)
-        answer = _ask_service(cell, wiring, "config",
-                              request or None, timeout)
-        if as_json:
-            print(json.dumps(answer))
-            return
-        for name, value in answer["settings"].items():
-            console.print(f"{name} = {json.dumps(value)}")
-        if request:
-            console.print(f"applied at cycle {answer['applied_at_cycle']}")
+def router_cmd(
+    listen: Listen = None, connect: Connect = None, multicast: Multicast = None, lowlatency: LowLatency = False,
+) -> None:
+    """A Zenoh router, for processes on several machines (clients and peers connect to it)."""
+    from service.network.transport import run_router
 
-    @app.command("monitor")
-    def monitor_cmd(
-        cell: Cell = "cell", connect: Connect = None, multicast: Multicast = None, lowlatency: LowLatency = False,
-        rate: Annotated[float, typer.Option(help="[Hz] refresh rate", min=0.2, max=20.0)] = 2.0,
-        seconds: Annotated[float | None, typer.Option(help="stop after this long [s] (default: Ctrl-C)",
-                                                      min=0.1)] = None,
-    ) -> None:
-        """A live table of the cell's processes: rates, errors, forces, counters."""
-        from service.network.transport import open_session, query, wait_for_links
+    e = endpoints(listen or ["tcp/0.0.0.0:7447"], connect, multicast if multicast is not None else False,
+                  mode="router", lowlatency=lowlatency)
+    console.print(f"zenoh router listening on {', '.join(e.listen)}; Ctrl-C stops it")
+    raise typer.Exit(code=run_router(e))
 
-        e = endpoints(None, connect, multicast, mode=_verb_mode(connect), lowlatency=lowlatency)
-        end = time.monotonic() + seconds if seconds else float("inf")
-        if seconds:
-            _dump_stacks_if_stuck(seconds + 2.0 + CLOSE_WAIT + 20.0)
-        with open_session(e) as session, Live(console=console, refresh_per_second=rate) as live:
-            wait_for_links(session, e.links(), 2.0)
-            try:
-                known: dict[str, tuple[dict, float]] = {}  # role -> (its newest answer, when it came)
-                while time.monotonic() < end:
-                    answers = query(session, f"tandem/{cell}/**/query/status", timeout=min(1.0, 1.0 / rate),
-                                    bounded=True)
-                    now = time.monotonic()
-                    known.update({a.get("role", "?"): (a, now) for a in answers})
-                    live.update(_status_table(cell, known, now))
-                    time.sleep(1.0 / rate)
-            except KeyboardInterrupt:
-                pass
-            _exit_if_stuck(CLOSE_WAIT, "monitor")  # the table is out; closing the session must not hang us
+
+def status_cmd(
+    cell: Cell = "cell", connect: Connect = None, multicast: Multicast = None, lowlatency: LowLatency = False,
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    timeout: Annotated[float, typer.Option(help="[s] to wait for answers", min=0.05, max=60.0)] = 5.0,
+) -> None:
+    """What every process of the cell says of itself: task state, phase, errors, counters, rates."""
+    wiring = _verb_endpoints(connect, multicast, lowlatency)
+    answers = _ask(cell, wiring, "**", "status", None, timeout)
+    if not answers:
+        fail(f"no process of cell {cell!r} answered within {timeout:g} s")
+    if as_json:
+        print(json.dumps({"cell": cell, "processes": answers}))
+        return
+    now = time.monotonic()
+    console.print(_status_table(cell, {a.get("role", "?"): (a, now) for a in answers}, now))
+
+
+def task_cmd(
+    command: Annotated[str, typer.Argument(help="start, pause, resume or stop")],
+    cell: Cell = "cell", connect: Connect = None, multicast: Multicast = None, lowlatency: LowLatency = False,
+    timeout: Annotated[float, typer.Option(help="[s] to wait for the service", min=0.05, max=60.0)] = 5.0,
+) -> None:
+    """Start, pause (slow to a stop on the path), resume or stop (safe hold) the cell's task."""
+    if command not in ("start", "pause", "resume", "stop"):
+        fail(f"task command must be start, pause, resume or stop, got {command!r}")
+    wiring = _verb_endpoints(connect, multicast, lowlatency)
+    answer = _ask_service(cell, wiring, "command", {"command": command}, timeout)
+    console.print(f"task {command}: the task is now {answer['state']}")
+
+
+def config_cmd(
+    changes: Annotated[list[str] | None, typer.Argument(help="FIELD=VALUE to change, e.g. priority=weighted "
+                                                             "gains.internal_ki=400")] = None,
+    cell: Cell = "cell", connect: Connect = None, multicast: Multicast = None, lowlatency: LowLatency = False,
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    timeout: Annotated[float, typer.Option(help="[s] to wait for the service", min=0.05, max=60.0)] = 5.0,
+) -> None:
+    """Read the service's changeable settings, or change some (validated; applied at a cycle boundary)."""
+    request = _parse_changes(changes or [])
+    wiring = _verb_endpoints(connect, multicast, lowlatency)
+    answer = _ask_service(cell, wiring, "config", request or None, timeout)
+    if as_json:
+        print(json.dumps(answer))
+        return
+    for name, value in answer["settings"].items():
+        console.print(f"{name} = {json.dumps(value)}")
+    if request:
+        console.print(f"applied at cycle {answer['applied_at_cycle']}")
+
+
+def monitor_cmd(
+    cell: Cell = "cell", connect: Connect = None, multicast: Multicast = None, lowlatency: LowLatency = False,
+    rate: Annotated[float, typer.Option(help="[Hz] refresh rate", min=0.2, max=20.0)] = 2.0,
+    seconds: Annotated[float | None, typer.Option(help="stop after this long [s] (default: Ctrl-C)",
+                                                  min=0.1)] = None,
+) -> None:
+    """A live table of the cell's processes: rates, errors, forces, counters."""
+    from service.network.transport import open_session, query, wait_for_links
+
+    e = _verb_endpoints(connect, multicast, lowlatency)
+    end = time.monotonic() + seconds if seconds else float("inf")
+    if seconds:
+        _dump_stacks_if_stuck(seconds + 2.0 + CLOSE_WAIT + 20.0)
+    with open_session(e) as session, Live(console=console, refresh_per_second=rate) as live:
+        wait_for_links(session, e.links(), 2.0)
+        try:
+            known: dict[str, tuple[dict, float]] = {}  # role -> (its newest answer, when it came)
+            while time.monotonic() < end:
+                answers = query(session, f"tandem/{cell}/**/query/status", timeout=min(1.0, 1.0 / rate),
+                                bounded=True)
+                now = time.monotonic()
+                known.update({a.get("role", "?"): (a, now) for a in answers})
+                live.update(_status_table(cell, known, now))
+                time.sleep(1.0 / rate)
+        except KeyboardInterrupt:
+            pass
+        exit_if_stuck(CLOSE_WAIT, "monitor")  # the table is out; closing the session must not hang us
+
+
+def register(app: typer.Typer) -> None:
+    """Add the network verbs to the `tandem` app, in the order --help lists them."""
+    app.command("plant")(plant_cmd)
+    app.command("robot")(robot_cmd)
+    app.command("serve")(serve_cmd)
+    app.command("router")(router_cmd)
+    app.command("status")(status_cmd)
+    app.command("task")(task_cmd)
+    app.command("config")(config_cmd)
+    app.command("monitor")(monitor_cmd)
 
 
 CLOSE_WAIT = 5.0
@@ -272,7 +263,7 @@ def _watchdog(limit: float, message: str, code: int) -> None:
     threading.Thread(target=watch, daemon=True).start()
 
 
-def _exit_if_stuck(limit: float, verb: str) -> None:
+def exit_if_stuck(limit: float, verb: str) -> None:
     """For a verb whose output is complete: its session gets `limit` [s] to close, then it exits 0."""
     _watchdog(limit, f"{verb}: the Zenoh session did not close within {limit:g} s; exiting", 0)
 
@@ -288,7 +279,7 @@ def _parse_changes(words: list[str]) -> dict:
     for word in words:
         name, sep, value = word.partition("=")
         if not sep or not name:
-            _fail(f"a change must read FIELD=VALUE, got {word!r}")
+            fail(f"a change must read FIELD=VALUE, got {word!r}")
         try:
             parsed = json.loads(value)
         except json.JSONDecodeError:
@@ -311,6 +302,11 @@ def _verb_mode(connect) -> str:
     Face::send_interest on a contended lock, about one in thirty; upstream eclipse-zenoh/zenoh#2637);
     as a client, none in 60 runs. Without endpoints it scouts as a peer."""
     return "client" if connect else "peer"
+
+
+def _verb_endpoints(connect, multicast, lowlatency: bool):
+    """An operator verb's endpoints: it listens on none, and joins as _verb_mode says."""
+    return endpoints(None, connect, multicast, mode=_verb_mode(connect), lowlatency=lowlatency)
 
 
 def _ask(cell, wiring, role, name, payload, timeout) -> list[dict]:
@@ -343,16 +339,16 @@ def _ask(cell, wiring, role, name, payload, timeout) -> list[dict]:
                     answers += query(session, f"tandem/{cell}/{one}/query/{name}", payload, timeout)
             return answers
     except TransportError as err:
-        _fail(str(err))
+        fail(str(err))
 
 
 def _ask_service(cell, wiring, name, payload, timeout) -> dict:
     answers = _ask(cell, wiring, "service", name, payload, timeout)
     if not answers:
-        _fail(f"no service of cell {cell!r} answered within {timeout:g} s")
+        fail(f"no service of cell {cell!r} answered within {timeout:g} s")
     answer = answers[0]
     if "error" in answer:
-        _fail(answer["error"])
+        fail(answer["error"])
     return answer
 
 

@@ -1,7 +1,7 @@
 """The plant's step in C (clients/plant/plant_step.c): torques, physics substeps and sensors in one call.
 
-MuJoCo's own step is about 30 us of the plant's 1 ms period; the Python around it (the torque check,
-the two binding calls, the sensor model's numpy operations) cost as much again, most of it on cold
+MuJoCo's own step is a small share of the plant's 1 ms period; the Python around it (the torque check,
+the two binding calls, the sensor model's numpy operations) cost about as much again, most of it on cold
 caches in a running cell. The C step takes MuJoCo's model and data by address and calls the library
 the bindings loaded. Built once per machine like the service's graphs (service/codegen/native_code.py); where
 it cannot be built, the plant steps in Python with the same numbers.
@@ -60,8 +60,8 @@ class NativeStep:
 
     torques: the input buffer (n_arms, dof) the caller fills; step(noise_row) -> False when a torque is not
     finite (nothing applied); reading: the sensors' raw blocks (n_arms, 2*dof + 6) after a step; truth: the
-    numbers of `truth_views` (views into `data`, laid end to end) after a step, 3.4 -> 0.4 us a tick where
-    the plant concatenated them (measured).
+    numbers of `truth_views` (views into `data`, laid end to end) after a step, gathered in C where the
+    plant concatenated them.
     """
 
     def __init__(self, function, model: mujoco.MjModel, data: mujoco.MjData, n_arms: int, dof: int, substeps: int,
@@ -93,5 +93,7 @@ class NativeStep:
         return None if function is None else cls(function, *args, **kwargs)
 
     def step(self, noise_row: int) -> bool:
-        """Apply `torques`, step, read; noise_row -1 for exact readings. False (and nothing done) on a non-finite torque."""
+        """Apply `torques`, step, read; noise_row -1 for exact readings.
+
+        False (and nothing done) on a non-finite torque."""
         return self._function(self._pointer, noise_row) == 0

@@ -98,7 +98,7 @@ class PlantProcess:
         bodies[:, -1] = f.contact_force
         for k, pub in enumerate(publishers):
             pub.put(encode_body(Kind.SENSOR_FRAME, f.tick, f.time, k, bodies[k]), attachment=send_stamp(f.tick))
-        if self.config.record is not None:  # the true state now, while the arms compute (12 us off the loop)
+        if self.config.record is not None:  # the true state now, while the arms compute (off the loop's path)
             self._truth = self.plant.truth_state_row()
 
     def on_torques(self, payload: bytes, sent_ns: int | None) -> None:
@@ -113,7 +113,7 @@ class PlantProcess:
 
     def complete(self) -> bool:
         """Every arm's torques for the current tick are in."""
-        return min(self.torque_tick) >= self.frame.tick  # (np.all here was 16 % of the process's Python time)
+        return min(self.torque_tick) >= self.frame.tick  # (min, not np.all: cheaper for a few arms)
 
     def unanswered(self) -> np.ndarray:
         """Which arms have not sent torques for the current tick (a mask)."""
@@ -164,8 +164,8 @@ def main(config: PlantNodeConfig) -> int:
         sensor_pubs = [session.declare_publisher(key(cell, Kind.SENSOR_FRAME, arm), express=True)
                        for arm in proc.arms]
         clock = _RealtimeClock(proc) if config.clock == Clock.REALTIME else None
-        # lockstep: torques through the inbox (measured: stepping on Zenoh's thread instead, 1.4 % fewer cycles
-        # a second); real time: taken on Zenoh's thread (Inbox.handled), the main thread keeping the clock
+        # lockstep: torques through the inbox (stepping on Zenoh's thread instead ran fewer cycles a second);
+        # real time: taken on Zenoh's thread (Inbox.handled), the main thread keeping the clock
         # (and answering status)
         subscribers = [session.declare_subscriber(key(cell, Kind.TORQUE_COMMAND, arm),
                                                   inbox.samples("torques") if clock is None

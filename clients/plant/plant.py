@@ -39,7 +39,8 @@ class PlantConfig(BaseModel):
         if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
             raise ValueError(
                 f"physics_timestep {self.physics_timestep} s must divide control_period {self.control_period} s "
-                f"a whole number of times (got {ratio:.6g} substeps); try {self.control_period / max(1, round(ratio)):.6g} s"
+                f"a whole number of times (got {ratio:.6g} substeps); "
+                f"try {self.control_period / max(1, round(ratio)):.6g} s"
             )
         return self
 
@@ -227,7 +228,7 @@ class Plant:
 
     def truth_row(self, torques: np.ndarray, state_row: np.ndarray | None = None) -> np.ndarray:
         """The true state now and the torques about to be applied, as one vector, for a run's log (one numpy
-        call a tick, where a TrueState and its columns cost some 45 us); `truth_columns` expands the rows.
+        call a tick, far cheaper than a TrueState and its columns); `truth_columns` expands the rows.
         state_row: `truth_state_row()` taken earlier in the same tick, by a caller that had time then."""
         return np.concatenate((self.truth_state_row() if state_row is None else state_row, np.ravel(torques)))
 
@@ -244,7 +245,7 @@ class Plant:
 
     def _views_for_truth(self) -> tuple[np.ndarray, ...]:
         """Views into MuJoCo's buffers of what `truth_state_row` reads, made once (each attribute of MjData
-        makes a new array: 9.7 -> 3.4 us a row, measured); the arms' joint positions as one slice where their
+        makes a new array, a cost every row); the arms' joint positions as one slice where their
         addresses run on (a fancy index copies)."""
         d, box, dof = self.data, self._box_body, self._box_dof
         adr = self._q_flat

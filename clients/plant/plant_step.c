@@ -4,7 +4,7 @@
  *
  * The reading is the numpy sensor model's, operation for operation (clients/plant/sensors.py):
  * y = rint((raw + noise) * sign / step) * step, or y = raw * sign with the sensors off. Built with
- * -ffp-contract=off, so the numbers are the Python path's bit for bit (tests/clients/test_plant.py). */
+ * -ffp-contract=off, so the numbers are the Python path's bit for bit (tests/clients/plant/test_plant.py). */
 #include <math.h>
 #include <mujoco/mujoco.h>
 

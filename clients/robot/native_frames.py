@@ -1,9 +1,9 @@
 """A robot controller's messages in C (clients/robot/robot_frames.c): frame in, state message out; setpoint
 checked; torques' message out. One call per message instead of the Python codec and two graph calls.
 
-In a running cell each process's own work is paid about 2.3 times over (caches evicted between messages,
-docs/performance.md); a robot controller's was some 45 us a cycle, most of it Python around the decode,
-the two compiled graphs and the two encodes. The C is the arm's two CasADi graphs as generated code with
+In a running cell each process's own work costs it more than alone (caches evicted between messages,
+docs/performance.md); most of a robot controller's was Python around the decode, the two compiled graphs
+and the two encodes. The C is the arm's two CasADi graphs as generated code with
 the codec around them, built once per machine like the service's graphs (service/codegen/native_code.py); where
 it cannot be built (no compiler, TANDEM_NATIVE=0, Pinocchio not in the state graph, a big-endian machine)
 the controller keeps its Python path, with the same numbers.

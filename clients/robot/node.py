@@ -256,9 +256,11 @@ class RobotProcess:
 
     def status(self) -> dict:
         return {
-            "role": f"robot/{self.config.arm}", "pid": os.getpid(), "cpu_s": time.process_time(), "arm": self.config.arm, "tick": self.tick,
+            "role": f"robot/{self.config.arm}", "pid": os.getpid(), "cpu_s": time.process_time(),
+            "arm": self.config.arm, "tick": self.tick,
             "commands": self.commands, "late_setpoints": self.late, "safe_hold": self.hold is not None,
-            "hold_reason": self.hold_reason, "hold_tick": self.hold_tick, "torque_saturated_cycles": self.controller.saturated,
+            "hold_reason": self.hold_reason, "hold_tick": self.hold_tick,
+            "torque_saturated_cycles": self.controller.saturated,
             "refused": dict(self.sensors.refused + self.setpoints.refused),
             "loop": self.meter.report(),
             "clock": self.config.clock,
@@ -281,7 +283,7 @@ def main(config: RobotNodeConfig) -> int:
     realtime_priority(config.rt_priority)
     inbox = Inbox()
     stop = stop_on_signals(inbox)
-    cell, arm, k = config.cell, config.arm, proc.index
+    cell, arm = config.cell, config.arm
     with open_session(config.endpoints) as session:
         who = declare_who(session, cell, f"robot/{arm}", config.endpoints)
         state_pub = session.declare_publisher(key(cell, Kind.ARM_STATE, arm), express=True)

@@ -2,7 +2,7 @@
 
 The pin wheel has no CasADi bindings, but Pinocchio is a header library templated on its scalar and it
 ships the CasADi scalar's support (pinocchio/autodiff/casadi.hpp); CasADi's wheel ships its C++ headers,
-Eigen and libcasadi. clients/robot/pinocchio_terms.cpp is built against them once per machine (about 35 s)
+Eigen and libcasadi. clients/robot/pinocchio_terms.cpp is built against them once per machine (a long build)
 and, given an arm's model, writes the function terms(q, v) -> ArmModel's TERMS vector (the same Pinocchio
 calls as ArmModel.update). The robot controller fuses it into its compiled state graph, so a cycle's
 kinematics and dynamics cost no Python call. Where it cannot be built, `terms_function` returns None and

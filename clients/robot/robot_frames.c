@@ -2,7 +2,7 @@
  * state's message (the controller's compiled state graph), a setpoint message checked, and the torques'
  * message from a setpoint (its compiled command graph, eqs. 14-15). What the Python path does with
  * protocol.Decoder, RobotController.state_body_from, command_wire and protocol.encode_body, in that order,
- * on the same numbers (tests/clients/test_robot_frames.py compares the two byte for byte).
+ * on the same numbers (tests/clients/robot/test_frames.py compares the two byte for byte).
  *
  * This file follows the CasADi code of the arm's two graphs (clients/robot/native_frames.py puts them
  * together, with STATE_FN, COMMAND_FN and the #defines of the layouts: <BUFFER>_<PART>_AT, the part's first

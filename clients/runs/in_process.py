@@ -74,7 +74,8 @@ class InProcessCell:
                 progress(frame.time, total, rec.phase)
         c = service.distributor.counters
         return RunResult(
-            task=self.task, log=derive_truth(plant.expand_truth(log.arrays()), plant.cell), cycles=cycles, qp_solves=c.solves, qp_failures=c.failures,
+            task=self.task, log=derive_truth(plant.expand_truth(log.arrays()), plant.cell), cycles=cycles,
+            qp_solves=c.solves, qp_failures=c.failures,
             qp_fallbacks=c.fallbacks, qp_fast=c.fast, stop_reason=service.supervisor.stop_reason,
             saturated_cycles=[r.saturated for r in robots],
         )

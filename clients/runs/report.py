@@ -192,7 +192,8 @@ def plot_estimators(result: RunResult, estimators: dict, path: Path) -> None:
         stats = estimators["force_z_error_N"][kind]
         ax.plot(t, values, lw=0.7, alpha=0.8, label=f"{kind} (rms err {stats['rms']:.3f} N)")
     ax.plot(t, estimators["truth"], "k", lw=1.5, label="true")
-    ax.set(xlabel="t [s]", ylabel="F_e,z [N]", title="environment force estimates: eq. (5), eq. (6), filtered, observer")
+    ax.set(xlabel="t [s]", ylabel="F_e,z [N]",
+           title="environment force estimates: eq. (5), eq. (6), filtered, observer")
     ax.set_ylim(np.percentile(np.concatenate(list(estimators["series"].values())), [0.5, 99.5]) + np.array([-1, 1]))
     ax.legend(fontsize=8)
     fig.tight_layout()

@@ -193,8 +193,8 @@ class Layout:
     def packer(self) -> Callable[..., list[float]]:
         """A function of every part by keyword that returns their values as a list in the layout's order, for a
         layout of one-number parts (the values are not checked). Generated once, with keyword-only parameters:
-        binding them builds no dict, so a call costs 0.26 us for 12 parts where the list written out by
-        position costs 0.13 (measured), and a dict of them 0.67."""
+        binding them builds no dict, so a call costs little more than the list written out by position, and
+        much less than a dict of them."""
         if any(size != 1 for size in self.sizes.values()):
             raise ValueError(f"{self.label}: a packer takes one number a part; sizes {dict(self.sizes)}")
         bad = [name for name in self.names if not name.isidentifier() or keyword.iskeyword(name)]

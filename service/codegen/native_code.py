@@ -45,7 +45,7 @@ def cxx_compiler() -> str | None:
 
 
 def shared_library(name: str, source: str, flags: Sequence[str] = ()) -> Path | None:
-    """The library built from C `source` with CC_FLAGS + `flags` (compiled once, about 0.5 s), or None."""
+    """The library built from C `source` with CC_FLAGS + `flags` (compiled once, then cached), or None."""
     compiler = _compiler("CC", "cc")
     if compiler is None:
         return None

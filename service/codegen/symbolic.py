@@ -3,8 +3,8 @@
 The coordination blocks (synthesizers, HIC, F_e estimators, internal-force PI, decomposer) write
 their equations once, on CasADi SX symbols; each block's numeric interface evaluates its own graph,
 and the coordination service evaluates all of them fused into one function per cycle. CasADi's
-ordinary call costs about 80 us of conversions; its buffer interface, used here, about 1 us plus
-the graph's own instructions (docs/performance.md).
+ordinary call spends most of its time converting its arguments; its buffer interface, used here, costs
+little more than the graph's own instructions (docs/performance.md).
 
 Conventions: every input and output is a dense column vector; a 4x4 pose travels as its 16 entries
 row by row (numpy's order: `pose.ravel()`), a 3x3 rotation as its 9.
@@ -25,9 +25,9 @@ SX = ca.SX
 
 
 def native(function: ca.Function) -> ca.Function:
-    """`function` compiled to machine code with the system's C compiler (about 0.5 s, once: the library is
-    cached by its source's hash), or `function` itself where there is no compiler (`TANDEM_NATIVE=0` asks
-    for that). Same numbers either way; the compiled one evaluates some ten times faster."""
+    """`function` compiled to machine code with the system's C compiler (once: the library is cached by its
+    source's hash), or `function` itself where there is no compiler (`TANDEM_NATIVE=0` asks for that). Same
+    numbers either way; the compiled one evaluates much faster."""
     if not native_enabled():
         return function
     with tempfile.TemporaryDirectory(prefix="tandem_native_") as tmp:
@@ -44,8 +44,9 @@ class Compiled:
     """A CasADi function evaluated through its buffer interface: numpy vectors in, numpy vectors out.
 
     A one-input function keeps its input vector bound to the buffer: `evaluate_parts` writes the parts into
-    it and evaluates, with no binding per call (2.5 us each, measured). `tail`: the input's last numbers,
-    written once and kept (constants of the caller's); `evaluate_parts` then fills the rest.
+    it and evaluates, with no binding per call (binding costs more than a small graph's evaluation).
+    `tail`: the input's last numbers, written once and kept (constants of the caller's); `evaluate_parts`
+    then fills the rest.
     """
 
     def __init__(self, function: ca.Function, tail: np.ndarray | None = None):

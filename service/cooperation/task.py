@@ -124,7 +124,7 @@ class Gains(_Strict):
 REALTIME_INTERNAL_KI = 400.0
 """[1/s] the internal-force integral gain for a cell whose setpoints are applied one tick late or more (real
 time over Zenoh: each robot answers a frame at once with the newest setpoint). Measured in process with the
-setpoints delayed (tests/clients/test_closed_loop.py, docs/performance.md): the default 1300 /s passes the
+setpoints delayed (tests/clients/runs/test_closed_loop.py, docs/performance.md): the default 1300 /s passes the
 internal-force limit with one tick of delay; 400 /s stays stable with a steady delay of up to 3 ticks."""
 
 

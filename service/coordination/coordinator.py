@@ -62,8 +62,8 @@ section, the fields of it that may change (None: all of them). The rest is fixed
 class CycleRecord(NamedTuple):
     """What one cycle decided and measured, for logs (world frame, SI units). A tuple: a process that keeps one
     a cycle for its log keeps it as a plain tuple of its fields (`(*record,)`), which holds no object the
-    garbage collector tracks, so it is never traversed again (a full collection over 60000 records kept as
-    objects took 34-37 ms, measured: a stall of the service's loop).
+    garbage collector tracks, so it is never traversed again (records kept as objects would make every full
+    collection walk the whole log: a stall of the service's loop that grows with the run).
 
     logged: the cycle graph's LOGGED output, whose parts (object_twist, object_wrench: W F_C from the sensors,
     env_estimate, ref_position, ref_rotation, env_command, grasp_measured (n, 6)) are views made when read: a
@@ -130,7 +130,8 @@ class CoordinationService:
         self.hic = HybridImpedanceController(period, task.S, imp.mass, imp.damping, imp.stiffness,
                                              box.mass, np.diag(box.inertia))
         self.estimator = make_estimator(task.estimator, period, box.mass, np.diag(box.inertia))
-        self.internal = InternalForceController(period, task.gains.internal_kp, task.gains.internal_ki, 4 * (self.n - 1))
+        self.internal = InternalForceController(period, task.gains.internal_kp, task.gains.internal_ki,
+                                                4 * (self.n - 1))
         self.distributor = LoadDistributor(capacities_kg, make_backend(task.backend), friction)
         self.friction = friction
         self.planner: PathPlanner | None = None
@@ -300,7 +301,7 @@ class CoordinationService:
         """The same cycle on the arms' ARM_STATE message bodies, its setpoints as their ARM_SETPOINT bodies
         (n x 25, row by arm): what a service process receives and sends. The ArmStates are made only when the
         cycle needs more than its fused graph (a QP, a blend, a stop, a frictional switched task): making
-        them and the ArmSetpoints cost the process some 20 us a cycle (measured)."""
+        them and the ArmSetpoints every cycle would cost the process CPU it needs for the loop."""
         setpoints, _, _, record = self._cycle(bodies, StatesOfBodies(bodies), ticks)
         return setpoints, record
 
@@ -313,8 +314,9 @@ class CoordinationService:
         the rest is counted in lost_ticks), the F_e estimate over all of them (the states moved over all);
         the internal-force PI one period per cycle
         (service.coordination.cycle_graph.SCALAR_INPUTS says why). The arithmetic is one
-        evaluation of the fused cycle graph (service.coordination.cycle_graph); what stays here is the task's logic: phase,
-        reference, priority, the QP when the fast path does not hold, and the blend between priorities.
+        evaluation of the fused cycle graph (service.coordination.cycle_graph); what stays here is the task's
+        logic: phase, reference, priority, the QP when the fast path does not hold, and the blend between
+        priorities.
         bodies: the arms' ARM_STATE bodies; states: the same as ArmStates, read only off the fast path.
         Returns the setpoints' message bodies (n x 25), their motion (n x 28: pose row by row, twist,
         acceleration), their grasp wrenches (n x 6) and the record.
@@ -378,7 +380,7 @@ class CoordinationService:
         # reads that body, in process as over the network
         n = self.n
         setpoint_bodies = out.setpoint_bodies.reshape(n, ARM_SETPOINT_WIRE_SIZE)  # fresh each cycle: ours to write
-        setpoint_bodies[:, SETPOINT_WIRE_WRENCH] = wrenches  # the fast path's where it held (2.4 us under concatenate)
+        setpoint_bodies[:, SETPOINT_WIRE_WRENCH] = wrenches  # the fast path's where it held (no concatenate)
         self.last_errors = (pos_err, rot_err, internal_err)
         sup.watch(elapsed, pos_err, rot_err, internal_err)
         record = CycleRecord(  # positional, in the fields' order: the cheapest call

@@ -42,7 +42,7 @@ the service's rate, which keeps its margin against setpoints that come late (in 
 missed and the setpoints two cycles late: 18.4 N and stopped when it integrates over dt, 2.8 N max per
 cycle; the HIC needs dt, or the reference falls behind the twist it commands)."""
 scalar_inputs = SCALAR_INPUTS.packer()
-"""The SCALAR_INPUTS by keyword -> the list CycleGraph.evaluate takes, in their order (0.26 us a call)."""
+"""The SCALAR_INPUTS by keyword -> the list CycleGraph.evaluate takes, in their order (Layout.packer)."""
 
 
 class CycleOutputs(NamedTuple):

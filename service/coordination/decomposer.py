@@ -65,14 +65,16 @@ def decompose_sx(object_pose_s, object_twist_s, object_acc_s, object_pose, objec
 @lru_cache(maxsize=8)
 def _decompose(n: int) -> Compiled:
     sym = ca.SX.sym
-    pose_s, twist_s, acc_s, pose, twist = sym("pose_s", 16), sym("twist_s", 6), sym("acc_s", 6), sym("pose", 16), sym("twist", 6)
+    pose_s, twist_s, acc_s = sym("pose_s", 16), sym("twist_s", 6), sym("acc_s", 6)
+    pose, twist = sym("pose", 16), sym("twist", 6)
     poses, twists = Layout.repeat("grasp_poses", 16, n), Layout.repeat("grasp_twists", 6, n)
     grasps, grasp_twists = sym("grasp_poses", poses.size), sym("grasp_twists", twists.size)
     damping = sym("relative_damping")
     arms = decompose_sx(pose_sx(pose_s), twist_s, acc_s, pose_sx(pose), twist,
                         [pose_sx(g) for g in poses.cut(grasps)], list(twists.cut(grasp_twists)), damping)
     outs = [ca.vertcat(*[MOTION.vertcat(rows_flat(p), t, a) for p, t, a in arms])]
-    return Compiled(ca.Function("decompose", [pose_s, twist_s, acc_s, pose, twist, grasps, grasp_twists, damping], outs))
+    inputs = [pose_s, twist_s, acc_s, pose, twist, grasps, grasp_twists, damping]
+    return Compiled(ca.Function("decompose", inputs, outs))
 
 
 def decompose(object_pose_s: np.ndarray, object_twist_s: np.ndarray, object_acc_s: np.ndarray,

@@ -118,7 +118,7 @@ class LoadDistributor:
         return free
 
     def limits(self, states: list[ArmState]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """C, l, u of every arm: capacity box, torque headroom, and the friction pyramid if frictional.
+        """C and its lower and upper bounds: capacity box, torque headroom, friction pyramid if frictional.
 
         Rows arm by arm: its 6 capacity rows, its 6 torque rows, then its friction rows.
         """
@@ -224,7 +224,7 @@ class LoadDistributor:
         return DistributionData(
             W=W, wrench_target=wrench_target,
             A_int=a_int, internal_target=internal_target, A_free=self.free_rows(points),
-            Q=self.Q, C=c, l=lo, u=hi, priority=priority, weight_hic=weights[0], weight_internal=weights[1],
+            Q=self.Q, C=c, lower=lo, u=hi, priority=priority, weight_hic=weights[0], weight_internal=weights[1],
         )
 
     def _good(self, x: np.ndarray) -> np.ndarray:

@@ -150,7 +150,7 @@ class FastDistribution:
         self._compiled = Compiled(self.function, tail=_constants_layout(n).concatenate(q_diag, capacity))
         self._run, self._out = self._compiled.run, self._compiled.outputs[0]
         # the parts are copied into the bound input through a memoryview of it: a slice assignment is a
-        # memcpy (0.25 us a part, measured), where np.concatenate(out=) costs 2 us whatever the parts
+        # memcpy, cheaper than np.concatenate(out=), whose own cost is the same whatever the parts
         self._input = memoryview(self._compiled.head)
         cycle, out = _cycle_layout(n), output_layout(n)
         self._target_slots = tuple(cycle[name] for name in ("center", "wrench_target", "internal_target"))

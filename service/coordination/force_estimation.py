@@ -110,11 +110,11 @@ class GraphEstimator:
         n = len(pose6)
         dt = np.full(n, self.period) if dt is None else np.asarray(dt, dtype=float).reshape(n)
         columns = [np.asarray(pose6, dtype=float).reshape(n, 6).T, np.asarray(twist, dtype=float).reshape(n, 6).T,
-                   np.asarray(rotation, dtype=float).reshape(n, 9).T, np.asarray(object_wrench, dtype=float).reshape(n, 6).T,
-                   dt.reshape(1, n)]
+                   np.asarray(rotation, dtype=float).reshape(n, 9).T,
+                   np.asarray(object_wrench, dtype=float).reshape(n, 6).T, dt.reshape(1, n)]
         estimates = []
-        # in chunks: CasADi builds a mapaccum in time that grows faster than its length (0.28 s for 15620 steps,
-        # 18 ms for 1024)
+        # in chunks: CasADi builds a mapaccum in time that grows faster than its length, so one over a whole
+        # recording would take long to build
         for start in range(0, n, REPLAY_CHUNK):
             stop = min(start + REPLAY_CHUNK, n)
             if stop - start not in self._replays:
@@ -159,7 +159,8 @@ class FiniteDifference(GraphEstimator):
     def step_sx(self, state, pose6, twist, rotation, object_wrench, dt):
         inertia = world_inertia_sx(rotation, self.inertia_body)
         acc, new_state = self.acceleration_sx(state, pose6, twist, dt)
-        f_e = momentum_sx(self.mass, inertia, acc) + object_bias_sx(self.mass, inertia, twist[3:]) - object_wrench  # (7)
+        f_e = (momentum_sx(self.mass, inertia, acc) + object_bias_sx(self.mass, inertia, twist[3:])
+               - object_wrench)  # (7)
         return f_e, new_state
 
 

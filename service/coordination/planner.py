@@ -99,7 +99,8 @@ def path_sx(moves: list[Move], t) -> tuple:
     for m in moves:
         s, ds, dds = _min_jerk_sx((t - m.start) / m.duration)
         d = ca.DM(np.asarray(m.displacement, dtype=float))
-        offset, velocity, acceleration = offset + s * d, velocity + ds / m.duration * d, acceleration + dds / m.duration**2 * d
+        offset, velocity, acceleration = (offset + s * d, velocity + ds / m.duration * d,
+                                          acceleration + dds / m.duration**2 * d)
     return offset, velocity, acceleration
 
 

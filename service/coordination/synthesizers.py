@@ -50,7 +50,8 @@ def forces_sx(grasp_points: list, center, grasp_wrenches: list) -> tuple:
 
 @lru_cache(maxsize=8)
 def _motion(n: int) -> Compiled:
-    poses, boxes, twists = ca.SX.sym("grasp_poses", 16 * n), ca.SX.sym("grasp_T_boxes", 16 * n), ca.SX.sym("twists", 6 * n)
+    poses, boxes = ca.SX.sym("grasp_poses", 16 * n), ca.SX.sym("grasp_T_boxes", 16 * n)
+    twists = ca.SX.sym("twists", 6 * n)
     pose, twist = motion_sx([pose_sx(poses[16 * i : 16 * i + 16]) for i in range(n)],
                             [pose_sx(boxes[16 * i : 16 * i + 16]) for i in range(n)],
                             [twists[6 * i : 6 * i + 6] for i in range(n)])
@@ -60,7 +61,8 @@ def _motion(n: int) -> Compiled:
 @lru_cache(maxsize=8)
 def _forces(n: int) -> Compiled:
     points, center, wrenches = ca.SX.sym("points", 3 * n), ca.SX.sym("center", 3), ca.SX.sym("wrenches", 6 * n)
-    outs = forces_sx([points[3 * i : 3 * i + 3] for i in range(n)], center, [wrenches[6 * i : 6 * i + 6] for i in range(n)])
+    outs = forces_sx([points[3 * i : 3 * i + 3] for i in range(n)], center,
+                     [wrenches[6 * i : 6 * i + 6] for i in range(n)])
     return Compiled(ca.Function("synthesize_forces", [points, center, wrenches], list(outs)))
 
 

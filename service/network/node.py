@@ -173,7 +173,7 @@ class ServiceProcess:
                               attachment=send_stamp(tick))
         self.cycles += 1
         self.last_record = record
-        if self.config.record is not None:  # kept whole: the columns are made once, at exit (9 us a cycle here)
+        if self.config.record is not None:  # kept whole: the columns are made once, at exit, not in the loop
             self.records.append((tick, t, *record))  # a plain tuple: untracked by the garbage collector
 
     def status(self) -> dict:
@@ -182,7 +182,8 @@ class ServiceProcess:
         sup = s.supervisor
         c = s.distributor.counters
         return {
-            "role": "service", "pid": os.getpid(), "cpu_s": time.process_time(), "host": socket.gethostname(), "cell": self.config.cell,
+            "role": "service", "pid": os.getpid(), "cpu_s": time.process_time(), "host": socket.gethostname(),
+            "cell": self.config.cell,
             "task": s.task.name, "state": s.state, "phase": sup.phase(s._elapsed) if sup else "idle",
             "task_time_s": s.task_clock.time, "active_priority": s.priority, "priority": s.task.priority,
             "stop_reason": sup.stop_reason if sup else None, "lost_arms": [self.arms[k] for k in sorted(self.lost)],
@@ -276,9 +277,9 @@ class ServiceProcess:
         c = self.service.distributor.counters
         sup = self.service.supervisor
         (folder / "service.json").write_text(json.dumps({
-            **self.status(), "cycles": self.cycles, "qp_solves": c.solves, "qp_failures": c.failures, "qp_fallbacks": c.fallbacks,
-            "qp_fast": c.fast, "stop_reason": sup.stop_reason if sup else None, "events": self.events,
-            "refused": dict(self.decoder.refused),
+            **self.status(), "cycles": self.cycles, "qp_solves": c.solves, "qp_failures": c.failures,
+            "qp_fallbacks": c.fallbacks, "qp_fast": c.fast, "stop_reason": sup.stop_reason if sup else None,
+            "events": self.events, "refused": dict(self.decoder.refused),
         }))
 
 
@@ -286,9 +287,9 @@ def check_owner(session, cell: str, endpoints: Endpoints, timeout: float) -> Non
     """TransportError when the cell already has a live service (one owner per cell).
 
     A session is open before its links are, and a question asked before the link to the owner is up reaches
-    nobody: counting links did not tell (peers learnt of by gossip count too; measured: a second service had
-    its four peers at once, none of them the owner, whose link came 0.5 s later, and it drove the cell in
-    about one start of ten). So with named peers (`--connect`: the cell's processes, or a `tandem router`)
+    nobody: counting links does not tell (peers learnt of by gossip count too: a second service can have all
+    its links up, none of them to the owner, whose link comes later, and go on to drive the cell). So with
+    named peers (`--connect`: the cell's processes, or a `tandem router`)
     the check asks who is there (transport.WHO) until each named endpoint is one that an answer lists among
     its listen endpoints, or up to PEERS_TIMEOUT; a service's answer, or its liveliness token, refuses at
     once. A named endpoint nobody answers for (a monitor, a locator spelt otherwise than its process listens

@@ -26,7 +26,7 @@ import numpy as np
 # Zenoh's own runtime layout, not ZENOH_RUNTIME's folding of it into two threads: folded, a session joining a
 # running cell deadlocked inside Zenoh (gdb: an app worker blocked in a low-latency gossip send holding the
 # routing tables, the other workers and Session.get waiting on them), in the tests' process and in a second
-# service; the folding bought 530 -> 570 cycles/s in lockstep.
+# service; the few cycles a second the folding gains are not worth that.
 import zenoh
 
 from models.errors import ConfigError, TandemError
@@ -48,8 +48,8 @@ class Endpoints:
     multicast: Zenoh's multicast scouting, to find peers on the LAN without naming them;
     off, only the named endpoints are used (tests and the distributed run on loopback).
     mode: peer (peer-to-peer, no router needed) or client (through a router).
-    lowlatency: Zenoh's low-latency unicast transport (no batching queue, QoS off): measured on the bare
-    ring, about 15 % more cycles per second; every session on the link must set it alike.
+    lowlatency: Zenoh's low-latency unicast transport (no batching queue, QoS off): less latency a hop, so
+    more cycles per second; every session on the link must set it alike.
     """
 
     listen: tuple[str, ...] = ()
@@ -100,8 +100,8 @@ class Inbox:
 
     A deque and a lock that stands for "there may be something": queue.SimpleQueue is not used because in
     CPython 3.11 its get(timeout=...) can wait for the next put instead of its timeout, when the lock was
-    already free and the deadline passes within the call (measured: a real-time plant stalled in it for
-    seconds); a threading.Lock's timed acquire checks its deadline. Many threads put, one (the process's main
+    already free and the deadline passes within the call (a real-time plant can stall in it for seconds);
+    a threading.Lock's timed acquire checks its deadline. Many threads put, one (the process's main
     thread) gets.
     """
 
@@ -130,17 +130,16 @@ class Inbox:
         def on_sample(sample: zenoh.Sample) -> None:
             put((tag, sample.payload.to_bytes(), _send_ns(sample)))
 
-        # indirect: Zenoh hands the sample to a Python thread of its own; measured on the bare ring, 1800
-        # cycles/s against 1420 when the network thread itself takes the GIL to run the callback
+        # indirect: Zenoh hands the sample to a Python thread of its own, so its network thread does not wait
+        # for the GIL to run the callback (which slows the whole loop)
         return zenoh.handlers.Callback(on_sample, indirect=True)
 
     def handled(self, handler) -> zenoh.handlers.Callback:
         """A subscriber handler that runs handler(payload, send_ns) on the Python thread Zenoh gives this
         subscriber (one per subscriber; frames and setpoints then keep no common order, only the lock's), as
-        soon as it holds `lock`, instead of waking the main thread for it. Measured for the robot controllers: 45-50 us less CPU
-        a cycle each; real time 20 s, the arms under SCHED_FIFO: late torques 0.065-0.080 -> 0.035-0.048 %, the
-        service's cycles 11481-11628 -> 13000-13437 (the CPU left to it); lockstep 612-615 -> 615-620
-        cycles/s. An Exception raised in it is handed to the main thread as ("error", exception, None) and
+        soon as it holds `lock`, instead of waking the main thread for it: no hand-over between threads a
+        message, so less CPU a cycle and fewer late answers (and more CPU left to the other processes on the
+        machine). An Exception raised in it is handed to the main thread as ("error", exception, None) and
         kept in `error` (check() raises it), and no handler of this inbox runs after it or after close()."""
         lock, put = self.lock, self._put
 
@@ -197,8 +196,8 @@ class Inbox:
 
 def freeze_startup_objects() -> None:
     """Take every object made so far (the imports', the models', the compiled graphs') out of the garbage
-    collector's later passes: a full collection over them took 21 ms in a service process (68000 objects,
-    measured), a stall of whichever loop it falls in; what the loop makes is collected as before."""
+    collector's later passes: a full collection over them all would take milliseconds, a stall of whichever
+    loop it falls in; what the loop makes is collected as before."""
     gc.collect()
     gc.freeze()
 
@@ -233,9 +232,8 @@ def _send_ns(sample: zenoh.Sample) -> int | None:
 
 STAMP_EVERY = 8
 """Ticks between two stamped ticks: the control messages of ticks k with k % STAMP_EVERY == 0 carry their send
-time (send_stamp), the others none. Per-hop latency is then a sample of one tick in 8 (7500 per hop in a
-60 s real-time run); stamping every message cost the cell 2-3 % of its CPU a cycle and the bare ring 6-14 %
-of its rate (measured, pipelined)."""
+time (send_stamp), the others none. Per-hop latency is then a sample of one tick in 8; stamping every
+message would cost the cell CPU every cycle and lower the rate it runs at."""
 
 
 def send_stamp(tick: int) -> bytes | None:
@@ -460,8 +458,8 @@ class LoopMeter:
     (the whole process, and its main thread alone: the rest is Zenoh's threads).
 
     Both end at the last cycle, not when asked: a process reports at exit, after the cell's shutdown and its
-    own record writing, which would count as loop time (measured: a 4.5 s lockstep run read 691 cycles/s to
-    its exit, and more to its last cycle). The CPU clocks, system calls, are read every SAMPLE_EVERY cycles.
+    own record writing, which would count as loop time (and a short run would read a lower rate than it
+    ran at). The CPU clocks, system calls, are read every SAMPLE_EVERY cycles.
     """
 
     SAMPLE_EVERY = 64

@@ -4,11 +4,11 @@ Each is also one vector (`vector()`, `from_vector()`: poses as 4x4 matrices, row
 body (`wire_body()`, `from_wire_body()`; service/wire/protocol.py): poses as position and a unit quaternion
 [w, x, y, z], the layout the compiled graphs read (the service's cycle graph the states', a robot's command
 graph the setpoint's; each turns the quaternion in the graph). A value a graph made carries its body
-(`wire`); otherwise one compiled call converts (the quaternion both ways, J^T's order), 2-3 us where the
-numpy conversion cost 27-29 us a message; the values equal models.so3's conversions (a -0.0 may come out
-as 0.0; the rotation to 4.4e-16). Named tuples, not frozen dataclasses: as immutable, and built in a
-quarter of the time (0.5 against 1.9 us). A state or setpoint changed with `_replace` keeps its `wire`:
-give `wire=None` with the change, or the graphs read the old numbers.
+(`wire`); otherwise one compiled call converts (the quaternion both ways, J^T's order), far cheaper than a
+numpy conversion; the values equal models.so3's conversions (a -0.0 may come out as 0.0; the rotation to
+4.4e-16). Named tuples, not frozen dataclasses: as immutable, and much cheaper to build. A state or
+setpoint changed with `_replace` keeps its `wire`: give `wire=None` with the change, or the graphs read the
+old numbers.
 """
 
 from __future__ import annotations
@@ -238,7 +238,7 @@ def _codec(name: str):
     def convert(values: np.ndarray) -> np.ndarray:
         if values.shape != (size,):
             raise ValueError(f"{name}: expected {size} numbers, got shape {values.shape}")
-        head[...] = values  # one input: a copy into it, where concatenate costs 1.3 us
+        head[...] = values  # one input: a copy into it, cheaper than a concatenate
         compiled.run()
         return out.copy()
 

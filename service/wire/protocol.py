@@ -205,7 +205,7 @@ def encode_body(kind: Kind, sequence: int, sim_time: float, arm: int, body: np.n
 
 
 def _finite_bytes(raw: bytes, start: int) -> bool:
-    """True when no float64 of raw[start:] is NaN or infinite, 0.35 us for 67 numbers. A non-finite float64
+    """True when no float64 of raw[start:] is NaN or infinite, with a byte search first. A non-finite float64
     has every exponent bit set, so its last byte (little-endian) is 0x7F or 0xFF; only when some number's is
     (a finite one's too from 2**1009 up) are the numbers checked as numbers."""
     last = raw[start + 7 :: 8]
@@ -215,8 +215,8 @@ def _finite_bytes(raw: bytes, start: int) -> bool:
 
 
 def _all_finite(values: np.ndarray) -> bool:
-    """True when no value is NaN or infinite: no zero byte among isfinite's (1.05 us on 67 numbers, against 1.70
-    for count_nonzero and 2.91 for .all(), measured; a bytes needle instead of the int costs 0.5 us more)."""
+    """True when no value is NaN or infinite: no zero byte among isfinite's (a byte search, cheaper than
+    count_nonzero or .all(); an int needle, cheaper than a bytes one)."""
     return 0 not in np.isfinite(values).tobytes()
 
 
@@ -270,7 +270,7 @@ class Decoder:
         if not _finite_bytes(data, _BODY_AT):
             return self._refuse("nonfinite")
         # a view of the message's bytes (immutable, so the body is read-only): positional arguments, since
-        # frombuffer's keywords cost 0.7 us here (measured)
+        # frombuffer's keywords add to the cost of every message
         body = np.frombuffer(data, _F8, _FLOATS_BY_CODE[code], _BODY_AT)
         self.accepted += 1
         return Message(kind, sequence, sim_time, arm, None, body)

@@ -94,14 +94,14 @@ def _conflict(priority):
     return DistributionData(W=grasp_matrix(POINTS, CENTER), wrench_target=np.r_[0, 0, 25.0, 0, 0, 0],
                             A_int=dist.internal_rows(POINTS), internal_target=np.r_[30.0, 0, 0, 0],
                             A_free=dist.free_rows(POINTS), Q=dist.Q,
-                            C=c, l=lo, u=hi, priority=priority)
+                            C=c, lower=lo, u=hi, priority=priority)
 
 
 def _alone_residual(rows, target, data, backend):
     """The smallest |rows x - target| within the limits: that objective solved by itself."""
     n = rows.shape[1]
     problem = QPProblem(rows.T @ rows + 1e-6 * np.eye(n), -rows.T @ target, np.zeros((0, n)), np.zeros(0),
-                        data.C, data.l, data.u, name="alone")
+                        data.C, data.lower, data.u, name="alone")
     sol = make_backend(backend).solve(problem)
     assert sol.ok
     return float(np.linalg.norm(rows @ sol.x - target))

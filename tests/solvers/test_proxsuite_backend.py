@@ -10,7 +10,7 @@ def _box_problem(target: np.ndarray, low: float, high: float) -> QPProblem:
     """min |x - target|^2 with low <= x <= high, and x_0 + x_1 = 1."""
     n = target.size
     return QPProblem(H=np.eye(n), g=-target, A=np.r_[[[1.0, 1.0] + [0.0] * (n - 2)]], b=np.array([1.0]),
-                     C=np.eye(n), l=np.full(n, low), u=np.full(n, high))
+                     C=np.eye(n), lower=np.full(n, low), u=np.full(n, high))
 
 
 def _reference(problem: QPProblem) -> np.ndarray:

@@ -15,7 +15,8 @@ from service.cooperation.clock import Clock
 
 
 def tandem(*args):
-    return subprocess.run([sys.executable, "-m", "clients.cli.main", *args], capture_output=True, text=True, timeout=120)
+    return subprocess.run([sys.executable, "-m", "clients.cli.main", *args], capture_output=True, text=True,
+                          timeout=120)
 
 
 @pytest.mark.parametrize("arm", ["up6", "sv3x"])
@@ -121,7 +122,7 @@ def test_bench_solvers_refuses_an_unknown_backend():
 
 
 def test_a_verb_stuck_after_its_answer_exits_and_says_where():
-    code = "import time; from clients.cli.network import _exit_if_stuck; _exit_if_stuck(0.2, 'monitor'); time.sleep(30)"
+    code = "import time; from clients.cli.network import exit_if_stuck; exit_if_stuck(0.2, 'monitor'); time.sleep(30)"
     t0 = time.monotonic()
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=20)
     assert done.returncode == 0 and time.monotonic() - t0 < 10
