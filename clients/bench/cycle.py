@@ -14,14 +14,15 @@ import numpy as np
 from clients.builders import plant_config_for
 from clients.runs.in_process import InProcessCell
 from service.cooperation.task import RectanglePath, TaskConfig
+from service.recording.stats import timing_stats
 
 GOALS = {"service_p99_us": 150.0, "robot_p99_us": 60.0, "loop_cycles_per_s": 5000.0}
 """The solver issue's goals for the cycle budget."""
 
 
 def _stats(ns: list[int]) -> dict[str, float]:
-    us = np.asarray(ns, dtype=float) / 1e3
-    return {"median_us": float(np.median(us)), "p99_us": float(np.percentile(us, 99)), "max_us": float(us.max())}
+    # ns / 1e3 first, not scale=1e-3: times 1e-3 rounds some samples differently from a division by 1e3
+    return timing_stats(np.asarray(ns, dtype=float) / 1e3)
 
 
 def bench_cycle(width: float = 0.06, height: float = 0.04) -> dict:

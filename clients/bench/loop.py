@@ -164,8 +164,9 @@ def service_scaling(arms=(2, 3, 4, 6, 8), cycles: int = 1500) -> list[dict]:
             states = [ArmState(s.pose, s.twist, sp.wrench, s.torque_map, s.torque_low, s.torque_high)
                       for sp, s in zip(setpoints, states)]
         us = np.array(times[100:]) / 1e3
+        counters = service.distributor.counters
         out.append({"arms": n, "median_us": float(np.median(us)), "p99_us": float(np.percentile(us, 99)),
-                    "qp_fast_path_share": service.distributor.counters.fast / max(1, service.distributor.counters.solves)})
+                    "qp_fast_path_share": counters.fast / max(1, counters.solves)})
     return out
 
 
@@ -176,8 +177,8 @@ def bare_ring(cycles: int = 5000, lag: int = 0) -> dict:
     with tempfile.TemporaryDirectory() as folder:
         out = Path(folder) / "ring.json"
         cell = f"ring{time.time_ns()}"  # once: named per process, a second boundary between launches split the ring
-        procs = [subprocess.Popen([sys.executable, "-m", "clients.bench.ring", r, cell,
-                                   str(cycles), str(lag), str(out), endpoints[r], *(endpoints[o] for o in roles if o != r)])
+        procs = [subprocess.Popen([sys.executable, "-m", "clients.bench.ring", r, cell, str(cycles), str(lag),
+                                   str(out), endpoints[r], *(endpoints[o] for o in roles if o != r)])
                  for r in roles]
         try:
             procs[0].wait(timeout=600)
@@ -269,7 +270,8 @@ def realtime_run(seconds: float, progress=None, rt_priority: int | None = None) 
     # a trip is a hold that began while frames kept coming; every robot holds once the plant has stopped
     holds = [role for role, r in robots.items() if r.get("hold_tick") is not None and r["hold_tick"] < r["tick"]]
     return {
-        "seconds": seconds, "rt_priority": rt_priority, "ticks": plant["tick"], "late": plant["late"], "overruns": plant["overruns"],
+        "seconds": seconds, "rt_priority": rt_priority, "ticks": plant["tick"], "late": plant["late"],
+        "overruns": plant["overruns"],
         "late_share": late / (ticks * len(plant["late"])), "safe_hold_trips": holds,
         "loop_latency_us": plant.get("loop_latency_us"), "hop_latency_us": _hops(reports),
         "stop_reason": reports["service"].get("stop_reason"),

@@ -14,6 +14,7 @@ import numpy as np
 
 from clients.plant.plant import Plant, PlantConfig
 from clients.robot.gravity_hold import GravityHold
+from service.recording.stats import timing_stats
 
 GOAL_MEDIAN_US = 50.0
 """The foundation issue's goal for the median step time [us]."""
@@ -41,9 +42,7 @@ def bench_plant(seconds: float = 5.0, warmup_steps: int = 200) -> dict:
         "control_period_s": plant.config.control_period,
         "physics_timestep_s": plant.config.physics_timestep,
         "substeps": plant.config.substeps,
-        "median_us": float(np.median(us)),
-        "p99_us": float(np.percentile(us, 99)),
-        "max_us": float(np.max(us)),
+        **timing_stats(us),
         "mean_us": float(np.mean(us)),
         "goal_median_us": GOAL_MEDIAN_US,
         "goal_met": bool(np.median(us) <= GOAL_MEDIAN_US),

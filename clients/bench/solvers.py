@@ -25,6 +25,7 @@ from clients.runs.in_process import InProcessCell
 from models.arms import GRAVITY
 from service.cooperation.task import RectanglePath, TaskConfig, builtin_task
 from service.coordination.distributor import LoadDistributor
+from service.recording.stats import timing_stats
 from service.wire.messages import ArmState
 from solvers.backends import available_backends, make_backend
 from solvers.distribution import DistributionData, solve_distribution
@@ -103,9 +104,7 @@ def default_path_times(calls: list[tuple]) -> dict:
         _, result, _ = fresh.distribute(*args)
         times.append((time.perf_counter() - t0) * 1e6)
         fast += int(result is not None and result.fast_path)
-    t = np.array(times)
-    return {"median_us": float(np.median(t)), "p99_us": float(np.percentile(t, 99)), "max_us": float(t.max()),
-            "fast_share": fast / len(calls)}
+    return {**timing_stats(times), "fast_share": fast / len(calls)}
 
 
 def call_sets(stride: int = 5, generated: int = 100) -> dict[str, list[tuple]]:
@@ -147,10 +146,8 @@ def bench_backend(name: str, problems: list[DistributionData], tolerance: str = 
     stats = {"backend": name, "tolerance": tolerance, "problems": len(problems), "failures": failures}
     if solve.size:
         stats.update({
-            "median_us": float(np.median(solve)), "p99_us": float(np.percentile(solve, 99)),
-            "max_us": float(solve.max()), "sgm_us": shifted_geometric_mean(solve),
-            "update_solve_median_us": float(np.median(total)), "update_solve_p99_us": float(np.percentile(total, 99)),
-            "update_solve_max_us": float(total.max()),
+            **timing_stats(solve), "sgm_us": shifted_geometric_mean(solve),
+            **timing_stats(total, prefix="update_solve_"),
             "iterations_median": float(np.median(iterations)), "primal_residual_max": float(max(primal)),
             "dual_residual_max": float(max(dual)), "times_us": solve.tolist(),
         })

@@ -72,7 +72,8 @@ def test_geometric_jacobian_equals_finite_differences(name):
         for j in range(6):
             dq = np.zeros(6)
             dq[j] = h
-            numeric[:, j] = pose_error(forward_kinematics(spec.dh, q + dq, tool), forward_kinematics(spec.dh, q - dq, tool)) / (2 * h)
+            plus, minus = forward_kinematics(spec.dh, q + dq, tool), forward_kinematics(spec.dh, q - dq, tool)
+            numeric[:, j] = pose_error(plus, minus) / (2 * h)
         np.testing.assert_allclose(geometric_jacobian(spec.dh, q, tool), numeric, atol=1e-8)
 
 

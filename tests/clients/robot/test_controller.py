@@ -78,8 +78,8 @@ def test_compiled_command_is_eqs_14_15_and_counts_saturation():
         pose = state.pose.copy()
         pose[:3, 3] += rng.normal(scale=1e-3, size=3)
         scale = 1.0 if k % 5 else 2000.0  # every fifth cycle asks for more than the motors have
-        setpoint = ArmSetpoint(pose, state.twist + rng.normal(scale=0.01, size=6), rng.normal(scale=0.1, size=6) * scale,
-                               rng.normal(size=6))
+        setpoint = ArmSetpoint(pose, state.twist + rng.normal(scale=0.01, size=6),
+                               rng.normal(scale=0.1, size=6) * scale, rng.normal(size=6))
         before = controller.saturated
         expected, unclipped = _numpy_command(controller, setpoint)
         np.testing.assert_allclose(controller.command(setpoint), expected, rtol=1e-9, atol=1e-9)

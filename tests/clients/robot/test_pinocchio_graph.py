@@ -16,11 +16,10 @@ MOUNT = np.array([[0.0, -1.0, 0.0, 0.3], [1.0, 0.0, 0.0, -0.2], [0.0, 0.0, 1.0, 
 
 @needs_cxx
 @pytest.mark.parametrize("arm", ["sv3x", "up6"])
-def test_graph_terms_equal_pinocchios_for_random_states(arm):
+def test_graph_terms_equal_pinocchios_for_random_states(arm, rng):
     model = ArmModel(ARMS[arm], MOUNT)
     terms = terms_function(model.model, model.grasp_frame)
     assert terms is not None
-    rng = np.random.default_rng(3)
     for _ in range(100):
         q, dq = rng.uniform(model.lower, model.upper), rng.normal(scale=2.0, size=6)
         model.update(q, dq)

@@ -258,11 +258,11 @@ def test_real_time_counts_no_lateness_for_an_arm_whose_controller_is_gone(tmp_pa
         _assert_all_exited(cell)
 
 
-def test_processes_find_each_other_through_a_router(tmp_path):
+def test_processes_find_each_other_through_a_router(tmp_path, tcp_endpoints):
     """tandem router: every process connects to it alone (no mesh, no multicast) and the task runs."""
-    from clients.runs.distributed import follow, free_ports
+    from clients.runs.distributed import follow
 
-    endpoint = f"tcp/127.0.0.1:{free_ports(1)[0]}"
+    (endpoint,) = tcp_endpoints(1)
     router = subprocess.Popen([sys.executable, "-m", "clients.cli.main", "router", "--listen", endpoint],
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
     cell = DistributedCell(SHORT, tmp_path, cell="routed", router=endpoint)

@@ -26,8 +26,7 @@ def _rotation_vectors(rng):
     return out
 
 
-def test_symbolic_log_and_exp_equal_the_numeric_ones():
-    rng = np.random.default_rng(3)
+def test_symbolic_log_and_exp_equal_the_numeric_ones(rng):
     for v in _rotation_vectors(rng):
         r = exp(v)
         np.testing.assert_allclose(EXP(v)[0].reshape(3, 3), r, atol=1e-14)
@@ -105,7 +104,8 @@ def test_builders_started_together_all_get_the_one_library(tmp_path):
     import subprocess
     import sys
 
-    script = ("import sys, service.codegen.native_code as n; from pathlib import Path; n.CACHE_DIR = Path(sys.argv[1]); "
+    script = ("import sys, service.codegen.native_code as n; from pathlib import Path; "
+              "n.CACHE_DIR = Path(sys.argv[1]); "
               "print(n.shared_library('together', 'int together(void) { return 7; }\\n'))")
     runs = [subprocess.Popen([sys.executable, "-c", script, str(tmp_path)], stdout=subprocess.PIPE, text=True)
             for _ in range(3)]

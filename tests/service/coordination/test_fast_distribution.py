@@ -45,7 +45,8 @@ def test_compiled_fast_path_equals_the_equality_solution_and_its_limit_check(n):
         scale = rng.choice([0.2, 5.0])
         wrench, internal = rng.normal(scale=scale, size=6), rng.normal(scale=scale, size=4 * (n - 1))
         points = np.array([s.pose[:3, 3] for s in states])
-        expected = equality_rows_solution(grasp_matrix(points, center), wrench, dist.internal_rows(points), internal, dist.Q)
+        expected = equality_rows_solution(grasp_matrix(points, center), wrench, dist.internal_rows(points), internal,
+                                          dist.Q)
         x, fits, r_hic, r_int = dist._fast(states, center, wrench, internal)
         np.testing.assert_allclose(x, expected, rtol=1e-9, atol=1e-9)
         assert fits == _numpy_fits(dist, states, expected)
@@ -70,9 +71,9 @@ def test_the_packed_layout_is_checked_by_size():
     assert fast.function.size1_out(0) == 12 + 3
 
 
-def test_an_input_that_does_not_fit_is_named_and_nothing_is_evaluated():
+def test_an_input_that_does_not_fit_is_named_and_nothing_is_evaluated(rng):
     fast = FastDistribution(2, np.ones(12), np.ones(12), FAST_PATH_MARGIN)
-    states = _random_states(np.random.default_rng(3), 2, headroom=500.0)
+    states = _random_states(rng, 2, headroom=500.0)
     good = fast(states, np.zeros(3), np.ones(6), np.ones(4))
     after_good = fast._out.copy()
     with pytest.raises(ValueError, match=r"internal_target must be 4 numbers, got shape \(3,\)"):

@@ -55,8 +55,7 @@ def test_force_direction_presses_until_the_wall_pushes_back_f_d():
     assert k_e * -z == pytest.approx(f_d, rel=1e-6)
 
 
-def test_mixed_selection_splits_the_directions():
-    rng = np.random.default_rng(3)
+def test_mixed_selection_splits_the_directions(rng):
     S = np.diag([1, 1, 0, 1, 1, 1.0])
     a_d, v_d, e, v, f_d, f_e = (_random(rng) for _ in range(6))
     acc = expected_acceleration(S, M, B, K, a_d, v_d, e, v, f_d, f_e)
@@ -116,11 +115,10 @@ def test_observer_and_filter_converge_to_the_applied_wrench():
 
 
 @pytest.mark.parametrize("kind", ["eq5", "eq6", "filtered", "observer"])
-def test_replaying_a_series_equals_updating_sample_by_sample(kind):
+def test_replaying_a_series_equals_updating_sample_by_sample(kind, rng):
     from models.so3 import exp as exp_so3
     from service.coordination.force_estimation import REPLAY_CHUNK, make_estimator
 
-    rng = np.random.default_rng(3)
     n = 2 * REPLAY_CHUNK + 37  # whole chunks and a partial one
     pose6, twist, wrench = (rng.normal(scale=0.1, size=(n, 6)) for _ in range(3))
     rotation = np.array([exp_so3(rng.normal(scale=0.5, size=3)) for _ in range(n)])

@@ -1,4 +1,5 @@
-"""The synthesizers invert the decomposer and the distributor; the planner's profile is bounded and at rest at its ends."""
+"""The synthesizers invert the decomposer and the distributor; the planner's profile is bounded and at rest at its
+ends."""
 
 import numpy as np
 import pytest

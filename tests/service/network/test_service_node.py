@@ -3,9 +3,8 @@
 import numpy as np
 import pytest
 
-from models.cell import Cell, CellConfig
+from models.cell import Cell
 from service.cooperation.clock import Clock
-from service.cooperation.task import builtin_task
 from service.network.node import ServeConfig, ServiceProcess
 from service.network.transport import MemoryPublisher
 from service.wire.messages import ArmState
@@ -18,12 +17,11 @@ def _state_message(cell: Cell, arm: int, tick: int) -> bytes:
     return encode_body(Kind.ARM_STATE, tick, tick * 0.001, arm, state.wire_body())
 
 
-def test_the_service_cycles_on_the_newest_tick_every_arm_has_never_on_a_mix():
+def test_the_service_cycles_on_the_newest_tick_every_arm_has_never_on_a_mix(rectangle_task, rectangle_cell):
     """In real time one arm's state can come before the other's. A cycle on arm 0's tick 2 and arm 1's tick 1
     would synthesize the object from grasps a tick apart (at 0.1 m/s, 0.1 mm: eq. (6) read 100 N of it)."""
-    task = builtin_task("rectangle")
-    proc = ServiceProcess(ServeConfig(task=task, autostart=True, clock=Clock.REALTIME))
-    cell = Cell(CellConfig(grasp=task.grasp, wall=task.wall))
+    proc = ServiceProcess(ServeConfig(task=rectangle_task, autostart=True, clock=Clock.REALTIME))
+    cell = rectangle_cell
     publishers = [MemoryPublisher(), MemoryPublisher()]
     sequences = Decoder(Kind.ARM_SETPOINT)
 
@@ -54,11 +52,10 @@ def test_the_service_cycles_on_the_newest_tick_every_arm_has_never_on_a_mix():
     assert not proc.ready()
 
 
-def test_a_lost_arm_stands_in_with_its_last_state_and_stops_the_task():
+def test_a_lost_arm_stands_in_with_its_last_state_and_stops_the_task(rectangle_task, rectangle_cell):
     """An arm lost before the first cycle: its last state stands in and the task stops as it starts (it used
     to start and run with nothing stopping it); lost before it ever reported, or every arm lost: no cycle."""
-    task = builtin_task("rectangle")
-    cell = Cell(CellConfig(grasp=task.grasp, wall=task.wall))
+    task, cell = rectangle_task, rectangle_cell
     proc = ServiceProcess(ServeConfig(task=task, autostart=True))
     proc.on_state(_state_message(cell, 1, 0), None)
     proc.lose(1)
@@ -81,12 +78,11 @@ def test_a_lost_arm_stands_in_with_its_last_state_and_stops_the_task():
 
 
 @pytest.mark.parametrize("clock", [Clock.LOCKSTEP, Clock.PIPELINED])
-def test_with_the_plant_as_clock_the_service_cycles_on_every_tick_in_order(clock):
+def test_with_the_plant_as_clock_the_service_cycles_on_every_tick_in_order(clock, rectangle_task, rectangle_cell):
     """Pipelined, tick k + 1's states can come before tick k's cycle (the robots' torques of tick k + 1 apply
     the setpoint of tick k): taking the newest tick would skip tick k, whose setpoint the robots wait for."""
-    task = builtin_task("rectangle")
-    cell = Cell(CellConfig(grasp=task.grasp, wall=task.wall))
-    proc = ServiceProcess(ServeConfig(task=task, autostart=True, clock=clock))
+    cell = rectangle_cell
+    proc = ServiceProcess(ServeConfig(task=rectangle_task, autostart=True, clock=clock))
     publishers = [MemoryPublisher(), MemoryPublisher()]
     sequences = Decoder(Kind.ARM_SETPOINT)
     for arm in (0, 1):
@@ -99,15 +95,14 @@ def test_with_the_plant_as_clock_the_service_cycles_on_every_tick_in_order(clock
     assert not proc.ready() and proc.cycles == 2
 
 
-def test_the_kept_records_hold_nothing_the_garbage_collector_tracks(tmp_path):
+def test_the_kept_records_hold_nothing_the_garbage_collector_tracks(tmp_path, rectangle_task, rectangle_cell):
     """A service process keeps a record a cycle for its log; kept as objects, each full collection went over
     all of them (34-37 ms for 60000: a real-time run's setpoints 63 ticks old once). Plain tuples of arrays,
     floats and strings drop out of the collector's lists at its first pass; the log they make is whole."""
     import gc
 
-    task = builtin_task("rectangle")
-    proc = ServiceProcess(ServeConfig(task=task, autostart=True, record=tmp_path))
-    cell = Cell(CellConfig(grasp=task.grasp, wall=task.wall))
+    proc = ServiceProcess(ServeConfig(task=rectangle_task, autostart=True, record=tmp_path))
+    cell = rectangle_cell
     publishers = [MemoryPublisher(), MemoryPublisher()]
     for tick in range(30):
         for arm in (0, 1):

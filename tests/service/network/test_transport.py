@@ -1,4 +1,5 @@
-"""The process transport's local parts: the inbox (arrival order, wake-ups, timeouts that hold) and the real-time priority."""
+"""The process transport's local parts: the inbox (arrival order, wake-ups, timeouts that hold) and the real-time
+priority."""
 
 import threading
 import time
@@ -83,7 +84,8 @@ def test_realtime_priority_applies_to_the_thread_and_the_threads_it_starts_or_sa
         "    print('refused', err); raise SystemExit\n"
         "seen = []\n"
         "t = threading.Thread(target=lambda: seen.append(os.sched_getscheduler(0))); t.start(); t.join()\n"
-        "print(os.sched_getscheduler(0) == os.SCHED_FIFO, seen == [os.SCHED_FIFO], os.sched_getparam(0).sched_priority)\n"
+        "print(os.sched_getscheduler(0) == os.SCHED_FIFO, seen == [os.SCHED_FIFO], "
+        "os.sched_getparam(0).sched_priority)\n"
     )
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60).stdout.split()
     if out[0] == "refused":
@@ -92,18 +94,16 @@ def test_realtime_priority_applies_to_the_thread_and_the_threads_it_starts_or_sa
     assert out == ["True", "True", "3"]
 
 
-def test_a_second_service_whose_links_come_up_late_is_still_refused():
+def test_a_second_service_whose_links_come_up_late_is_still_refused(tcp_endpoints):
     """The owner check hears from its named peers: here the second service's session opens before the
     first service listens, so its link comes up a retry later (a question asked at once would reach nobody,
     and the check used to let it drive the cell)."""
-    from clients.runs.distributed import free_ports
     from service.network.node import check_owner
     from service.network.transport import Endpoints, TransportError, alive_key, declare_who, open_session
 
-    port, other = free_ports(2)
-    first_at = f"tcp/127.0.0.1:{port}"
+    first_at, second_at = tcp_endpoints(2)
     named = Endpoints(connect=(first_at,))
-    second = open_session(Endpoints(listen=(f"tcp/127.0.0.1:{other}",), connect=(first_at,)))
+    second = open_session(Endpoints(listen=(second_at,), connect=(first_at,)))
     try:
         with open_session(Endpoints(listen=(first_at,))) as first:
             token = first.liveliness().declare_token(alive_key("owned", "service"))
@@ -122,30 +122,27 @@ def test_a_second_service_whose_links_come_up_late_is_still_refused():
         second.close()
 
 
-def test_a_second_service_is_refused_on_its_owners_answer_before_the_token_shows():
+def test_a_second_service_is_refused_on_its_owners_answer_before_the_token_shows(tcp_endpoints):
     """The owner's answer to WHO alone refuses: the token's arrival is not waited for."""
-    from clients.runs.distributed import free_ports
     from service.network import node
     from service.network.transport import Endpoints, TransportError, declare_who, open_session
 
-    port, other = free_ports(2)
-    first_at = f"tcp/127.0.0.1:{port}"
+    first_at, second_at = tcp_endpoints(2)
     with open_session(Endpoints(listen=(first_at,))) as first, \
-            open_session(Endpoints(listen=(f"tcp/127.0.0.1:{other}",), connect=(first_at,))) as second:
+            open_session(Endpoints(listen=(second_at,), connect=(first_at,))) as second:
         who = declare_who(first, "owned", "service", Endpoints(listen=(first_at,)))
         with pytest.raises(TransportError, match="already has a coordination service"):
             node.check_owner(second, "owned", Endpoints(connect=(first_at,)), timeout=5.0)
         who.undeclare()
 
 
-def test_through_a_router_the_owner_check_hears_the_router_and_the_owner_behind_it():
+def test_through_a_router_the_owner_check_hears_the_router_and_the_owner_behind_it(tcp_endpoints):
     """A service naming only a router: the router answers WHO for every cell, so a cell with no service lets
     it through at once (it used to wait the whole PEERS_TIMEOUT), and one with a service refuses it."""
-    from clients.runs.distributed import free_ports
     from service.network.node import PEERS_TIMEOUT, check_owner
     from service.network.transport import Endpoints, TransportError, declare_who, open_session, wait_for_queryable
 
-    router_at, owner_at, second_at = (f"tcp/127.0.0.1:{p}" for p in free_ports(3))
+    router_at, owner_at, second_at = tcp_endpoints(3)
     router_endpoints = Endpoints(listen=(router_at,), mode="router")
     with open_session(router_endpoints) as router, \
             open_session(Endpoints(listen=(second_at,), connect=(router_at,))) as second:
