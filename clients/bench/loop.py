@@ -96,8 +96,8 @@ def node_work(task: TaskConfig = SHORT) -> dict:
                 states.append(state)
                 t_robot.append(clock() - a)
             a = clock()
-            for message in states:
-                service.on_state(message, None)
+            for k, message in enumerate(states):
+                service.on_state(k, message, None)
             if not service.ready():
                 raise RuntimeError(f"node work: the service lacks states at tick {plant.frame.tick}")
             service.cycle(setpoints)
@@ -109,8 +109,8 @@ def node_work(task: TaskConfig = SHORT) -> dict:
                 torques.append(robot.on_setpoint(setpoints[k].sent.pop(), None))
                 t_robot[k] += clock() - a
             a = clock()
-            for message in torques:
-                plant.on_torques(message, None)
+            for k, message in enumerate(torques):
+                plant.on_torques(k, message, None)
             if not plant.complete():
                 raise RuntimeError(f"node work: the plant lacks torques at tick {plant.frame.tick}")
             plant.step()

@@ -15,7 +15,9 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections import Counter
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +44,8 @@ from service.network.transport import (
     wait_for_subscribers,
 )
 from service.recording.run_log import RunLog
+from service.wire.admission import BEHIND_TICKS, SequenceWindow
+from service.wire.bounds import WireBounds
 from service.wire.protocol import Decoder, Kind, encode_body, key, message_floats, query_key
 
 
@@ -74,10 +78,15 @@ class PlantProcess:
         self.plant = Plant(plant_config_for(config.task, noise=config.noise, mismatch=config.mismatch,
                                             seed=config.seed))
         self.arms = [s.name for s in self.plant.cell.specs]
-        self.decoder = Decoder(Kind.TORQUE_COMMAND)
+        bounds = WireBounds.for_cell(self.plant.cell)
+        self.decoders = [Decoder(Kind.TORQUE_COMMAND, arm=k, bounds=bounds) for k in range(len(self.arms))]
         n, dof = self.plant.n_arms, self.plant.dof
         self.torques = np.zeros((n, dof))  # the newest received, per arm
         self.torque_tick = [-1] * n  # the tick each of those answered (a list: read twice a message)
+        # torques answer the frame this process published: at most its tick; in real time up to BEHIND_TICKS
+        # late, on the other clocks not at all (the plant has stepped on without them)
+        self.windows = [SequenceWindow() for _ in range(n)]
+        self.behind = BEHIND_TICKS if config.clock == Clock.REALTIME else 0
         self.misses = np.zeros(n, dtype=int)
         self.late = np.zeros(n, dtype=int)
         self.overruns = 0  # realtime: ticks the plant itself started late
@@ -101,15 +110,23 @@ class PlantProcess:
         if self.config.record is not None:  # the true state now, while the arms compute (off the loop's path)
             self._truth = self.plant.truth_state_row()
 
-    def on_torques(self, payload: bytes, sent_ns: int | None) -> None:
-        msg = self.decoder.decode(payload)
-        if msg is None or msg.arm >= len(self.arms):
+    def on_torques(self, arm: int, payload: bytes, sent_ns: int | None) -> None:
+        """Take arm `arm`'s torques (from its key) if they are valid, of that arm, and answer a frame not
+        answered yet: refused and counted otherwise."""
+        decoder = self.decoders[arm]
+        msg = decoder.decode(payload)
+        if msg is None:
+            return
+        window = self.windows[arm]
+        reason = window.refusal(msg.sequence, own_tick=self.frame.tick, behind=self.behind)
+        if reason is not None:
+            decoder.overrule(reason)
             return
         if sent_ns is not None:
             self.latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
-        if msg.sequence >= self.torque_tick[msg.arm]:
-            self.torques[msg.arm] = msg.body  # the six torques [N m]
-            self.torque_tick[msg.arm] = msg.sequence
+        window.take(msg.sequence)
+        self.torques[arm] = msg.body  # the six torques [N m]
+        self.torque_tick[arm] = msg.sequence
 
     def complete(self) -> bool:
         """Every arm's torques for the current tick are in."""
@@ -132,7 +149,7 @@ class PlantProcess:
             "tick": int(self.frame.tick),
             "sim_time_s": self.frame.time, "loop": self.meter.report(),
             "misses": dict(zip(self.arms, self.misses.tolist())), "late": dict(zip(self.arms, self.late.tolist())),
-            "overruns": self.overruns, "refused": dict(self.decoder.refused),
+            "overruns": self.overruns, "refused": dict(sum((d.refused for d in self.decoders), Counter())),
             "torque_latency_us": latency_stats(self.latency_us),
             "loop_latency_us": latency_stats(self.cycle_us),
         }
@@ -168,9 +185,9 @@ def main(config: PlantNodeConfig) -> int:
         # real time: taken on Zenoh's thread (Inbox.handled), the main thread keeping the clock
         # (and answering status)
         subscribers = [session.declare_subscriber(key(cell, Kind.TORQUE_COMMAND, arm),
-                                                  inbox.samples("torques") if clock is None
-                                                  else inbox.handled(clock.on_torques))
-                       for arm in proc.arms]
+                                                  inbox.samples(TORQUE_TAGS[k]) if clock is None
+                                                  else inbox.handled(partial(clock.on_torques, k)))
+                       for k, arm in enumerate(proc.arms)]
         status_query = session.declare_queryable(query_key(cell, "plant", "status"), inbox.queries("status"))
         presence = Presence(session, cell)
         token = session.liveliness().declare_token(alive_key(cell, "plant"))
@@ -193,12 +210,18 @@ def main(config: PlantNodeConfig) -> int:
     return 0
 
 
+TORQUE_TAGS = tuple(f"torques:{k}" for k in range(16))
+"""The inbox's tag of arm k's torques."""
+TORQUE_ARMS = {tag: k for k, tag in enumerate(TORQUE_TAGS)}
+
+
 def _handle(proc: PlantProcess, item, cell: str) -> None:
     """An item for the main thread (in real time under the inbox's lock): torques (lockstep), a status
     query, or a handler's error."""
     tag, payload, sent = item
-    if tag == "torques":
-        proc.on_torques(payload, sent)
+    arm = TORQUE_ARMS.get(tag)
+    if arm is not None:
+        proc.on_torques(arm, payload, sent)
     elif tag == "status":
         reply_json(payload, query_key(cell, "plant", "status"), proc.status())
     elif tag == "error":
@@ -213,9 +236,9 @@ class _RealtimeClock:
         self.published_at = 0.0
         self.answered = True  # the current tick's torques are all in and timed, or not to be timed (startup)
 
-    def on_torques(self, payload: bytes, sent: int | None) -> None:
+    def on_torques(self, arm: int, payload: bytes, sent: int | None) -> None:
         proc = self.proc
-        proc.on_torques(payload, sent)
+        proc.on_torques(arm, payload, sent)
         if not self.answered and proc.complete():
             proc.cycle_us.append((time.monotonic() - self.published_at) * 1e6)
             self.answered = True

@@ -22,14 +22,15 @@ import numpy as np
 
 from clients.robot.controller import COMMAND_IN, COMMAND_OUT, STATE_IN, STATE_OUT_TERMS
 from service.codegen.native_code import address, native_enabled, shared_library
+from service.wire.admission import AHEAD, OLD
+from service.wire.bounds import MAX_TIME, QUATERNION_TOLERANCE, BodyBounds, WireBounds
 from service.wire.protocol import ARM_PREFIX, HEADER, LAYOUTS, VERSION, Kind, message_size
 
 SOURCE = Path(__file__).with_name("robot_frames.c")
 
-REFUSED = {1: "size", 2: "magic", 3: "version", 4: "kind", 5: "nonfinite"}
-"""The C checks' codes: protocol.Decoder's reasons."""
-OTHER_ARM = 6
-"""A valid message of another arm's: taken by no one here, refused by no one."""
+REFUSED = {1: "size", 2: "magic", 3: "version", 4: "kind", 5: "nonfinite", 6: "arm", 10: "range", 11: OLD,
+           12: AHEAD}
+"""The C checks' codes: protocol.Decoder's reasons, then the sequence window's (service/wire/admission.py)."""
 OUT_NONFINITE = 7
 """A state or torque that is not a number: nothing sent (the Python path's encode_body raises)."""
 SATURATED = 8
@@ -45,13 +46,18 @@ LAYOUT_DEFINES = {**STATE_IN.defines("STATE_IN"), **STATE_OUT_TERMS.defines("STA
 _N, nested parts' as <BUFFER>_<PART>_<INNER>_AT): the controller's graphs' and the protocol's own."""
 
 
+class _Bounds(ctypes.Structure):
+    _fields_ = [("center", ctypes.c_void_p), ("half", ctypes.c_void_p), ("quaternion_at", ctypes.c_int32)]
+
+
 class _Struct(ctypes.Structure):
     _fields_ = [
         ("state_in", ctypes.c_void_p), ("state_out", ctypes.c_void_p), ("command_in", ctypes.c_void_p),
         ("command_out", ctypes.c_void_p), ("iw", ctypes.c_void_p), ("w", ctypes.c_void_p),
         ("state_msg", ctypes.c_void_p), ("torque_msg", ctypes.c_void_p), ("tick", ctypes.c_uint64),
         ("time", ctypes.c_double), ("arm", ctypes.c_int32), ("started", ctypes.c_int32),
-        ("sequence", ctypes.c_uint64),
+        ("sequence", ctypes.c_uint64), ("first", ctypes.c_int64), ("last", ctypes.c_int64),
+        ("frame_bounds", _Bounds), ("setpoint_bounds", _Bounds),
     ]
 
 
@@ -65,6 +71,7 @@ def _source(state: ca.Function, command: ca.Function) -> str:
         graphs = Path(generator.generate(tmp + os.sep)).read_text()
     defines = {
         "STATE_FN": state.name(), "COMMAND_FN": command.name(), "PROTOCOL_VERSION": VERSION,
+        "MAX_TIME": repr(float(MAX_TIME)), "QUATERNION_TOLERANCE": repr(float(QUATERNION_TOLERANCE)),
         "HEADER_AT": _HEADER_AT, **LAYOUT_DEFINES, "WORK_ARGS": max(state.sz_arg(), command.sz_arg()),
         "WORK_RES": max(state.sz_res(), command.sz_res()),
         **{f"{k.name}_KIND": int(k) for k in (Kind.SENSOR_FRAME, Kind.ARM_STATE, Kind.ARM_SETPOINT,
@@ -82,10 +89,10 @@ class NativeFrames:
     frame(payload) -> code (0: the state message is in `state_message`; OUT_NONFINITE: the frame taken, the
     state not a number), setpoint(payload) -> code (0: its
     sequence number in `sequence`), command(setpoint message) -> code (0 or SATURATED: the torques'
-    message in `torque_message`); codes REFUSED, OTHER_ARM, OUT_NONFINITE.
+    message in `torque_message`); codes REFUSED, OUT_NONFINITE.
     """
 
-    def __init__(self, library: Path, controller, arm: int):
+    def __init__(self, library: Path, controller, arm: int, bounds: WireBounds):
         lib = ctypes.CDLL(str(library))
         pointer, text, size = ctypes.POINTER(_Struct), ctypes.c_char_p, ctypes.c_long
         self._frame, self._setpoint = lib.tandem_robot_frame, lib.tandem_robot_setpoint
@@ -113,7 +120,9 @@ class NativeFrames:
         command_in["twist"][:] = controller._twist
         self._struct = _Struct(*(address(a) for a in (self.state_in, self.state_out, self.command_in,
                                                        self.command_out, self._iw, self._w, self._state_msg,
-                                                       self._torque_msg)), 0, 0.0, arm, int(started), 0)
+                                                       self._torque_msg)), 0, 0.0, arm, int(started), 0,
+                               0, -1, self._bounds(bounds.of(Kind.SENSOR_FRAME, arm)),
+                               self._bounds(bounds.of(Kind.ARM_SETPOINT, arm)))
         self._pointer = ctypes.byref(self._struct)
         # the controller's state as views of the buffers (the arm model's terms: once the first frame is in)
         controller._dq = state_out["filtered_dq"]
@@ -125,9 +134,18 @@ class NativeFrames:
         self._terms = state_out["terms"]
         self._linked = False  # the model's q, dq and terms: views of what the C writes, from the first frame on
 
+    def _bounds(self, bounds: BodyBounds) -> _Bounds:
+        """A kind's bounds as the C reads them (the arrays kept alive with this object)."""
+        center, half = bounds.center, bounds.half
+        self._kept = [*getattr(self, "_kept", []), center, half]  # the C holds their addresses
+        if len(bounds.quaternions) > 1:
+            raise ValueError("the C path checks one quaternion a body")
+        return _Bounds(address(center), address(half), bounds.quaternions[0] if bounds.quaternions else -1)
+
     @classmethod
-    def build(cls, controller, arm: int) -> NativeFrames | None:
-        """The C path for `controller` (arm index `arm`), or None where it cannot be built."""
+    def build(cls, controller, arm: int, bounds: WireBounds) -> NativeFrames | None:
+        """The C path for `controller` (arm index `arm`, messages checked against `bounds`), or None where it
+        cannot be built."""
         if (sys.byteorder != "little" or not native_enabled() or controller.state_function is None
                 or controller.command_function is None):
             return None
@@ -136,11 +154,14 @@ class NativeFrames:
         if library is None:
             return None
         try:
-            return cls(library, controller, arm)
+            return cls(library, controller, arm, bounds)
         except OSError:  # built but not loadable here (a cache on a noexec mount, say)
             return None
 
-    def frame(self, payload: bytes) -> int:
+    def frame(self, payload: bytes, first: int, last: int) -> int:
+        """A sensor frame checked, its sequence number within [first, last], and taken (code 0 or OUT_NONFINITE)."""
+        struct = self._struct
+        struct.first, struct.last = first, last
         code = self._frame(self._pointer, payload, len(payload))
         if code == 0 or code == OUT_NONFINITE:  # the frame taken: the model's terms are new
             if self._linked:
@@ -150,7 +171,10 @@ class NativeFrames:
                 self._linked = True
         return code
 
-    def setpoint(self, payload: bytes) -> int:
+    def setpoint(self, payload: bytes, first: int, last: int) -> int:
+        """A setpoint message checked, its sequence number within [first, last] (code 0: in `sequence`)."""
+        struct = self._struct
+        struct.first, struct.last = first, last
         return self._setpoint(self._pointer, payload, len(payload))
 
     def command(self, setpoint_message: bytes) -> int:

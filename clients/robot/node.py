@@ -27,7 +27,7 @@ import numpy as np
 
 from clients.builders import build_robot
 from clients.robot.controller import READINGS_IN_FRAME
-from clients.robot.native_frames import OTHER_ARM, OUT_NONFINITE, REFUSED, SATURATED, NativeFrames
+from clients.robot.native_frames import OUT_NONFINITE, REFUSED, SATURATED, NativeFrames
 from models.cell import Cell, CellConfig
 from service.cooperation.clock import SETPOINT_LAG, Clock
 from service.cooperation.task import TaskConfig
@@ -47,6 +47,8 @@ from service.network.transport import (
     stop_on_signals,
     subscribed,
 )
+from service.wire.admission import SequenceWindow
+from service.wire.bounds import WireBounds
 from service.wire.messages import SETPOINT_WIRE_WRENCH, ArmSetpoint, prepare_wire_codecs
 from service.wire.protocol import Decoder, Kind, ProtocolError, encode_body, key, query_key
 
@@ -73,16 +75,13 @@ class RobotNodeConfig:
 
 
 def _taken(decoder: Decoder, code: int, sending: str) -> bool:
-    """Whether the C path took a message (code 0), counting a refusal where the decoder would; a valid
-    message of another arm is neither; a state or torque that is not a number raises, as encode_body does."""
+    """Whether the C path took a message (code 0), counting a refusal where the decoder and the sequence
+    window would; a state or torque that is not a number raises, as encode_body does."""
     if code == 0:
         decoder.accepted += 1
         return True
     if code in REFUSED:
-        decoder.refused[REFUSED[code]] += 1
-        return False
-    if code == OTHER_ARM:
-        decoder.accepted += 1
+        decoder.refuse(REFUSED[code])
         return False
     if code == OUT_NONFINITE:  # the message was good: what the controller made of it is not
         decoder.accepted += 1
@@ -112,10 +111,15 @@ class RobotProcess:
         self.config = config
         self.index = names.index(config.arm)
         self.controller = build_robot(config.task, cell, self.index, config.period)
-        self.sensors = Decoder(Kind.SENSOR_FRAME)
-        self.setpoints = Decoder(Kind.ARM_SETPOINT)
+        bounds = WireBounds.for_cell(cell)
+        self.sensors = Decoder(Kind.SENSOR_FRAME, arm=self.index, bounds=bounds)
+        self.setpoints = Decoder(Kind.ARM_SETPOINT, arm=self.index, bounds=bounds)
+        # frames: past the newest taken by a bounded jump (in real time, and the wall clock's ticks since);
+        # setpoints answer the state this process sent: at most its frame's tick
+        self.frames = SequenceWindow(period=config.period if config.clock == Clock.REALTIME else None)
+        self.setpoint_window = SequenceWindow()
         prepare_wire_codecs()  # before the cell can see this process: the first cycle must not wait for a compiler
-        self.native = NativeFrames.build(self.controller, self.index) if native else None
+        self.native = NativeFrames.build(self.controller, self.index, bounds) if native else None
         self.tick = -1  # of the last sensor frame
         self.time = 0.0
         self.answered = -1  # the tick of the last torques sent
@@ -151,15 +155,21 @@ class RobotProcess:
         native = self.native
         if native is None:
             msg = self.sensors.decode(payload)
-            if msg is None or msg.arm != self.index:
+            if msg is None:
                 return None, None
+            reason = self.frames.refusal(msg.sequence)
+            if reason is not None:
+                self.sensors.overrule(reason)
+                return None, None
+            self.frames.take(msg.sequence)
             self.tick, self.time = msg.sequence, msg.sim_time
             state = encode_body(Kind.ARM_STATE, self.tick, self.time, self.index,
                                 self.controller.state_body_from(msg.body[READINGS_IN_FRAME]))
         else:
-            code = native.frame(payload)
+            code = native.frame(payload, *self.frames.span())
             if code == 0 or code == OUT_NONFINITE:  # the frame taken (as the Python path takes it before encoding)
                 self.tick, self.time = native.tick, native.time
+                self.frames.take(self.tick)
             if not _taken(self.sensors, code, "ARM_STATE"):
                 return None, None
             state = native.state_message
@@ -182,21 +192,25 @@ class RobotProcess:
         answered, or, pipelined, kept for the next frame)."""
         arrived = time.monotonic_ns() if sent_ns is not None else 0
         native = self.native
+        window = self.setpoint_window
         if native is None:
             msg = self.setpoints.decode(payload)
-            if msg is None or msg.arm != self.index:
+            if msg is None:
+                return None
+            reason = window.refusal(msg.sequence, own_tick=self.tick)
+            if reason is not None:
+                self.setpoints.overrule(reason)
                 return None
             sequence, setpoint = msg.sequence, msg.body  # read as it came: the command graph reads the body
         else:
-            if not _taken(self.setpoints, native.setpoint(payload), "ARM_SETPOINT"):
+            if not _taken(self.setpoints, native.setpoint(payload, *window.span(own_tick=self.tick)), "ARM_SETPOINT"):
                 return None
             sequence, setpoint = native.sequence, payload
+        window.take(sequence)
         if self.hold is not None or self.tick < 0:
             return None
         if sent_ns is not None:
             self.setpoint_latency_us.append((arrived - sent_ns) * 1e-3)
-        if sequence < self.setpoint_tick:
-            return None  # older than the one kept (each publisher's order is kept: not expected)
         if sequence < self.tick - self.lag:
             self.late += 1  # real time: the setpoint of an older tick, applied to the newest state
         if self.realtime:

@@ -24,9 +24,17 @@ _Static_assert(STATE_OUT_FILTERED_DQ_N == STATE_IN_PREVIOUS_DQ_N && STATE_IN_REA
                && COMMAND_OUT_INTEGRAL_N == COMMAND_IN_INTEGRAL_N && COMMAND_OUT_TORQUES_N == TORQUE_N,
                "the graphs' buffers do not fit each other");
 
-/* refusals: protocol.Decoder's reasons, in its order of checks */
+/* refusals: protocol.Decoder's reasons, in its order of checks, then the sequence window's (admission.py) */
 enum { OK = 0, SIZE = 1, MAGIC = 2, VERSION = 3, KIND = 4, NONFINITE = 5, OTHER_ARM = 6, OUT_NONFINITE = 7,
-       SATURATED = 8, GRAPH_FAILED = 9 };
+       SATURATED = 8, GRAPH_FAILED = 9, RANGE = 10, OLD = 11, AHEAD = 12 };
+
+/* One kind's bounds (bounds.BodyBounds): |body - center| <= half float by float, a unit quaternion at
+ * quaternion_at (-1: none). */
+typedef struct {
+  const double* center;
+  const double* half;
+  int32_t quaternion_at;
+} Bounds;
 
 typedef struct {
   double* state_in;    /* STATE_IN: q, dq, wrench_sensor, the filtered dq before, the motion torques */
@@ -42,6 +50,10 @@ typedef struct {
   int32_t arm;         /* this controller's arm index */
   int32_t started;     /* 0 until the first frame: it starts the velocity filter */
   uint64_t sequence;   /* of the last setpoint checked */
+  int64_t first;       /* the sequence window of the next message checked: [first, last] (last < 0: none) */
+  int64_t last;
+  Bounds frame_bounds;
+  Bounds setpoint_bounds;
 } RobotFrames;
 
 int STATE_FN(const double** arg, double** res, long long* iw, double* w, int mem);
@@ -56,9 +68,21 @@ static int all_finite(const double* x, int n) {
   return 1;
 }
 
-/* protocol.Decoder.decode's checks of an arm kind's message, then its arm index */
+static int within(const Bounds* b, const double* body, int n) {
+  for (int i = 0; i < n; ++i) {
+    if (!(fabs(body[i] - b->center[i]) <= b->half[i])) return 0;
+  }
+  if (b->quaternion_at >= 0) {
+    const double* q = body + b->quaternion_at;
+    if (fabs(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3] - 1.0) > QUATERNION_TOLERANCE) return 0;
+  }
+  return 1;
+}
+
+/* protocol.Decoder.decode's checks of an arm kind's message (with this arm's index and bounds), then the
+ * sequence window [s->first, s->last] */
 static int check(const RobotFrames* s, const char* msg, long size, uint16_t kind, long expected_size,
-                 int n_floats, uint64_t* sequence, double* time) {
+                 int n_floats, const Bounds* bounds, uint64_t* sequence, double* time) {
   if (size < HEADER_AT - 8) return SIZE; /* shorter than the 24-byte header */
   if (memcmp(msg, MAGIC_BYTES, 4) != 0) return MAGIC;
   uint16_t version, code;
@@ -67,7 +91,8 @@ static int check(const RobotFrames* s, const char* msg, long size, uint16_t kind
   if (version != PROTOCOL_VERSION) return VERSION;
   if (code != kind) return KIND;
   if (size != expected_size) return SIZE;
-  memcpy(sequence, msg + 8, 8);
+  uint64_t seq;
+  memcpy(&seq, msg + 8, 8);
   memcpy(time, msg + 16, 8);
   if (!isfinite(*time)) return NONFINITE;
   double body[n_floats];
@@ -75,7 +100,12 @@ static int check(const RobotFrames* s, const char* msg, long size, uint16_t kind
   if (!all_finite(body, n_floats)) return NONFINITE;
   int32_t arm;
   memcpy(&arm, msg + HEADER_AT - 8, 4);
-  return arm == s->arm ? OK : OTHER_ARM;
+  if (arm != s->arm) return OTHER_ARM;
+  if (!(0.0 <= *time && *time <= MAX_TIME) || !within(bounds, body, n_floats)) return RANGE;
+  if (s->first > 0 && seq < (uint64_t)s->first) return OLD;
+  if (s->last < 0 || seq > (uint64_t)s->last) return AHEAD;
+  *sequence = seq;
+  return OK;
 }
 
 static void header(char* out, uint16_t kind, uint64_t sequence, double time, int32_t arm) {
@@ -90,11 +120,12 @@ static void header(char* out, uint16_t kind, uint64_t sequence, double time, int
 }
 
 /* A sensor frame: checked, the state graph run, the ARM_STATE message written; the twist and the terms the
- * command graph reads put in place. OTHER_ARM: a valid frame of another arm (nothing taken). */
+ * command graph reads put in place. Refused (nothing taken): a refusal's code. */
 int tandem_robot_frame(RobotFrames* s, const char* msg, long size) {
   uint64_t sequence;
   double time;
-  int code = check(s, msg, size, SENSOR_FRAME_KIND, HEADER_AT + 8 * FRAME_N, FRAME_N, &sequence, &time);
+  int code = check(s, msg, size, SENSOR_FRAME_KIND, HEADER_AT + 8 * FRAME_N, FRAME_N, &s->frame_bounds,
+                   &sequence, &time);
   if (code != OK) return code;
   double* in = s->state_in;
   memcpy(in + STATE_IN_READINGS_AT, msg + HEADER_AT + 8 * FRAME_Q_AT, 8 * STATE_IN_READINGS_N);
@@ -116,11 +147,11 @@ int tandem_robot_frame(RobotFrames* s, const char* msg, long size) {
   return OK;
 }
 
-/* A setpoint message checked (its sequence number kept in `sequence`); OTHER_ARM: valid, another arm's. */
+/* A setpoint message checked (its sequence number kept in `sequence`), or a refusal's code. */
 int tandem_robot_setpoint(RobotFrames* s, const char* msg, long size) {
   double time;
   return check(s, msg, size, ARM_SETPOINT_KIND, HEADER_AT + 8 * COMMAND_IN_SETPOINT_N, COMMAND_IN_SETPOINT_N,
-               &s->sequence, &time);
+               &s->setpoint_bounds, &s->sequence, &time);
 }
 
 /* The torques for the last frame from a checked setpoint message: the command graph run, the integral and

@@ -14,6 +14,7 @@ import json
 import os
 import socket
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,6 +45,8 @@ from service.network.transport import (
     stop_on_signals,
 )
 from service.recording.run_log import RunLog
+from service.wire.admission import OLD, SequenceWindow
+from service.wire.bounds import WireBounds
 from service.wire.messages import ArmState, prepare_wire_codecs
 from service.wire.protocol import Decoder, Kind, encode, encode_body, key, query_key
 
@@ -91,7 +94,12 @@ class ServiceProcess:
         if note is not None:
             print(note, flush=True)
         self.service = CoordinationService.for_cell(task, cell, config.period)
-        self.decoder = Decoder(Kind.ARM_STATE)
+        bounds = WireBounds.for_cell(cell)
+        self.decoders = [Decoder(Kind.ARM_STATE, arm=k, bounds=bounds) for k in range(len(self.arms))]
+        # each arm's states: past the newest taken by a bounded jump (in real time, and the ticks of the wall
+        # clock since): a state far ahead is refused, never adopted
+        period = config.period if config.clock == Clock.REALTIME else None
+        self.windows = [SequenceWindow(period=period) for _ in self.arms]
         prepare_wire_codecs()  # before the cell can see this process: the first cycle must not wait for a compiler
         # per arm: the states of ticks newer than the last cycle, tick -> (sim time, wire body), and the body
         # each arm was last cycled with (a lost arm's stands in for it); the cycle reads the bodies as they came
@@ -112,19 +120,31 @@ class ServiceProcess:
         self._last_phase = None
 
     # ---- messages
-    def on_state(self, payload: bytes, sent_ns: int | None) -> None:
-        """Keep one arm's state of a tick newer than the last cycle."""
-        msg = self.decoder.decode(payload)
-        if msg is None or msg.arm >= len(self.arms):
+    def on_state(self, arm: int, payload: bytes, sent_ns: int | None) -> None:
+        """Keep arm `arm`'s state (from its key) of a tick newer than the last cycle, if it is valid, of that arm
+        and within its stream's window: refused and counted otherwise."""
+        decoder = self.decoders[arm]
+        msg = decoder.decode(payload)
+        if msg is None:
+            return
+        reason = self.windows[arm].refusal(msg.sequence)
+        if reason is None and msg.sequence <= self.last_tick:
+            reason = OLD  # a tick cycled on already
+        if reason is not None:
+            decoder.overrule(reason)
             return
         if sent_ns is not None:
             self.latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
-        if msg.sequence > self.last_tick:
-            pending = self.pending[msg.arm]
-            pending[msg.sequence] = (msg.sim_time, msg.body)
-            if len(pending) > PENDING_TICKS:  # an arm far ahead of another: its oldest cannot be cycled on
-                del pending[min(pending)]
-                self.dropped_states += 1
+        self.windows[arm].take(msg.sequence)
+        pending = self.pending[arm]
+        pending[msg.sequence] = (msg.sim_time, msg.body)
+        if len(pending) > PENDING_TICKS:  # an arm far ahead of another: its oldest cannot be cycled on
+            del pending[min(pending)]
+            self.dropped_states += 1
+
+    def refused(self) -> dict[str, int]:
+        """The states refused, by reason, over every arm's stream."""
+        return dict(sum((d.refused for d in self.decoders), Counter()))
 
     def ready(self) -> bool:
         """Every live arm has a state of one tick newer than the last cycle (in real time the newest such tick
@@ -190,7 +210,7 @@ class ServiceProcess:
             "cycles": self.cycles, "last_tick": self.last_tick, "lost_ticks": s.lost_ticks,
             "dropped_states": self.dropped_states, "loop": self.meter.report(),
             "qp": {"solves": c.solves, "failures": c.failures, "fallbacks": c.fallbacks, "fast_path": c.fast},
-            "refused": dict(self.decoder.refused), "state_latency_us": latency_stats(self.latency_us),
+            "refused": self.refused(), "state_latency_us": latency_stats(self.latency_us),
             "events": self.events[-10:], "forces": self._forces(),
         }
 
@@ -279,7 +299,7 @@ class ServiceProcess:
         (folder / "service.json").write_text(json.dumps({
             **self.status(), "cycles": self.cycles, "qp_solves": c.solves, "qp_failures": c.failures,
             "qp_fallbacks": c.fallbacks, "qp_fast": c.fast, "stop_reason": sup.stop_reason if sup else None,
-            "events": self.events, "refused": dict(self.decoder.refused),
+            "events": self.events, "refused": self.refused(),
         }))
 
 
@@ -351,7 +371,7 @@ def main(config: ServeConfig) -> int:
                 while item is not None:  # everything waiting, then a cycle on each tick ready (real time: one)
                     tag, payload, sent = item
                     if tag.startswith("state:"):
-                        proc.on_state(payload, sent)
+                        proc.on_state(int(tag[6:]), payload, sent)
                     elif tag.startswith("query:"):
                         proc.answer(tag[6:], payload)
                     elif tag == "lost":

@@ -223,18 +223,31 @@ def _all_finite(values: np.ndarray) -> bool:
 class Decoder:
     """Decodes the kinds it expects; refuses anything else and counts why (`refused`)."""
 
-    def __init__(self, *kinds: Kind):
+    def __init__(self, *kinds: Kind, arm: int | None = None, bounds=None):
+        """kinds: the kinds expected (all when none is given); arm: the arm index an arm kind must carry (the
+        arm of the key it comes on), refused as "arm" otherwise (None: any); bounds: a WireBounds
+        (service/wire/bounds.py) whose admits(kind, arm, body) an arm kind's body must pass, and whose
+        max_time its time must not pass, refused as "range" otherwise (None: no bounds)."""
         self.kinds = {Kind(k) for k in kinds} if kinds else set(Kind)
         self._expected = {k.value: k for k in self.kinds}
+        self.arm, self.bounds = arm, bounds
         self.refused: Counter = Counter()
         self.accepted = 0
 
-    def _refuse(self, reason: str) -> None:
+    def refuse(self, reason: str) -> None:
+        """Count a refusal of a message not decoded (the decoder's own, or a receiver's that checks first)."""
         self.refused[reason] += 1
         return None
 
+    def overrule(self, reason: str) -> None:
+        """A message decoded here that its receiver refuses (a sequence number its stream cannot carry): counted
+        as refused for `reason`, no longer as accepted."""
+        self.accepted -= 1
+        self.refused[reason] += 1
+
     def decode(self, data: bytes) -> Message | None:
-        """The message, or None (counted in `refused` by reason: size, magic, version, kind, nonfinite)."""
+        """The message, or None (counted in `refused` by reason: size, magic, version, kind, nonfinite,
+        arm, range)."""
         if type(data) is not bytes:  # the body is a view of data: it must not change after
             data = bytes(data)
         size = len(data)
@@ -243,34 +256,39 @@ class Decoder:
         elif size >= HEADER.size:
             magic, version, code, sequence, sim_time = HEADER.unpack_from(data)
         else:
-            return self._refuse("size")
+            return self.refuse("size")
         if magic != MAGIC:
-            return self._refuse("magic")
+            return self.refuse("magic")
         if version != VERSION:
-            return self._refuse("version")
+            return self.refuse("version")
         kind = self._expected.get(code)
         if kind is None:
-            return self._refuse("kind")
+            return self.refuse("kind")
         if size != _SIZE_BY_CODE[code]:  # int keys: an IntEnum's hash is a Python call
-            return self._refuse("size")
+            return self.refuse("size")
         if not math.isfinite(sim_time):
-            return self._refuse("nonfinite")
+            return self.refuse("nonfinite")
         if code == _STATUS:
             status = STATUS_BODY.unpack_from(data, HEADER.size)
             phase, priority, solves, failures, fallbacks, pos, rot, internal = status
             if phase >= len(_PHASES) or priority >= len(_PRIORITIES):
-                return self._refuse("kind")
+                return self.refuse("kind")
             if not (math.isfinite(pos) and math.isfinite(rot) and math.isfinite(internal)):
-                return self._refuse("nonfinite")
+                return self.refuse("nonfinite")
             values = {"phase": _PHASES[phase], "priority": _PRIORITIES[priority], "solves": solves,
                       "failures": failures, "fallbacks": fallbacks, "position_error": pos, "orientation_error": rot,
                       "internal_force_error": internal}
             self.accepted += 1
             return Message(kind, sequence, sim_time, 0, values)
         if not _finite_bytes(data, _BODY_AT):
-            return self._refuse("nonfinite")
+            return self.refuse("nonfinite")
         # a view of the message's bytes (immutable, so the body is read-only): positional arguments, since
         # frombuffer's keywords add to the cost of every message
+        if self.arm is not None and arm != self.arm:
+            return self.refuse("arm")
         body = np.frombuffer(data, _F8, _FLOATS_BY_CODE[code], _BODY_AT)
+        if self.bounds is not None and not (0.0 <= sim_time <= self.bounds.max_time
+                                            and self.bounds.admits(kind, arm, body)):
+            return self.refuse("range")
         self.accepted += 1
         return Message(kind, sequence, sim_time, arm, None, body)

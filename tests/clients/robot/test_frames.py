@@ -47,7 +47,7 @@ def test_the_c_path_sends_the_python_paths_bytes_over_a_closed_loop(clock):
         out_c, out_py = c.on_sensors(frame, None), py.on_sensors(frame, None)
         assert out_c == out_py, tick  # the state's message and any torques sent at once
         # a saturating wrench now and then: the clipped torques and their count too
-        setpoint = _setpoint(py, tick, wrench_z=-6.4 if tick % 7 else -1e4)
+        setpoint = _setpoint(py, tick, wrench_z=-6.4 if tick % 7 else -900.0)
         torques = c.on_setpoint(setpoint, None)
         assert torques == py.on_setpoint(setpoint, None), tick
         torques = torques or out_c[1]
@@ -77,13 +77,14 @@ def _refusals(robot: RobotProcess) -> tuple:
 
 @given(cut=st.one_of(st.just(0), st.integers(-300, 300)), version=st.one_of(st.none(), st.integers(0, 65535)),
        kind=st.one_of(st.none(), st.integers(0, 65535)), field=st.integers(-2, 60),
-       bad=st.sampled_from([np.nan, np.inf, -np.inf]), magic=st.booleans(), other_arm=st.booleans())
-@settings(max_examples=300, deadline=None)
-def test_the_c_path_refuses_and_counts_what_the_decoder_does(cut, version, kind, field, bad, magic, other_arm):
+       bad=st.sampled_from([np.nan, np.inf, -np.inf, 1e300, -1e300, 5e3]), magic=st.booleans(),
+       other_arm=st.booleans(), sequence=st.one_of(st.none(), st.sampled_from([0, 2, 3, 4, 70, 2**63, 2**64 - 1])))
+@settings(max_examples=400, deadline=None)
+def test_the_c_path_refuses_and_counts_what_the_decoder_does(cut, version, kind, field, bad, magic, other_arm,
+                                                             sequence):
     """Each change of a valid frame and setpoint (None, -2: that part kept): the same answer and the same
-    counts on both paths. The pair is shared by the examples, so only what is refused is changed: what is
-    taken (the valid messages) moves both alike (a huge finite number taken would leave the filter's state
-    huge for the examples after it: the state that is not a number has its own test below)."""
+    counts on both paths, the bounds' and the sequence windows' refusals included. The pair is shared by the
+    examples: what is taken (a valid message, a sequence number within the window) moves both alike."""
     c, py = _shared_pair()
     arm = 1 - py.index if other_arm else py.index
     setpoint = np.r_[0.3, 0.0, 0.4, 1.0, 0.0, 0.0, 0.0, np.zeros(18)]
@@ -94,6 +95,8 @@ def test_the_c_path_refuses_and_counts_what_the_decoder_does(cut, version, kind,
             struct.pack_into("<H", wrong, 4, version)
         if kind is not None:
             struct.pack_into("<H", wrong, 6, kind)
+        if sequence is not None:
+            struct.pack_into("<Q", wrong, 8, sequence)
         floats = (len(message) - HEADER.size - 8) // 8
         if field == -1:
             struct.pack_into("<d", wrong, 16, bad)  # the simulated time
@@ -120,14 +123,15 @@ def _shared_pair() -> tuple[RobotProcess, RobotProcess]:
     return _pair()
 
 
-def test_a_state_that_is_not_a_number_is_not_sent_on_either_path():
-    """Finite readings whose state overflows (speeds near the largest float): the frame is taken and counted
-    as accepted, the state is sent by neither path, both raise."""
+def test_a_reading_no_sensor_gives_is_refused_on_either_path():
+    """Finite readings no arm gives (speeds near the largest float, whose state would overflow): refused as out
+    of range by both paths, nothing sent, nothing raised, and the next real frame taken."""
     pair = _pair()
     body = np.r_[np.full(6, 0.1), np.full(6, 1.5e308), np.zeros(7)]
     for robot in pair:
-        frame = encode_body(Kind.SENSOR_FRAME, 3, 0.003, robot.index, body)
-        with pytest.raises(ProtocolError, match="ARM_STATE: every number must be finite"):
-            robot.on_sensors(frame, None)
-        assert robot.tick == 3
-    assert _refusals(pair[0]) == _refusals(pair[1]) == ({}, 1, {}, 0)
+        assert robot.on_sensors(encode_body(Kind.SENSOR_FRAME, 3, 0.003, robot.index, body), None) == (None, None)
+        assert robot.tick == -1
+        body_ok = np.r_[np.full(6, 0.1), np.zeros(13)]
+        state, _ = robot.on_sensors(encode_body(Kind.SENSOR_FRAME, 4, 0.004, robot.index, body_ok), None)
+        assert state is not None and robot.tick == 4
+    assert _refusals(pair[0]) == _refusals(pair[1]) == ({"range": 1}, 1, {}, 0)

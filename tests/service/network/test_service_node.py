@@ -13,7 +13,8 @@ from service.wire.protocol import Decoder, Kind, encode_body
 
 def _state_message(cell: Cell, arm: int, tick: int) -> bytes:
     pose = cell.world_T_box_nominal() @ cell.box_T_grasp(arm)
-    state = ArmState(pose, np.zeros(6), np.zeros(6), np.eye(6), -1e3 * np.ones(6), 1e3 * np.ones(6))
+    limits = cell.specs[arm].torque_limits
+    state = ArmState(pose, np.zeros(6), np.zeros(6), np.eye(6), -limits, limits)
     return encode_body(Kind.ARM_STATE, tick, tick * 0.001, arm, state.wire_body())
 
 
@@ -27,7 +28,7 @@ def test_the_service_cycles_on_the_newest_tick_every_arm_has_never_on_a_mix(rect
 
     def feed(arm, *ticks):
         for tick in ticks:
-            proc.on_state(_state_message(cell, arm, tick), None)
+            proc.on_state(arm, _state_message(cell, arm, tick), None)
 
     feed(0, 0, 1, 2)
     assert not proc.ready(), "arm 1 has not reported"
@@ -57,10 +58,10 @@ def test_a_lost_arm_stands_in_with_its_last_state_and_stops_the_task(rectangle_t
     to start and run with nothing stopping it); lost before it ever reported, or every arm lost: no cycle."""
     task, cell = rectangle_task, rectangle_cell
     proc = ServiceProcess(ServeConfig(task=task, autostart=True))
-    proc.on_state(_state_message(cell, 1, 0), None)
+    proc.on_state(1, _state_message(cell, 1, 0), None)
     proc.lose(1)
-    proc.on_state(_state_message(cell, 0, 0), None)
-    proc.on_state(_state_message(cell, 0, 1), None)
+    proc.on_state(0, _state_message(cell, 0, 0), None)
+    proc.on_state(0, _state_message(cell, 0, 1), None)
     for tick in (0, 1):  # lockstep: every tick in order
         assert proc.ready()
         proc.cycle([MemoryPublisher(), MemoryPublisher()])
@@ -71,7 +72,7 @@ def test_a_lost_arm_stands_in_with_its_last_state_and_stops_the_task(rectangle_t
 
     never = ServiceProcess(ServeConfig(task=task, autostart=True))
     never.lose(1)
-    never.on_state(_state_message(cell, 0, 0), None)
+    never.on_state(0, _state_message(cell, 0, 0), None)
     assert not never.ready(), "no state of the lost arm to stand in"
     never.lose(0)
     assert not never.ready()
@@ -87,7 +88,7 @@ def test_with_the_plant_as_clock_the_service_cycles_on_every_tick_in_order(clock
     sequences = Decoder(Kind.ARM_SETPOINT)
     for arm in (0, 1):
         for tick in (0, 1):
-            proc.on_state(_state_message(cell, arm, tick), None)
+            proc.on_state(arm, _state_message(cell, arm, tick), None)
     for tick in (0, 1):
         assert proc.ready()
         proc.cycle(publishers)
@@ -106,7 +107,7 @@ def test_the_kept_records_hold_nothing_the_garbage_collector_tracks(tmp_path, re
     publishers = [MemoryPublisher(), MemoryPublisher()]
     for tick in range(30):
         for arm in (0, 1):
-            proc.on_state(_state_message(cell, arm, tick), None)
+            proc.on_state(arm, _state_message(cell, arm, tick), None)
         assert proc.ready()
         proc.cycle(publishers)
     gc.collect()

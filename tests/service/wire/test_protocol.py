@@ -220,11 +220,10 @@ def test_poses_survive_the_wire(rotvec):
     np.testing.assert_allclose(ArmSetpoint.from_wire_body(body).pose, pose, atol=2e-15)
 
 
-def test_arm_messages_round_trip_through_the_decoder():
+def test_arm_messages_round_trip_through_the_decoder(rng):
     from service.wire.messages import ArmSetpoint, ArmState
     from service.wire.protocol import encode_body
 
-    rng = np.random.default_rng(3)
     pose = np.eye(4)
     pose[:3, 3] = rng.normal(size=3)
     state = ArmState(pose, rng.normal(size=6), rng.normal(size=6), rng.normal(size=(6, 6)), -np.ones(6), np.ones(6))
