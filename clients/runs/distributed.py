@@ -30,6 +30,7 @@ from service.cooperation.clock import Clock
 from service.cooperation.states import Phase
 from service.cooperation.task import TaskConfig, task_for_clock
 from service.network.transport import Endpoints, Inbox, open_session
+from service.wire.admission import SequenceWindow
 from service.wire.protocol import Decoder, Kind, key
 
 STOP_WAIT = 2.0
@@ -178,11 +179,33 @@ class DistributedCell:
         self.stop()
 
 
+class StatusReader:
+    """The service's status messages as a launcher takes them: decoded, and only in sequence (the service's
+    status counter: a replay, or a number far ahead, is refused and counted in `decoder.refused`)."""
+
+    def __init__(self):
+        self.decoder = Decoder(Kind.STATUS)
+        self.window = SequenceWindow()
+
+    def read(self, payload: bytes):
+        """The status message, or None when refused."""
+        msg = self.decoder.decode(payload)
+        if msg is None:
+            return None
+        reason = self.window.refusal(msg.sequence)
+        if reason is not None:
+            self.decoder.overrule(reason)
+            return None
+        self.window.take(msg.sequence)
+        return msg
+
+
 def follow(cell: DistributedCell, session, timeout: float,
-           progress: Callable[[float, str], None] | None = None) -> str:
-    """Wait for the service to report the task done; the last phase. LaunchError if a process dies first."""
+           progress: Callable[[float, str], None] | None = None, reader: StatusReader | None = None) -> str:
+    """Wait for the service to report the task done; the last phase. LaunchError if a process dies first.
+    reader: the StatusReader to read with (its counts are the caller's to see), a new one by default."""
     inbox = Inbox()
-    decoder = Decoder(Kind.STATUS)
+    reader = reader if reader is not None else StatusReader()
     sub = session.declare_subscriber(key(cell.cell, Kind.STATUS), inbox.samples("status"))
     try:
         deadline = time.monotonic() + timeout
@@ -190,7 +213,7 @@ def follow(cell: DistributedCell, session, timeout: float,
         while time.monotonic() < deadline:
             item = inbox.get(timeout=0.2)
             if item is not None:
-                msg = decoder.decode(item[1])
+                msg = reader.read(item[1])
                 if msg is not None:
                     phase = msg.values["phase"]
                     if progress is not None:

@@ -52,6 +52,9 @@ from service.wire.protocol import Decoder, Kind, encode, encode_body, key, query
 
 STATUS_EVERY = 50
 """Cycles between two status messages (and at every phase change)."""
+STATUS_INTERVAL = 0.2
+"""[s] of wall time at most between two status messages, whether the service cycles or not (a task done, a
+cell stalled): a subscriber that lost one learns the state soon after."""
 
 PEERS_TIMEOUT = 5.0
 """[s] at most that a starting service with named peers waits for each to answer (check_owner)."""
@@ -365,9 +368,16 @@ def main(config: ServeConfig) -> int:
         # (no wait for the setpoints' subscribers: a robot declares its own before it sends the state that a
         # setpoint answers, on the same link)
         token = session.liveliness().declare_token(alive_key(cell, "service"))
+        next_status = time.monotonic()
+
+        def publish_status() -> None:
+            nonlocal next_status
+            status_pub.put(proc.status_message())
+            next_status = time.monotonic() + STATUS_INTERVAL
+
         try:
             while not stop.is_set():
-                item = inbox.get(timeout=0.2)
+                item = inbox.get(timeout=max(0.0, min(0.2, next_status - time.monotonic())))
                 while item is not None:  # everything waiting, then a cycle on each tick ready (real time: one)
                     tag, payload, sent = item
                     if tag.startswith("state:"):
@@ -376,14 +386,16 @@ def main(config: ServeConfig) -> int:
                         proc.answer(tag[6:], payload)
                     elif tag == "lost":
                         proc.lose(payload)
-                        status_pub.put(proc.status_message())
+                        publish_status()
                     item = inbox.get(timeout=0.0)
                 while proc.ready():  # pipelined: the next tick's states may have come during this tick's cycle
                     proc.cycle(setpoint_pubs)
                     phase = proc.service.supervisor.phase(proc.service._elapsed)
                     if proc.cycles % STATUS_EVERY == 0 or phase != proc._last_phase:
-                        status_pub.put(proc.status_message())
+                        publish_status()
                         proc._last_phase = phase
+                if time.monotonic() >= next_status:  # also when nothing cycles: a status lost is sent again
+                    publish_status()
         finally:
             sup = proc.service.supervisor
             if sup is not None and not proc.service.done:

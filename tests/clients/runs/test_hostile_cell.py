@@ -1,0 +1,120 @@
+"""The hostile set sent into a running cell of four processes over Zenoh: no process dies, nothing is applied
+(the pipelined run equals the in-process run sample for sample), every message is counted by its receiver."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections import Counter
+
+import pytest
+import zenoh
+
+from clients.builders import plant_config_for
+from clients.checks.hostile import HostileSet
+from clients.runs.distributed import DistributedCell, StatusReader, follow, merge_records
+from clients.runs.in_process import InProcessCell
+from models.cell import Cell, CellConfig
+from service.cooperation.clock import SETPOINT_LAG, Clock
+from service.cooperation.states import Phase
+from service.cooperation.task import task_for_clock
+from service.network.transport import Endpoints, open_session
+from service.wire.protocol import Kind
+from tests.clients.runs.test_distributed import SHORT, assert_same_run
+from tests.clients.runs.test_hostile import HOSTILE_FROM
+
+pytestmark = pytest.mark.multiprocess
+
+
+class Attacker:
+    """A thread on a session of its own: watches the real messages (the newest tick, replays to send) and,
+    from HOSTILE_FROM on, sends the hostile set as fast as it can, every message delivered (congestion
+    control BLOCK: Zenoh drops none on the way)."""
+
+    def __init__(self, session, cell: DistributedCell, reader: StatusReader, count: int, seed: int = 11):
+        self.hostile = HostileSet(Cell(CellConfig(grasp=cell.task.grasp, wall=cell.task.wall)), cell.cell, seed)
+        self.reader, self.count = reader, count
+        self.captured: dict[str, list[bytes]] = {}
+        self.newest_tick = 0
+        self.sent: Counter = Counter()
+        self.finished = threading.Event()
+        self.stop = threading.Event()
+        self._watch = [session.declare_subscriber(s.key, self._seen(s.key)) for s in self.hostile.streams
+                       if s.kind != Kind.STATUS]
+        # to the others only: this session's own subscribers watch the real messages
+        self._publishers = {s.key: session.declare_publisher(s.key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                                             allowed_destination=zenoh.Locality.REMOTE)
+                            for s in self.hostile.streams}
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _seen(self, key: str):
+        kept = self.captured.setdefault(key, [])
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            message = sample.payload.to_bytes()
+            kept.append(message)
+            if len(message) >= 16:
+                self.newest_tick = max(self.newest_tick, int.from_bytes(message[8:16], "little"))
+        return on_sample
+
+    def _run(self) -> None:
+        try:
+            while self.newest_tick < HOSTILE_FROM and not self.stop.is_set():
+                time.sleep(0.001)
+            sent = 0
+            while sent < self.count and not self.stop.is_set():
+                batch = min(500, self.count - sent)  # the newest tick and status counter read again each batch
+                captured = {k: list(v) for k, v in self.captured.items()}
+                for stream, payload, category in self.hostile.messages(batch, self.newest_tick,
+                                                                       self.reader.window.newest, captured):
+                    if self.stop.is_set():
+                        return
+                    self._publishers[stream.key].put(payload)
+                    self.sent[category] += 1
+                sent += batch
+        finally:
+            self.finished.set()
+
+    def close(self) -> None:
+        for entity in (*self._watch, *self._publishers.values()):
+            entity.undeclare()
+
+
+def test_hostile_messages_change_nothing_in_a_running_pipelined_cell(tmp_path):
+    clock = Clock.PIPELINED
+    reader = StatusReader()
+    cell = DistributedCell(SHORT, tmp_path, clock=clock)
+    with cell:
+        # the attacker: a peer of its own on the mesh (an outsider), the launcher's session beside it
+        outsider = Endpoints(connect=(*cell.endpoints.values(), cell.own_endpoint), lowlatency=True)
+        with cell.session() as session, open_session(outsider) as attack_session:
+            attacker = Attacker(attack_session, cell, reader, count=20_000)
+            attacker.thread.start()
+            def stop_before_the_end(_time: float, phase: str) -> None:
+                # the launcher stops listening at done: what is sent from settle on has time to arrive
+                if phase in (Phase.SETTLE, Phase.FINAL_HOLD, Phase.DONE, Phase.STOPPED):
+                    attacker.stop.set()
+
+            try:
+                follow(cell, session, timeout=600.0, progress=stop_before_the_end, reader=reader)
+            finally:
+                attacker.stop.set()
+                attacker.thread.join(timeout=30.0)
+                attacker.close()
+            time.sleep(0.5)  # the last hostile messages handled before the processes stop
+        codes = cell.stop()
+    assert codes == {"service": 0, "robot/sv3x": 0, "robot/up6": 0, "plant": 0}
+    sent = sum(attacker.sent.values())
+    assert sent >= 2_000, "the task ended before the attack had begun in earnest"
+
+    records = [json.loads((tmp_path / name).read_text())
+               for name in ("plant.json", "service.json", "robot-sv3x.json", "robot-up6.json")]
+    refused = sum(sum(r["refused"].values()) for r in records) + sum(reader.decoder.refused.values())
+    assert refused == sent, (attacker.sent, [r["refused"] for r in records], reader.decoder.refused)
+
+    task = task_for_clock(SHORT, clock)[0]
+    local = InProcessCell(task, plant_config_for(task), setpoint_delay=SETPOINT_LAG[clock]).run()
+    distributed = merge_records(tmp_path, task)
+    assert distributed.cycles == local.cycles
+    assert_same_run(local.log, distributed.log)
