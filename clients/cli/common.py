@@ -13,6 +13,19 @@ def fail(message: str) -> None:
     raise typer.Exit(code=2)
 
 
+SAFE_STOP_EXIT = 3
+"""Exit status of a run whose task ended in a safe stop (the run folder is written all the same)."""
+
+
+def exit_if_stopped(summary: dict) -> None:
+    """A run's last word: exit SAFE_STOP_EXIT, with the reason on stderr, when its task ended in a safe stop."""
+    reason = summary.get("stop_reason")
+    if reason:
+        print(f"tandem: the task ended in a safe stop: {reason} (run folder {summary.get('run_dir')})",
+              file=sys.stderr)
+        raise typer.Exit(code=SAFE_STOP_EXIT)
+
+
 def task_config(name: str):
     """The built-in task `name` (rectangle, wall, frictional), else the task file at `name`; bad ones fail()."""
     from models.errors import ConfigError

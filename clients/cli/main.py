@@ -18,7 +18,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from clients.cli.common import fail, task_config
+from clients.cli.common import exit_if_stopped, fail, task_config
 from clients.cli.network import register as register_network
 from clients.cli.network import rt_priority_option
 from service.cooperation.clock import Clock
@@ -459,15 +459,14 @@ def run_cmd(
         print(json.dumps(summary))
     else:
         print_summary(summary)
+    exit_if_stopped(summary)
 
 
 def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: bool, seed: int, clock: Clock,
                      rt_priority: int | None = None) -> None:
-    import time
-    from pathlib import Path
 
     from clients.runs.distributed import LaunchError, run_distributed
-    from clients.runs.report import write_run
+    from clients.runs.report import new_run_dir, write_run
 
     config = task_config(task)
     if not as_json:
@@ -476,8 +475,7 @@ def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: 
         note = task_for_clock(config, clock)[1]
         if note is not None:
             console.print(f"{note}: the service lowers it")
-    name = f"{config.name}-distributed-{time.strftime('%Y%m%d-%H%M%S')}"
-    folder = Path(out) / name
+    folder = new_run_dir(out, f"{config.name}-distributed")
     try:
         if as_json:
             result, processes = run_distributed(config, folder / "processes", clock, noise, mismatch, seed,
@@ -492,19 +490,20 @@ def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: 
         fail(str(err))
     except KeyboardInterrupt:
         fail(f"interrupted: the cell was stopped in order (service, robot controllers, plant); logs in {folder}")
-    run_dir, summary = write_run(result, out, name)
+    run_dir, summary = write_run(result, out, folder)
     summary["distributed"] = {"clock": clock, "wall_s": processes["wall_s"], "plant": processes["plant"],
                               "service_loop": processes["service_loop"], "exit_codes": processes["exit_codes"]}
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     if as_json:
         print(json.dumps(summary))
-        return
-    print_summary(summary)
-    p = processes["plant"]
-    console.print(f"distributed ({clock}): {processes['wall_s']:.1f} s of wall time, "
-                  f"{processes['service_loop']['cycles_per_s']:.0f} cycles/s over the task "
-                  f"({p['loop']['cycles_per_s']:.0f} at the plant, to its stop); misses {p['misses']}, "
-                  f"late {p['late']}")
+    else:
+        print_summary(summary)
+        p = processes["plant"]
+        console.print(f"distributed ({clock}): {processes['wall_s']:.1f} s of wall time, "
+                      f"{processes['service_loop']['cycles_per_s']:.0f} cycles/s over the task "
+                      f"({p['loop']['cycles_per_s']:.0f} at the plant, to its stop); misses {p['misses']}, "
+                      f"late {p['late']}")
+    exit_if_stopped(summary)
 
 
 stability_app = typer.Typer(no_args_is_help=True, help="Stability of the target impedance (the paper's section 4).")

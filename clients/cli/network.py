@@ -208,13 +208,17 @@ def monitor_cmd(
                                                   min=0.1)] = None,
 ) -> None:
     """A live table of the cell's processes: rates, errors, forces, counters."""
-    from service.network.transport import open_session, query, wait_for_links
+    from service.network.transport import TransportError, open_session, query, wait_for_links
 
     e = _verb_endpoints(connect, multicast, lowlatency)
     end = time.monotonic() + seconds if seconds else float("inf")
     if seconds:
         _dump_stacks_if_stuck(seconds + 2.0 + CLOSE_WAIT + 20.0)
-    with open_session(e) as session, Live(console=console, refresh_per_second=rate) as live:
+    try:
+        session = open_session(e)
+    except TransportError as err:
+        fail(str(err))
+    with session, Live(console=console, refresh_per_second=rate) as live:
         wait_for_links(session, e.links(), 2.0)
         try:
             known: dict[str, tuple[dict, float]] = {}  # role -> (its newest answer, when it came)

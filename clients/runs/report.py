@@ -110,10 +110,25 @@ def compare_estimators(result: RunResult, kinds=("eq5", "eq6", "filtered", "obse
     return {"force_z_error_N": out, "series": series, "truth": truth_z}
 
 
-def write_run(result: RunResult, root: str | Path = "runs", name: str | None = None) -> tuple[Path, dict]:
-    """Write the run folder; returns its path and the summary."""
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    run_dir = Path(root) / (name or f"{result.task.name}-{stamp}")
+def new_run_dir(root: str | Path, base: str) -> Path:
+    """A new, empty folder under `root` named `base`-<date>-<time>, with -2, -3 ... added when two runs start
+    in one second; made here, so no other run writes into it."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    stem = f"{base}-{time.strftime('%Y%m%d-%H%M%S')}"
+    for n in range(1, 10_000):
+        candidate = root / (stem if n == 1 else f"{stem}-{n}")
+        try:
+            candidate.mkdir()
+        except FileExistsError:
+            continue
+        return candidate
+    raise FileExistsError(f"{root}: every run folder named {stem}-N is taken")
+
+
+def write_run(result: RunResult, root: str | Path = "runs", run_dir: Path | None = None) -> tuple[Path, dict]:
+    """Write the run's files into `run_dir` (a new folder under `root` when None); its path and the summary."""
+    run_dir = new_run_dir(root, result.task.name) if run_dir is None else Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     log = result.log
     np.savez_compressed(run_dir / "timeseries.npz", **{k: v for k, v in log.items()})

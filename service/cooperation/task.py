@@ -7,6 +7,7 @@ value is refused with the field's path and its allowed range (pydantic).
 from __future__ import annotations
 
 import json
+import re
 import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
@@ -24,7 +25,16 @@ Six = tuple[float, float, float, float, float, float]
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+MAX_TASK_SECONDS = 600.0
+"""[s] the longest task a file may ask for (a path's last waypoint, a hold)."""
+MAX_WAYPOINTS = 10_000
+NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
+"""A task's name: it names the run folder, so letters, digits, '_', '.', '-' only, 64 at most."""
+ENV_FORCE_LIMIT, ENV_MOMENT_LIMIT = 200.0, 50.0
+"""[N], [N m] the largest commanded environment force and moment per axis."""
 
 
 class RectanglePath(_Strict):
@@ -47,7 +57,7 @@ class WaypointPath(_Strict):
     """Timed waypoints (t [s], y [m], z [m]), offsets from the box's start, t strictly increasing."""
 
     kind: Literal["waypoints"] = "waypoints"
-    points: list[tuple[float, float, float]] = Field(min_length=1)
+    points: list[tuple[float, float, float]] = Field(min_length=1, max_length=MAX_WAYPOINTS)
 
     @field_validator("points")
     @classmethod
@@ -55,6 +65,8 @@ class WaypointPath(_Strict):
         times = [p[0] for p in points]
         if times[0] <= 0 or any(b <= a for a, b in zip(times, times[1:])):
             raise ValueError("waypoint times must be positive and strictly increasing")
+        if times[-1] > MAX_TASK_SECONDS:
+            raise ValueError(f"the last waypoint's time must be at most {MAX_TASK_SECONDS:g} s, got {times[-1]:g}")
         if any(abs(y) > 0.15 or abs(z) > 0.1 for _, y, z in points):
             raise ValueError("waypoints must stay within 0.15 m (y) and 0.10 m (z) of the start")
         return points
@@ -143,7 +155,8 @@ def task_for_clock(task: TaskConfig, clock: Clock) -> tuple[TaskConfig, str | No
 class TaskConfig(_Strict):
     """A task of the cooperation layer."""
 
-    name: str = "rectangle"
+    name: str = Field(default="rectangle", description="names the run folder: letters, digits, '_', '.', '-', "
+                                                       "at most 64, the first a letter or a digit")
     grasp: Literal["rigid", "frictional"] = "rigid"
     environment: Literal["free", "contact"] = Field(
         default="free", validation_alias=AliasChoices("environment", "mode"),
@@ -165,11 +178,27 @@ class TaskConfig(_Strict):
     gains: Gains = Gains()
     wall: WallConfig | None = None
 
+    @field_validator("name")
+    @classmethod
+    def _folder_name(cls, v):
+        if not re.fullmatch(NAME_PATTERN, v):
+            raise ValueError("a name is 1 to 64 letters, digits, '_', '.' or '-', the first a letter or a digit "
+                             "(it names the run folder)")
+        return v
+
     @field_validator("selection")
     @classmethod
     def _binary(cls, v):
         if any(s not in (0, 1) for s in v):
             raise ValueError("every entry must be 0 (force) or 1 (position)")
+        return v
+
+    @field_validator("env_force")
+    @classmethod
+    def _bounded_env_force(cls, v):
+        if any(abs(f) > ENV_FORCE_LIMIT for f in v[:3]) or any(abs(m) > ENV_MOMENT_LIMIT for m in v[3:]):
+            raise ValueError(f"must be within +-{ENV_FORCE_LIMIT:g} N (forces) and +-{ENV_MOMENT_LIMIT:g} N m "
+                             "(moments) per axis")
         return v
 
     @model_validator(mode="after")
@@ -188,7 +217,9 @@ class TaskConfig(_Strict):
 def _format_error(err: ValidationError, source: str) -> str:
     first = err.errors()[0]
     where = ".".join(str(p) for p in first["loc"]) or "(top level)"
-    return f"{source}: {where}: {first['msg']} (got {first.get('input')!r})"
+    given = repr(first.get("input"))
+    given = given if len(given) <= 80 else f"{given[:60]}... ({len(given)} characters)"
+    return f"{source}: {where}: {first['msg']} (got {given})"
 
 
 def load_task(path: str | Path) -> TaskConfig:
@@ -198,22 +229,28 @@ def load_task(path: str | Path) -> TaskConfig:
         text = path.read_text()
     except OSError as err:
         raise ConfigError(f"{path}: cannot read the task file: {err.strerror}") from err
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: a task file must be UTF-8 text, byte {err.start} is not") from err
+    if path.suffix not in (".toml", ".yaml", ".yml", ".json"):
+        raise ConfigError(f"{path}: a task file must end in .toml, .yaml, .yml or .json")
     try:
         if path.suffix == ".toml":
             raw = tomllib.loads(text)
         elif path.suffix in (".yaml", ".yml"):
-            raw = yaml.safe_load(text) or {}
-        elif path.suffix == ".json":
-            raw = json.loads(text)
+            raw = yaml.safe_load(text)
+            raw = {} if raw is None else raw
         else:
-            raise ConfigError(f"{path}: a task file must end in .toml, .yaml, .yml or .json")
-    except (tomllib.TOMLDecodeError, yaml.YAMLError, json.JSONDecodeError) as err:
-        raise ConfigError(f"{path}: not valid {path.suffix[1:].upper()}: {err}") from err
+            raw = json.loads(text)
+    except (tomllib.TOMLDecodeError, yaml.YAMLError, json.JSONDecodeError, ValueError) as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ConfigError(f"{path}: not valid {path.suffix[1:].upper()}: {first}") from err
     return task_from_dict(raw, str(path))
 
 
 def task_from_dict(raw: dict, source: str = "task") -> TaskConfig:
     """A TaskConfig from plain data; ConfigError names the bad field and the allowed range."""
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{source}: the top level must be a mapping of task fields, got {type(raw).__name__}")
     try:
         return TaskConfig(**raw)
     except ValidationError as err:

@@ -92,7 +92,14 @@ def open_session(endpoints: Endpoints) -> zenoh.Session:
     try:
         return zenoh.open(config)
     except zenoh.ZError as err:
-        raise TransportError(f"cannot open a Zenoh session ({endpoints}): {err}") from err
+        reason = str(err).split("  at ")[0].strip()  # Zenoh appends where in its Rust sources it failed
+        where = []
+        if endpoints.connect:
+            where.append(f"connecting to {', '.join(endpoints.connect)}")
+        if endpoints.listen:
+            where.append(f"listening on {', '.join(endpoints.listen)}")
+        raise TransportError(f"cannot open a Zenoh {endpoints.mode} session "
+                             f"{' and '.join(where) or 'by scouting'}: {reason}") from err
 
 
 class Inbox:

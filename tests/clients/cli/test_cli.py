@@ -179,3 +179,37 @@ def test_run_clock_refused_naming_what_is_allowed():
                                text=True, timeout=120, env=wide)
         assert "--clock" in usage.stdout and "lockstep|pipelined|realtime" in usage.stdout, usage.stdout
         assert "--mode" not in usage.stdout
+
+
+def test_a_run_that_ends_in_a_safe_stop_exits_3_with_the_reason(tmp_path):
+    """The run folder is written, the summary printed, and the exit status says the task did not complete;
+    two runs of one task in one second get folders of their own."""
+    task = tmp_path / "tight.toml"
+    task.write_text('name = "tight"\n[limits]\ninternal_force_error = 0.01\n[phases]\nhold = 0.05\n'
+                    'squeeze = 0.05\n[path]\nkind = "waypoints"\npoints = [[0.2, 0.01, 0.0]]\n')
+    first = tandem("run", str(task), "--json", "--out", str(tmp_path / "runs"))
+    assert first.returncode == 3, first.stderr
+    summary = json.loads(first.stdout)
+    assert summary["stop_reason"] and summary["stop_reason"] in first.stderr
+    assert first.stderr.count("\n") == 1
+    second = tandem("run", str(task), "--json", "--out", str(tmp_path / "runs"))
+    assert second.returncode == 3
+    folders = sorted(p.name for p in (tmp_path / "runs").iterdir())
+    assert len(folders) == 2 and folders[0] != folders[1], folders
+    assert json.loads(second.stdout)["run_dir"] != summary["run_dir"]
+
+
+def test_run_folders_started_in_one_second_are_apart(tmp_path):
+    from clients.runs.report import new_run_dir
+
+    folders = [new_run_dir(tmp_path, "rectangle") for _ in range(3)]
+    assert len({f.name for f in folders}) == 3 and all(f.is_dir() and not any(f.iterdir()) for f in folders)
+
+
+@pytest.mark.parametrize("verb", [["monitor", "--seconds", "1"], ["status"], ["task", "start"]])
+def test_an_operator_verb_to_a_dead_endpoint_says_so_in_one_line(verb, tcp_endpoints):
+    (dead,) = tcp_endpoints(1)  # a free port: nobody listens there
+    result = tandem(*verb, "--connect", dead)
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"connecting to {dead}" in lines[0], result.stderr

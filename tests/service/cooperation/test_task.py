@@ -31,6 +31,13 @@ def test_toml_and_yaml_task_files_load(tmp_path):
         ({"environment": "nearby"}, ["environment", "'free' or 'contact'"]),
         ({"gains": {"internal_ki": 5000}}, ["gains.internal_ki", "less than or equal to 1500"]),
         ({"colour": "red"}, ["colour", "Extra inputs are not permitted"]),
+        ({"name": "../../../../elsewhere/x"}, ["name", "it names the run folder"]),
+        ({"name": "a\x00b"}, ["name", "letters, digits"]),
+        ({"name": "x" * 5000}, ["name", "(5002 characters)"]),
+        ({"path": {"kind": "waypoints", "points": [[1e9, 0.0, 0.0]]}}, ["waypoint's time", "at most 600 s"]),
+        ({"env_force": [float("nan"), 0, 0, 0, 0, 0]}, ["env_force.0", "finite number"]),
+        ({"env_force": [0, 0, 1e6, 0, 0, 0]}, ["env_force", "+-200 N"]),
+        ({"internal_force": float("inf")}, ["internal_force", "finite number"]),
     ],
 )
 def test_bad_task_is_refused_naming_field_and_range(raw, words):
@@ -77,3 +84,20 @@ def test_a_task_file_of_the_old_spelling_loads(tmp_path):
     saved.write_text(wall.model_dump_json())
     assert '"environment":"contact"' in saved.read_text() and load_task(saved) == wall
     assert task_from_dict({"priority": "weighted"}).priority is Priority.WEIGHTED
+
+
+@pytest.mark.parametrize("name, text", [
+    ("bin.toml", b"\x80\x81binary"),
+    ("list.yaml", b"- 1\n- 2\n"),
+    ("scalar.yaml", b"just words\n"),
+    ("list.json", b"[1, 2]"),
+    ("nul.toml", b'name = "a\x00"'),
+])
+def test_a_file_that_is_no_task_is_refused_in_one_line(tmp_path, name, text):
+    """Binary files, and files whose top level is not a mapping: one line naming the file, no traceback."""
+    path = tmp_path / name
+    path.write_bytes(text)
+    with pytest.raises(ConfigError) as info:
+        load_task(path)
+    message = str(info.value)
+    assert message.startswith(str(path)) and "\n" not in message, message
