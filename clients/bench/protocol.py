@@ -10,14 +10,15 @@ import time
 
 import numpy as np
 
-from service.cooperation.states import Phase
+from service.cooperation.states import Phase, TaskState
 from service.wire.protocol import FIELDS, Decoder, Kind, encode, encode_body
 from solvers.priority import Priority
 
 
 def _values(kind: Kind, rng: np.random.Generator) -> dict:
     if kind == Kind.STATUS:
-        return {"phase": Phase.MOVE, "priority": Priority.HIC_FIRST, "solves": 1, "failures": 0, "fallbacks": 0,
+        return {"phase": Phase.MOVE, "priority": Priority.HIC_FIRST, "state": TaskState.RUNNING, "solves": 1,
+                "failures": 0, "fallbacks": 0,
                 "position_error": 1e-4, "orientation_error": 1e-4, "internal_force_error": 0.1}
     return {name: rng.normal(size=n) if n > 1 else float(rng.normal()) for name, n in FIELDS[kind]}
 

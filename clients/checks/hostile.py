@@ -128,7 +128,7 @@ class HostileSet:
             sequence = 2**64 - 1
         phase = int(rng.integers(7, 2**32)) if category == "status_code" else 5  # 5: done
         message = bytearray(HEADER.pack(MAGIC, VERSION, Kind.STATUS, sequence, 1.0)
-                            + STATUS_BODY.pack(phase, 0, 1, 0, 0, 0.0, 0.0, 0.0))
+                            + STATUS_BODY.pack(phase, 0, 5, 0, 1, 0, 0, 0.0, 0.0, 0.0))  # state 5: done
         return bytes(self._framing(message, category, Kind.STATUS))
 
     def _framing(self, message: bytearray, category: str, kind: Kind) -> bytearray:

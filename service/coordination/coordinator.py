@@ -259,6 +259,22 @@ class CoordinationService:
     def done(self) -> bool:
         return self.supervisor is not None and self.supervisor.phase(self._elapsed) == Phase.DONE
 
+    @property
+    def elapsed(self) -> float:
+        """[s] task time as of the last cycle."""
+        return self._elapsed
+
+    @property
+    def phase(self) -> Phase | None:
+        """The supervisor's phase as of the last cycle; None before start()."""
+        return None if self.supervisor is None else self.supervisor.phase(self._elapsed)
+
+    def safe_stop(self, reason: str) -> None:
+        """Stop the task safely now (the box held where it is, the squeeze kept), for `reason`; nothing before
+        start() or once the task is done."""
+        if self.supervisor is not None and not self.done:
+            self.supervisor.stop(self._elapsed, reason)
+
     def _choose_priority(self, states: Sequence[ArmState], squeeze_desired: float, elapsed: float) -> Priority:
         """The priority this cycle; for switched the supervisor's choice from the grasp state.
 

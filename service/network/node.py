@@ -120,6 +120,8 @@ class ServiceProcess:
         self.latency_us = recent_samples()  # robot -> service [us]
         self.status_sequence = 0
         self.last_record = None
+        self.last_setpoints: list | None = None  # the last cycle's setpoint bodies (views of its outputs)
+        self.final_setpoints: list | None = None  # copies of them once the task is done: the final hold
         self._last_phase = None
 
     # ---- messages
@@ -186,8 +188,13 @@ class ServiceProcess:
         if service.supervisor is None:
             service.start([ArmState.from_wire_body(b) for b in bodies], running=self.config.autostart)
             for k in sorted(self.lost):  # lost before the task began: it stops at once
-                service.supervisor.stop(service._elapsed, f"lost the {self.arms[k]} robot controller")
-        if service.done:
+                service.safe_stop(f"lost the {self.arms[k]} robot controller")
+        if service.done:  # the task is over: every state answered with its last setpoints, the final hold
+            if self.final_setpoints is None and self.last_setpoints is not None:
+                self.final_setpoints = [np.array(body) for body in self.last_setpoints]
+            for k in live if self.final_setpoints is not None else ():
+                publishers[k].put(encode_body(Kind.ARM_SETPOINT, tick, t, k, self.final_setpoints[k]),
+                                  attachment=send_stamp(tick))
             return
         self.meter.tick()
         setpoints, record = service.cycle_bodies(bodies, ticks)
@@ -196,6 +203,7 @@ class ServiceProcess:
                               attachment=send_stamp(tick))
         self.cycles += 1
         self.last_record = record
+        self.last_setpoints = setpoints
         if self.config.record is not None:  # kept whole: the columns are made once, at exit, not in the loop
             self.records.append((tick, t, *record))  # a plain tuple: untracked by the garbage collector
 
@@ -207,7 +215,7 @@ class ServiceProcess:
         return {
             "role": "service", "pid": os.getpid(), "cpu_s": time.process_time(), "host": socket.gethostname(),
             "cell": self.config.cell,
-            "task": s.task.name, "state": s.state, "phase": sup.phase(s._elapsed) if sup else "idle",
+            "task": s.task.name, "state": s.state, "phase": s.phase or "idle",
             "task_time_s": s.task_clock.time, "active_priority": s.priority, "priority": s.task.priority,
             "stop_reason": sup.stop_reason if sup else None, "lost_arms": [self.arms[k] for k in sorted(self.lost)],
             "cycles": self.cycles, "last_tick": self.last_tick, "lost_ticks": s.lost_ticks,
@@ -228,12 +236,11 @@ class ServiceProcess:
 
     def status_message(self) -> bytes:
         s = self.service
-        sup = s.supervisor
-        phase = sup.phase(s._elapsed) if sup else Phase.HOLD
+        phase = s.phase or Phase.HOLD
         c = s.distributor.counters
         self.status_sequence += 1
         return encode(Kind.STATUS, self.status_sequence, s.task_clock.real_time, phase=phase, priority=s.task.priority,
-                      solves=c.solves, failures=c.failures, fallbacks=c.fallbacks,
+                      state=s.state, solves=c.solves, failures=c.failures, fallbacks=c.fallbacks,
                       position_error=s.last_errors[0], orientation_error=s.last_errors[1],
                       internal_force_error=s.last_errors[2])
 
@@ -283,9 +290,7 @@ class ServiceProcess:
             return
         self.lost.add(arm)
         self.events.append(f"lost the {self.arms[arm]} robot controller at cycle {self.cycles}")
-        sup = self.service.supervisor
-        if sup is not None:
-            sup.stop(self.service._elapsed, f"lost the {self.arms[arm]} robot controller")
+        self.service.safe_stop(f"lost the {self.arms[arm]} robot controller")
 
     def write_record(self) -> None:
         folder = self.config.record
@@ -390,16 +395,14 @@ def main(config: ServeConfig) -> int:
                     item = inbox.get(timeout=0.0)
                 while proc.ready():  # pipelined: the next tick's states may have come during this tick's cycle
                     proc.cycle(setpoint_pubs)
-                    phase = proc.service.supervisor.phase(proc.service._elapsed)
+                    phase = proc.service.phase
                     if proc.cycles % STATUS_EVERY == 0 or phase != proc._last_phase:
                         publish_status()
                         proc._last_phase = phase
                 if time.monotonic() >= next_status:  # also when nothing cycles: a status lost is sent again
                     publish_status()
         finally:
-            sup = proc.service.supervisor
-            if sup is not None and not proc.service.done:
-                sup.stop(proc.service._elapsed, "service stopped")
+            proc.service.safe_stop("service stopped")
             proc.write_record()
             token.undeclare()
             presence.undeclare()

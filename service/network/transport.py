@@ -366,20 +366,31 @@ def query(session: zenoh.Session, key: str, payload: dict | None = None, timeout
                 replies.append(reply)
     else:
         replies = list(handler)
-    answers = []
-    for reply in replies:
-        if reply.ok is not None:
-            answers.append(json.loads(reply.ok.payload.to_string()))
-        else:
-            answers.append({"error": reply.err.payload.to_string()})
-    return answers
+    return [_answer(reply) for reply in replies]
+
+
+def _answer(reply: zenoh.Reply) -> dict:
+    """A reply as a dict: its JSON object, or {"error": message} for an error reply (tandem's JSON one, or
+    Zenoh's plain text) and for a reply that is no JSON object (nothing of it is taken but a short quote)."""
+    sample = reply.ok if reply.ok is not None else reply.err
+    text = sample.payload.to_bytes().decode("utf-8", errors="replace")
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError:
+        value = None
+    if reply.ok is not None:
+        return value if isinstance(value, dict) else {"error": f"a reply that is not a JSON object: {text[:80]!r}"}
+    if isinstance(value, dict) and isinstance(value.get("error"), str):
+        return {"error": value["error"]}
+    return {"error": text[:500]}
 
 
 def reply_json(query: zenoh.Query, key: str, answer: dict | None = None, error: str | None = None) -> None:
-    """Answer a query with JSON, or with an error message; then release it (the reply is final)."""
+    """Answer a query with JSON: the answer, or {"error": message} as an error reply; then release it (the reply
+    is final)."""
     with query:
         if error is not None:
-            query.reply_err(error)
+            query.reply_err(json.dumps({"error": error}))
         else:
             query.reply(key, json.dumps(answer))
 

@@ -25,11 +25,11 @@ import numpy as np
 
 from models.errors import TandemError
 from service.codegen.layout import Layout
-from service.cooperation.states import Phase
+from service.cooperation.states import Phase, TaskState
 from solvers.priority import Priority
 
 MAGIC = b"TNDM"
-VERSION = 1
+VERSION = 2
 HEADER = struct.Struct("<4sHHQd")
 
 
@@ -56,14 +56,16 @@ LAYOUTS: dict[Kind, Layout] = {kind: Layout(fields, f"{kind.name} body") for kin
 """The same bodies as Layouts (service/codegen/layout.py): where each field lies among the body's floats."""
 
 ARM_PREFIX = struct.Struct("<I4x")
-STATUS_BODY = struct.Struct("<IIQQQddd")
-"""phase code, priority code, QP solves, failures, fallbacks, position error [m], orientation error [rad],
-internal force error [N]. A code is the member's index in its enum's order (Phase, Priority)."""
+STATUS_BODY = struct.Struct("<IIIIQQQddd")
+"""phase code, priority code, task state code, 4 bytes of padding (0), QP solves, failures, fallbacks,
+position error [m], orientation error [rad], internal force error [N]. A code is the member's index in its
+enum's order (Phase, Priority, TaskState)."""
 
-_PHASES, _PRIORITIES = tuple(Phase), tuple(Priority)
+_PHASES, _PRIORITIES, _STATES = tuple(Phase), tuple(Priority), tuple(TaskState)
 """The members by code."""
 _PHASE_CODE = {p: code for code, p in enumerate(_PHASES)}
 _PRIORITY_CODE = {p: code for code, p in enumerate(_PRIORITIES)}
+_STATE_CODE = {s: code for code, s in enumerate(_STATES)}
 """The codes by member (its value as a plain str finds it too)."""
 
 
@@ -171,9 +173,10 @@ def encode(kind: Kind, sequence: int, sim_time: float, arm: int = 0, **values) -
     if kind == Kind.STATUS:
         header = HEADER.pack(MAGIC, VERSION, kind, sequence, sim_time)
         fields = [_code(_PHASE_CODE, "phase", values["phase"]), _code(_PRIORITY_CODE, "priority", values["priority"]),
-                  values["solves"], values["failures"], values["fallbacks"], values["position_error"],
-                  values["orientation_error"], values["internal_force_error"]]
-        if not all(np.isfinite(fields[5:])) or not np.isfinite(sim_time):
+                  _code(_STATE_CODE, "state", values["state"]), 0, values["solves"], values["failures"],
+                  values["fallbacks"], values["position_error"], values["orientation_error"],
+                  values["internal_force_error"]]
+        if not all(np.isfinite(fields[7:])) or not np.isfinite(sim_time):
             raise ProtocolError("status: every number must be finite")
         return header + STATUS_BODY.pack(*fields)
     parts = []
@@ -270,12 +273,13 @@ class Decoder:
             return self.refuse("nonfinite")
         if code == _STATUS:
             status = STATUS_BODY.unpack_from(data, HEADER.size)
-            phase, priority, solves, failures, fallbacks, pos, rot, internal = status
-            if phase >= len(_PHASES) or priority >= len(_PRIORITIES):
+            phase, priority, state, padding, solves, failures, fallbacks, pos, rot, internal = status
+            if phase >= len(_PHASES) or priority >= len(_PRIORITIES) or state >= len(_STATES) or padding:
                 return self.refuse("kind")
             if not (math.isfinite(pos) and math.isfinite(rot) and math.isfinite(internal)):
                 return self.refuse("nonfinite")
-            values = {"phase": _PHASES[phase], "priority": _PRIORITIES[priority], "solves": solves,
+            values = {"phase": _PHASES[phase], "priority": _PRIORITIES[priority], "state": _STATES[state],
+                      "solves": solves,
                       "failures": failures, "fallbacks": fallbacks, "position_error": pos, "orientation_error": rot,
                       "internal_force_error": internal}
             self.accepted += 1

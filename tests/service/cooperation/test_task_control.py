@@ -143,7 +143,7 @@ def test_the_records_logged_parts_are_what_they_name():
                                     service._grasp_T_boxes)
     object_wrench = synthesize_forces(np.array([s.pose[:3, 3] for s in states]), pose[:3, 3],
                                       np.array([s.wrench for s in states]))[0]
-    ramp = service.supervisor.ramp(service._elapsed)
+    ramp = service.supervisor.ramp(service.elapsed)
     np.testing.assert_array_equal(record.grasp_measured, [s.wrench for s in states])
     np.testing.assert_allclose(record.object_twist, twist, atol=1e-12)
     np.testing.assert_allclose(record.object_position, pose[:3, 3], atol=1e-12)

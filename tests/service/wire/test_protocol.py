@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.cooperation.states import Phase
+from service.cooperation.states import Phase, TaskState
 from service.wire.protocol import (
     FIELDS,
     HEADER,
@@ -31,7 +31,8 @@ def _values(kind, rng):
 
 
 def _status():
-    return {"phase": Phase.MOVE, "priority": Priority.HIC_FIRST, "solves": 10, "failures": 1, "fallbacks": 1,
+    return {"phase": Phase.MOVE, "priority": Priority.HIC_FIRST, "state": TaskState.RUNNING, "solves": 10,
+            "failures": 1, "fallbacks": 1,
             "position_error": 1e-4, "orientation_error": 2e-4, "internal_force_error": 0.3}
 
 
@@ -134,7 +135,7 @@ def test_a_huge_finite_number_is_kept_where_a_nonfinite_one_is_refused(huge):
 @pytest.mark.parametrize("bad", [np.nan, np.inf])
 def test_status_with_a_nonfinite_error_is_refused(bad):
     data = bytearray(_message(Kind.STATUS))
-    struct.pack_into("<d", data, HEADER.size + 32, bad)
+    struct.pack_into("<d", data, HEADER.size + STATUS_BODY.size - 24, bad)  # the position error
     decoder = Decoder()
     assert decoder.decode(bytes(data)) is None and decoder.refused["nonfinite"] == 1
 
@@ -149,11 +150,20 @@ def test_encoder_refuses_bad_input():
 
 
 def test_status_codes_are_the_documented_ones():
-    """The status message's phase and priority codes (docs/protocol.md): each member's index in its enum, a
-    member or its value as a plain str encoding alike, and decoding to the member."""
+    """The status message's phase, priority and task state codes (docs/protocol.md): each member's index in its
+    enum, a member or its value as a plain str encoding alike, and decoding to the member."""
     phases = ("hold", "squeeze", "move", "settle", "final_hold", "done", "stopped")
     priorities = ("hic_first", "internal_first", "weighted", "switched")
-    assert tuple(Phase) == phases and tuple(Priority) == priorities
+    states = ("idle", "waiting", "running", "paused", "stopped", "done")
+    assert tuple(Phase) == phases and tuple(Priority) == priorities and tuple(TaskState) == states
+    decoder = Decoder(Kind.STATUS)
+    for code, state in enumerate(states):
+        data = encode(Kind.STATUS, 7, 1.25, **{**_status(), "state": state})
+        assert struct.unpack_from("<I", data, HEADER.size + 8)[0] == code
+        assert decoder.decode(data).values["state"] is TaskState(state)
+    unknown = bytearray(data)
+    struct.pack_into("<I", unknown, HEADER.size + 8, len(states))
+    assert decoder.decode(bytes(unknown)) is None and decoder.refused["kind"] == 1
     decoder = Decoder(Kind.STATUS)
     for code, phase in enumerate(phases):
         for other, priority in enumerate(priorities):
@@ -161,7 +171,7 @@ def test_status_codes_are_the_documented_ones():
             data = encode(Kind.STATUS, 7, 1.25, **values)
             assert data == encode(Kind.STATUS, 7, 1.25, **{**values, "phase": Phase(phase),
                                                             "priority": Priority(priority)})
-            assert data[HEADER.size:] == STATUS_BODY.pack(code, other, 10, 1, 1, 1e-4, 2e-4, 0.3)
+            assert data[HEADER.size:] == STATUS_BODY.pack(code, other, 2, 0, 10, 1, 1, 1e-4, 2e-4, 0.3)
             msg = decoder.decode(data)
             assert msg.values["phase"] is Phase(phase) and msg.values["priority"] is Priority(priority)
     with pytest.raises(ProtocolError, match="phase must be one of hold, squeeze, .*got 'resting'"):
