@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from clients.builders import plant_config_for
+from clients.plant.brakes import BRAKE_AFTER_TICKS, Brakes
 from clients.plant.plant import Plant
 from service.cooperation.clock import Clock
 from service.cooperation.task import TaskConfig
@@ -88,6 +89,8 @@ class PlantProcess:
         self.windows = [SequenceWindow() for _ in range(n)]
         self.behind = BEHIND_TICKS if config.clock == Clock.REALTIME else 0
         self.misses = np.zeros(n, dtype=int)
+        self.brakes = Brakes(self.plant)  # the drives' hold of an arm whose controller is gone or silent
+        self.silent = [0] * n  # ticks in a row each arm's torques were missing
         self.late = np.zeros(n, dtype=int)
         self.overruns = 0  # realtime: ticks the plant itself started late
         self.latency_us = recent_samples()  # torque message latency (send to receive)
@@ -129,15 +132,33 @@ class PlantProcess:
         self.torque_tick[arm] = msg.sequence
 
     def complete(self) -> bool:
-        """Every arm's torques for the current tick are in."""
+        """Every arm's torques for the current tick are in (an arm the drives hold sends none)."""
+        if self.brakes.engaged:
+            return all(t >= self.frame.tick for k, t in enumerate(self.torque_tick) if k not in self.brakes.engaged)
         return min(self.torque_tick) >= self.frame.tick  # (min, not np.all: cheaper for a few arms)
 
     def unanswered(self) -> np.ndarray:
-        """Which arms have not sent torques for the current tick (a mask)."""
-        return np.array(self.torque_tick) < self.frame.tick
+        """Which arms have not sent torques for the current tick (a mask; never one the drives hold)."""
+        mask = np.array(self.torque_tick) < self.frame.tick
+        mask[list(self.brakes.engaged)] = False
+        return mask
+
+    def lose(self, role: str) -> None:
+        """A robot controller's liveliness token went: the drives hold its arm from this tick on."""
+        arm = role.removeprefix("robot/")
+        if arm in self.arms:
+            self.brakes.engage(self.arms.index(arm), "its controller's liveliness token went")
 
     def step(self) -> None:
-        """Record the row of this tick (true state, torques applied) and step one period."""
+        """Hold the arms whose torques stopped, record the row of this tick (true state, torques applied) and step
+        one period."""
+        tick, brakes = self.frame.tick, self.brakes
+        for k, answered in enumerate(self.torque_tick):
+            self.silent[k] = 0 if answered >= tick else self.silent[k] + 1
+            if self.silent[k] >= BRAKE_AFTER_TICKS and k not in brakes.engaged:
+                brakes.engage(k, f"no torques for {BRAKE_AFTER_TICKS} ticks")
+        for k in brakes.engaged:
+            self.torques[k] = brakes.torques(k)
         if self.config.record is not None:  # the state taken when this tick's frame went out, and its torques
             self.records.append((self.frame.tick, self._truth, self.torques.copy()))  # rows made at exit
         self.meter.tick()
@@ -149,7 +170,9 @@ class PlantProcess:
             "tick": int(self.frame.tick),
             "sim_time_s": self.frame.time, "loop": self.meter.report(),
             "misses": dict(zip(self.arms, self.misses.tolist())), "late": dict(zip(self.arms, self.late.tolist())),
-            "overruns": self.overruns, "refused": dict(sum((d.refused for d in self.decoders), Counter())),
+            "overruns": self.overruns, "braked": self.brakes.report(self.arms),
+            "torques_tick": dict(zip(self.arms, self.torque_tick)),
+            "refused": dict(sum((d.refused for d in self.decoders), Counter())),
             "torque_latency_us": latency_stats(self.latency_us),
             "loop_latency_us": latency_stats(self.cycle_us),
         }
@@ -189,7 +212,8 @@ def main(config: PlantNodeConfig) -> int:
                                                   else inbox.handled(partial(clock.on_torques, k)))
                        for k, arm in enumerate(proc.arms)]
         status_query = session.declare_queryable(query_key(cell, "plant", "status"), inbox.queries("status"))
-        presence = Presence(session, cell)
+        presence = Presence(session, cell, on_change=lambda role, alive: (
+            None if alive or not role.startswith("robot/") else inbox.put("lost", role)))
         token = session.liveliness().declare_token(alive_key(cell, "plant"))
         try:
             presence.wait_for(["service", *(f"robot/{a}" for a in proc.arms)], config.startup_timeout, stop)
@@ -224,6 +248,8 @@ def _handle(proc: PlantProcess, item, cell: str) -> None:
         proc.on_torques(arm, payload, sent)
     elif tag == "status":
         reply_json(payload, query_key(cell, "plant", "status"), proc.status())
+    elif tag == "lost":
+        proc.lose(payload)
     elif tag == "error":
         raise payload
 

@@ -61,6 +61,10 @@ PEERS_TIMEOUT = 5.0
 ASK_TIMEOUT = 0.5
 """[s] at most for one round of the processes' answers."""
 
+WATCHDOG_TICKS = 20
+"""[periods] of wall time without an arm's states, while another arm's come, before a real-time service counts
+that arm lost."""
+
 PENDING_TICKS = 64
 """States kept per arm for ticks not cycled on yet (real time: one arm's may arrive before the other's)."""
 
@@ -112,6 +116,7 @@ class ServiceProcess:
         self._newest = config.clock == Clock.REALTIME  # ready() takes the newest complete tick, not the oldest
         self.dropped_states = 0  # states dropped unused: one arm more than PENDING_TICKS ahead of another
         self.lost: set[int] = set()
+        self.state_at = [0.0] * len(self.arms)  # [s] wall time each arm's newest state was taken
         self.last_tick = -1
         self.cycles = 0
         self.meter = LoopMeter()
@@ -141,6 +146,7 @@ class ServiceProcess:
         if sent_ns is not None:
             self.latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
         self.windows[arm].take(msg.sequence)
+        self.state_at[arm] = time.monotonic()
         pending = self.pending[arm]
         pending[msg.sequence] = (msg.sim_time, msg.body)
         if len(pending) > PENDING_TICKS:  # an arm far ahead of another: its oldest cannot be cycled on
@@ -284,13 +290,26 @@ class ServiceProcess:
         self.events.append(f"settings changed: {json.dumps(request)}")
         return settings
 
-    def lose(self, arm: int) -> None:
-        """An arm's process is gone: stop the task safely (its last state stands in for it)."""
+    def lose(self, arm: int, why: str = "robot controller") -> None:
+        """An arm's process is gone or silent: stop the task safely (its last state stands in for it, so the
+        other arms go on being answered, holding)."""
         if arm in self.lost:
             return
         self.lost.add(arm)
-        self.events.append(f"lost the {self.arms[arm]} robot controller at cycle {self.cycles}")
-        self.service.safe_stop(f"lost the {self.arms[arm]} robot controller")
+        self.events.append(f"lost the {self.arms[arm]} {why} at cycle {self.cycles}")
+        self.service.safe_stop(f"lost the {self.arms[arm]} {why}")
+
+    def watch(self, now: float) -> None:
+        """Real time: an arm whose states have stopped for WATCHDOG_TICKS periods while another arm's came is
+        lost (a stalled or cut-off controller): the task stops safely instead of waiting for it."""
+        if not self._newest or self.last_tick < 0:
+            return
+        limit = WATCHDOG_TICKS * self.config.period
+        heard = [(k, t) for k, t in enumerate(self.state_at) if k not in self.lost]
+        newest = max((t for _, t in heard), default=0.0)
+        for k, t in heard:
+            if newest - t > limit and now - t > limit:
+                self.lose(k, f"arm's states (none for {WATCHDOG_TICKS} periods)")
 
     def write_record(self) -> None:
         folder = self.config.record
@@ -399,6 +418,7 @@ def main(config: ServeConfig) -> int:
                     if proc.cycles % STATUS_EVERY == 0 or phase != proc._last_phase:
                         publish_status()
                         proc._last_phase = phase
+                proc.watch(time.monotonic())
                 if time.monotonic() >= next_status:  # also when nothing cycles: a status lost is sent again
                     publish_status()
         finally:

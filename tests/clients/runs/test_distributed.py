@@ -88,7 +88,7 @@ def test_lockstep_rectangle_equals_the_in_process_run(tmp_path):
     _compare_with_in_process(builtin_task("rectangle"), tmp_path)
 
 
-def _wait(predicate, timeout: float, what: str):
+def wait_until(predicate, timeout: float, what: str):
     """Poll the cell (queries, not sleeps of a guessed length) until predicate() gives a value."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -99,7 +99,7 @@ def _wait(predicate, timeout: float, what: str):
     raise AssertionError(f"timed out waiting for {what}")
 
 
-def _status(session, cell: DistributedCell, role: str) -> dict | None:
+def status_of(session, cell: DistributedCell, role: str) -> dict | None:
     """The process's status, or None while it gives none (not up yet, or its answer late: an error reply)."""
     answers = query(session, f"tandem/{cell.cell}/{role}/query/status", timeout=1.0)
     return answers[0] if answers and "error" not in answers[0] else None
@@ -115,7 +115,7 @@ def test_operator_verbs_on_real_processes(tmp_path):
     try:
         cell.start()
         with cell.session() as session:
-            waiting = _wait(lambda: (s := _status(session, cell, "service")) and s["state"] == "waiting" and s,
+            waiting = wait_until(lambda: (s := status_of(session, cell, "service")) and s["state"] == "waiting" and s,
                             60.0, "the service to see the arms")
             assert waiting["phase"] == "hold" and waiting["task_time_s"] == 0.0
 
@@ -134,7 +134,7 @@ def test_operator_verbs_on_real_processes(tmp_path):
                                   capture_output=True, text=True, timeout=60)
             assert good.returncode == 0, good.stderr
             assert json.loads(good.stdout)["settings"]["priority"] == "weighted"
-            weighted = _status(session, cell, "service")
+            weighted = status_of(session, cell, "service")
             assert weighted["priority"] == "weighted" and weighted["active_priority"] == "weighted"
 
             # a second service for the same cell is refused
@@ -144,14 +144,16 @@ def test_operator_verbs_on_real_processes(tmp_path):
 
             # start, pause (the task clock comes to a stop), resume, stop
             assert query(session, "tandem/ops/service/query/command", {"command": "start"})[0]["state"] == "running"
-            _wait(lambda: _status(session, cell, "service")["phase"] == "move", 120.0, "the move phase")
+            wait_until(lambda: status_of(session, cell, "service")["phase"] == "move", 120.0, "the move phase")
             assert query(session, "tandem/ops/service/query/command", {"command": "pause"})[0]["state"] == "paused"
-            paused = _status(session, cell, "service")
-            first = _wait(lambda: (s := _status(session, cell, "service"))["cycles"] > paused["cycles"] + 600 and s,
-                          120.0, "the pause ramp (0.5 s) to pass")
+            paused = status_of(session, cell, "service")
+            first = wait_until(
+                lambda: (s := status_of(session, cell, "service"))["cycles"] > paused["cycles"] + 600 and s,
+                120.0, "the pause ramp (0.5 s) to pass")
             assert first["task_time_s"] > paused["task_time_s"], "the task slows down, it does not jump to a stop"
-            later = _wait(lambda: (s := _status(session, cell, "service"))["cycles"] > first["cycles"] + 100 and s,
-                          60.0, "more cycles")
+            later = wait_until(
+                lambda: (s := status_of(session, cell, "service"))["cycles"] > first["cycles"] + 100 and s,
+                60.0, "more cycles")
             assert later["task_time_s"] == first["task_time_s"], "paused, the task clock stands still"
             assert later["forces"]["squeeze_desired"] > 0.0, "the status carries the forces"
             monitor = subprocess.run([*cli, "monitor", "--cell", "ops", "--seconds", "1", *connect],
@@ -160,12 +162,13 @@ def test_operator_verbs_on_real_processes(tmp_path):
             refused = query(session, "tandem/ops/service/query/command", {"command": "start"})[0]
             assert "cannot start: the task is paused" in refused["error"]
             assert query(session, "tandem/ops/service/query/command", {"command": "resume"})[0]["state"] == "running"
-            _wait(lambda: _status(session, cell, "service")["task_time_s"] > later["task_time_s"], 60.0, "resume")
+            wait_until(lambda: status_of(session, cell, "service")["task_time_s"] > later["task_time_s"], 60.0,
+                       "resume")
             assert query(session, "tandem/ops/service/query/command", {"command": "stop"})[0]["state"] == "stopped"
-            stopped = _status(session, cell, "service")
+            stopped = status_of(session, cell, "service")
             assert stopped["stop_reason"].startswith("operator stop")
             for role in ("robot/sv3x", "robot/up6"):
-                assert not _status(session, cell, role)["safe_hold"]
+                assert not status_of(session, cell, role)["safe_hold"]
 
         # SIGTERM: every process exits within 2 s, cleanly
         started = time.monotonic()
@@ -185,20 +188,23 @@ def test_a_silent_service_puts_the_arms_in_safe_hold_and_a_lost_arm_stops_the_ta
     try:
         cell.start()
         with cell.session() as session:
-            _wait(lambda: (s := _status(session, cell, "service")) and s["state"] == "waiting", 60.0, "the service")
+            wait_until(lambda: (s := status_of(session, cell, "service")) and s["state"] == "waiting", 60.0,
+                       "the service")
             query(session, "tandem/loss/service/query/command", {"command": "start"})
             # the UP6's controller dies without a word: the service sees its token go and stops the task
             cell.children["robot/up6"].process.kill()
-            status = _wait(lambda: (s := _status(session, cell, "service")) and s["lost_arms"] and s, 30.0,
+            status = wait_until(lambda: (s := status_of(session, cell, "service")) and s["lost_arms"] and s, 30.0,
                            "the service to notice the lost arm")
             assert status["lost_arms"] == ["up6"] and status["state"] == "stopped"
-            plant = _wait(lambda: (s := _status(session, cell, "plant")) and s["misses"]["up6"] > 0 and s, 30.0,
-                          "the plant to count the missing torques")
+            # and the plant's drives hold the UP6 instead of applying its last torques (or waiting for more)
+            plant = wait_until(lambda: (s := status_of(session, cell, "plant")) and "up6" in s["braked"] and s, 30.0,
+                          "the plant to hold the UP6")
+            assert "token" in plant["braked"]["up6"]["reason"] and "sv3x" not in plant["braked"]
             assert plant["misses"]["sv3x"] == 0
             assert "lost the up6 robot controller" in status["stop_reason"]
             # the service dies too: the SV3X hears no setpoint and holds its arm
             cell.children["service"].process.send_signal(signal.SIGKILL)
-            hold = _wait(lambda: (s := _status(session, cell, "robot/sv3x")) and s["safe_hold"] and s, 30.0,
+            hold = wait_until(lambda: (s := status_of(session, cell, "robot/sv3x")) and s["safe_hold"] and s, 30.0,
                          "the SV3X's safe hold")
             assert hold["hold_reason"].startswith("no setpoint for 0.3 s")
         codes = cell.stop()
@@ -242,7 +248,8 @@ def test_real_time_counts_no_lateness_for_an_arm_whose_controller_is_gone(tmp_pa
     try:
         cell.start()
         with cell.session() as session:
-            _wait(lambda: (s := _status(session, cell, "plant")) and s["tick"] > 500 and s, 120.0, "the plant's ticks")
+            wait_until(lambda: (s := status_of(session, cell, "plant")) and s["tick"] > 500 and s, 120.0,
+                       "the plant's ticks")
             cell.children["robot/up6"].process.send_signal(signal.SIGTERM)
             cell.children["robot/up6"].process.wait(timeout=10)
             plant = cell.children["plant"].process
