@@ -503,7 +503,27 @@ def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: 
                       f"{processes['service_loop']['cycles_per_s']:.0f} cycles/s over the task "
                       f"({p['loop']['cycles_per_s']:.0f} at the plant, to its stop); misses {p['misses']}, "
                       f"late {p['late']}")
+    for warning in distributed_warnings(processes["plant"], clock, summary["cycles"]):
+        print(f"tandem: warning: {warning}", file=sys.stderr)
     exit_if_stopped(summary)
+
+
+def distributed_warnings(plant: dict, clock: Clock, task_ticks: int) -> list[str]:
+    """What a distributed run's plant report says the run was not: lockstep-exact, or on time, or whole (an
+    arm held by its drives before the task's last tick, `task_ticks`)."""
+    warnings = []
+    misses = sum(plant.get("misses", {}).values())
+    if misses and clock != Clock.REALTIME:
+        warnings.append(f"the plant's deadline passed {misses} times ({plant['misses']}): those ticks applied an "
+                        "arm's older torques, so this run is not the in-process run tick for tick")
+    late = {arm: share for arm, share in plant.get("late_share", {}).items() if share > 0.001}
+    if late:
+        warnings.append("torques late on more than 0.1 % of the ticks: " +
+                        ", ".join(f"{arm} {share:.2%}" for arm, share in late.items()))
+    for arm, held in plant.get("braked", {}).items():
+        if held["tick"] < task_ticks:  # (at the end the launcher stops the controllers: every arm is held)
+            warnings.append(f"the {arm}'s drives held it from tick {held['tick']}: {held['reason']}")
+    return warnings
 
 
 stability_app = typer.Typer(no_args_is_help=True, help="Stability of the target impedance (the paper's section 4).")

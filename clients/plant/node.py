@@ -170,6 +170,7 @@ class PlantProcess:
             "tick": int(self.frame.tick),
             "sim_time_s": self.frame.time, "loop": self.meter.report(),
             "misses": dict(zip(self.arms, self.misses.tolist())), "late": dict(zip(self.arms, self.late.tolist())),
+            "late_share": dict(zip(self.arms, (self.late / max(1, self.frame.tick)).tolist())),
             "overruns": self.overruns, "braked": self.brakes.report(self.arms),
             "torques_tick": dict(zip(self.arms, self.torque_tick)),
             "refused": dict(sum((d.refused for d in self.decoders), Counter())),
@@ -196,6 +197,10 @@ def main(config: PlantNodeConfig) -> int:
     proc = PlantProcess(config)
     freeze_startup_objects()
     realtime_priority(config.rt_priority)
+    if config.clock == Clock.REALTIME and config.rt_priority is None:
+        print("real time without --rt-priority: ordinary scheduling may make ticks late (counted in status: late, "
+              f"overruns); an arm whose torques miss {BRAKE_AFTER_TICKS} ticks in a row is held by its drives",
+              flush=True)
     inbox = Inbox()
     stop = stop_on_signals(inbox)
     cell = config.cell
@@ -272,7 +277,12 @@ class _RealtimeClock:
 
 def _lockstep(proc: PlantProcess, inbox: Inbox, stop, publishers: list, cell: str) -> None:
     deadline_s = proc.config.deadline
+    period = proc.plant.config.control_period
     while not stop.is_set() and proc.frame.tick < proc.max_ticks:
+        if len(proc.brakes.engaged) == proc.plant.n_arms:  # no controller left to wait for: the wall clock paces
+            item = inbox.get(timeout=period)
+            if item is not None:
+                _handle(proc, item, cell)
         proc.publish_frame(publishers)
         deadline = time.monotonic() + deadline_s
         while not proc.complete() and not stop.is_set():

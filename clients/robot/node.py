@@ -35,6 +35,7 @@ from service.network.transport import (
     Endpoints,
     Inbox,
     LoopMeter,
+    Presence,
     alive_key,
     declare_who,
     freeze_startup_objects,
@@ -140,6 +141,7 @@ class RobotProcess:
         self.sensor_latency_us = recent_samples()  # plant -> this controller [us]
         self.setpoint_latency_us = recent_samples()  # service -> this controller [us]
         self.meter = LoopMeter()
+        self.peers = None  # the cell's Presence, once the process is on the network: status names who is gone
 
     def setpoint_form(self, body: np.ndarray) -> np.ndarray | bytes:
         """A setpoint's message body as this process keeps setpoints: the body itself, or (the C path) its
@@ -278,6 +280,8 @@ class RobotProcess:
             "refused": dict(self.sensors.refused + self.setpoints.refused),
             "loop": self.meter.report(),
             "clock": self.config.clock,
+            "peers_gone": [] if self.peers is None else
+            [role for role in ("plant", "service") if role not in self.peers.alive],
             "setpoint_age_ticks": latency_stats(self.setpoint_age) if self.setpoint_age else None,
             "sensor_latency_us": latency_stats(self.sensor_latency_us),
             "setpoint_latency_us": latency_stats(self.setpoint_latency_us),
@@ -325,6 +329,7 @@ def main(config: RobotNodeConfig) -> int:
             session.declare_subscriber(key(cell, Kind.ARM_SETPOINT, arm), inbox.handled(on_setpoint)),
         ]
         status_query = session.declare_queryable(query_key(cell, f"robot/{arm}", "status"), inbox.queries("status"))
+        proc.peers = Presence(session, cell)
         # the token once the service and the plant subscribe (the plant starts ticking when it sees it): a
         # message put before its subscriber is known is lost, and a lost first state leaves a frame unanswered
         token = None
@@ -364,6 +369,7 @@ def main(config: RobotNodeConfig) -> int:
             if token is not None:
                 token.undeclare()  # first: a real-time plant counts a live, silent arm late
             proc.write_record()
+            proc.peers.undeclare()
             for entity in (*subscribers, status_query, who, state_pub, torque_pub):
                 entity.undeclare()
     return 0

@@ -117,6 +117,7 @@ class ServiceProcess:
         self.dropped_states = 0  # states dropped unused: one arm more than PENDING_TICKS ahead of another
         self.lost: set[int] = set()
         self.state_at = [0.0] * len(self.arms)  # [s] wall time each arm's newest state was taken
+        self.cycled_at = 0.0  # [s] wall time of the last cycle
         self.last_tick = -1
         self.cycles = 0
         self.meter = LoopMeter()
@@ -190,6 +191,7 @@ class ServiceProcess:
         bodies = list(self.current)
         ticks = tick - self.last_tick if self.last_tick >= 0 else 1  # real time: more than one after a skip
         self.last_tick = tick
+        self.cycled_at = time.monotonic()
         service = self.service
         if service.supervisor is None:
             service.start([ArmState.from_wire_body(b) for b in bodies], running=self.config.autostart)
@@ -225,7 +227,7 @@ class ServiceProcess:
             "task_time_s": s.task_clock.time, "active_priority": s.priority, "priority": s.task.priority,
             "stop_reason": sup.stop_reason if sup else None, "lost_arms": [self.arms[k] for k in sorted(self.lost)],
             "cycles": self.cycles, "last_tick": self.last_tick, "lost_ticks": s.lost_ticks,
-            "dropped_states": self.dropped_states, "loop": self.meter.report(),
+            "dropped_states": self.dropped_states, "state_lag_ticks": self.state_lag(), "loop": self.meter.report(),
             "qp": {"solves": c.solves, "failures": c.failures, "fallbacks": c.fallbacks, "fast_path": c.fast},
             "refused": self.refused(), "state_latency_us": latency_stats(self.latency_us),
             "events": self.events[-10:], "forces": self._forces(),
@@ -299,6 +301,11 @@ class ServiceProcess:
         self.events.append(f"lost the {self.arms[arm]} {why} at cycle {self.cycles}")
         self.service.safe_stop(f"lost the {self.arms[arm]} {why}")
 
+    def lose_plant(self) -> None:
+        """The plant's process is gone: no state will come; the task stops safely and the status says why."""
+        self.events.append(f"lost the plant at cycle {self.cycles}")
+        self.service.safe_stop("lost the plant")
+
     def watch(self, now: float) -> None:
         """Real time: an arm whose states have stopped for WATCHDOG_TICKS periods while another arm's came is
         lost (a stalled or cut-off controller): the task stops safely instead of waiting for it."""
@@ -310,6 +317,20 @@ class ServiceProcess:
         for k, t in heard:
             if newest - t > limit and now - t > limit:
                 self.lose(k, f"arm's states (none for {WATCHDOG_TICKS} periods)")
+        supervisor = self.service.supervisor
+        if (now - self.cycled_at > limit and all(now - t <= limit for _, t in heard) and not self.service.done
+                and supervisor is not None and supervisor.stop_reason is None):
+            # every arm talks, yet no tick is common to all: one arm's states lag the others' (a slow link)
+            lag = self.state_lag()
+            self.events.append(f"no tick every arm has for {WATCHDOG_TICKS} periods (states {lag} ticks apart) "
+                               f"at cycle {self.cycles}")
+            self.service.safe_stop(f"the arms' states are {lag} ticks apart: no tick to cycle on")
+
+    def state_lag(self) -> int:
+        """[ticks] between the newest states of the arms that are not lost."""
+        newest = [max(self.pending[k]) if self.pending[k] else self.last_tick for k in range(len(self.arms))
+                  if k not in self.lost]
+        return max(newest) - min(newest) if newest else 0
 
     def write_record(self) -> None:
         folder = self.config.record
@@ -388,7 +409,7 @@ def main(config: ServeConfig) -> int:
         status_pub = session.declare_publisher(key(cell, Kind.STATUS))
         roles = {f"robot/{arm}": k for k, arm in enumerate(proc.arms)}
         presence = Presence(session, cell, on_change=lambda role, alive: (
-            None if alive or role not in roles else inbox.put("lost", roles[role])))
+            None if alive or role not in (*roles, "plant") else inbox.put("lost", roles.get(role, role))))
         # (no wait for the setpoints' subscribers: a robot declares its own before it sends the state that a
         # setpoint answers, on the same link)
         token = session.liveliness().declare_token(alive_key(cell, "service"))
@@ -409,7 +430,10 @@ def main(config: ServeConfig) -> int:
                     elif tag.startswith("query:"):
                         proc.answer(tag[6:], payload)
                     elif tag == "lost":
-                        proc.lose(payload)
+                        if payload == "plant":
+                            proc.lose_plant()
+                        else:
+                            proc.lose(payload)
                         publish_status()
                     item = inbox.get(timeout=0.0)
                 while proc.ready():  # pipelined: the next tick's states may have come during this tick's cycle

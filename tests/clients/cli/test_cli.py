@@ -213,3 +213,20 @@ def test_an_operator_verb_to_a_dead_endpoint_says_so_in_one_line(verb, tcp_endpo
     assert result.returncode == 2, result.stderr
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and f"connecting to {dead}" in lines[0], result.stderr
+
+
+def test_a_distributed_run_says_what_it_was_not():
+    """Deadline misses, late torques and an arm held by its drives before the task's end are each named; a
+    clean run's report gives no warning, nor do the holds at the end (the launcher stops the controllers)."""
+    from clients.cli.main import distributed_warnings
+
+    clean = {"tick": 5000, "misses": {"sv3x": 0, "up6": 0}, "late_share": {"sv3x": 0.0, "up6": 0.0005},
+             "braked": {"sv3x": {"tick": 4990, "reason": "its controller's liveliness token went"}}}
+    assert distributed_warnings(clean, Clock.LOCKSTEP, task_ticks=4453) == []
+    faulty = {**clean, "misses": {"sv3x": 0, "up6": 3}, "late_share": {"sv3x": 0.0, "up6": 0.02},
+              "braked": {"up6": {"tick": 900, "reason": "no torques for 20 ticks"}}}
+    warnings = distributed_warnings(faulty, Clock.PIPELINED, task_ticks=4453)
+    assert len(warnings) == 3
+    assert "deadline passed 3 times" in warnings[0] and "up6 2.00%" in warnings[1]
+    assert "up6's drives held it from tick 900: no torques for 20 ticks" in warnings[2]
+    assert not any("deadline" in w for w in distributed_warnings(faulty, Clock.REALTIME, task_ticks=4453))

@@ -115,3 +115,59 @@ def test_the_kept_records_hold_nothing_the_garbage_collector_tracks(tmp_path, re
     proc.write_record()
     log = np.load(tmp_path / "service.npz")
     assert log["grasp_measured"].shape == (30, 2, 6) and list(log["tick"]) == list(range(30))
+
+
+def _started(task, cell, clock=Clock.LOCKSTEP) -> ServiceProcess:
+    proc = ServiceProcess(ServeConfig(task=task, autostart=True, clock=clock))
+    for arm in (0, 1):
+        proc.on_state(arm, _state_message(cell, arm, 0), None)
+    assert proc.ready()
+    proc.cycle([MemoryPublisher(), MemoryPublisher()])
+    return proc
+
+
+def test_a_lost_plant_stops_the_task_and_says_so(rectangle_task, rectangle_cell):
+    proc = _started(rectangle_task, rectangle_cell)
+    proc.lose_plant()
+    assert proc.service.supervisor.stop_reason.startswith("lost the plant")
+    assert any("lost the plant" in e for e in proc.status()["events"])
+
+
+def test_in_real_time_an_arm_whose_states_stop_is_lost(rectangle_task, rectangle_cell):
+    """Real time: the UP6's states stop while the SV3X's come: lost once 20 periods of wall time have passed,
+    not before; the task stops safely."""
+    from service.network.node import WATCHDOG_TICKS
+
+    proc = _started(rectangle_task, rectangle_cell, Clock.REALTIME)
+    now = proc.state_at[0]
+    proc.state_at[0] = now + 0.5 * WATCHDOG_TICKS * 1e-3  # the SV3X still talking
+    proc.watch(now + 0.5 * WATCHDOG_TICKS * 1e-3)
+    assert not proc.lost
+    proc.state_at[0] = now + 2 * WATCHDOG_TICKS * 1e-3
+    proc.watch(now + 2 * WATCHDOG_TICKS * 1e-3)
+    assert proc.lost == {1}
+    assert "lost the up6 arm's states" in proc.service.supervisor.stop_reason
+    lockstep = _started(rectangle_task, rectangle_cell)
+    lockstep.state_at[0] += 10.0
+    lockstep.watch(lockstep.state_at[0])
+    assert not lockstep.lost, "with the plant as clock a silent arm stops the cell's time, not the task"
+
+
+def test_in_real_time_states_that_share_no_tick_stop_the_task_and_say_why(rectangle_task, rectangle_cell):
+    """Both arms talk, but the UP6's states lag the SV3X's by more than the service keeps: no tick is common,
+    nothing can be cycled on. After 20 periods of that the task stops, saying how far apart they are (it used
+    to report running while frozen)."""
+    from service.network.node import WATCHDOG_TICKS
+
+    task, cell = rectangle_task, rectangle_cell
+    proc = _started(task, cell, Clock.REALTIME)
+    for tick in range(1, 140):  # the service keeps the newest 64 of them: 76-139
+        proc.on_state(0, _state_message(cell, 0, tick), None)
+    for tick in range(1, 30):
+        proc.on_state(1, _state_message(cell, 1, tick), None)
+    assert not proc.ready() and proc.status()["state_lag_ticks"] == 139 - 29
+    now = proc.cycled_at + 2 * WATCHDOG_TICKS * 1e-3
+    proc.state_at = [now, now]
+    proc.watch(now)
+    assert "ticks apart" in proc.service.supervisor.stop_reason
+    assert any("no tick every arm has" in e for e in proc.status()["events"])
