@@ -87,3 +87,44 @@ def test_a_killed_robot_controllers_arm_is_held_at_once_and_the_box_kept(killed_
 def test_the_squeeze_stays_within_20_percent_after_a_robot_controller_is_killed(killed_robot):
     squeeze, target = killed_robot["squeeze"], LAPS.internal_force
     assert np.abs(squeeze - target).max() <= 0.2 * target, (squeeze.min(), squeeze.max(), squeeze[-1])
+
+
+@pytest.fixture(scope="module")
+def killed_service(tmp_path_factory) -> dict:
+    """A pipelined cell whose service is killed (SIGKILL) in the middle of the move: the robots hold by their
+    own rule (no setpoint for 0.3 s), and the plant ticks on with their holding torques for a second."""
+    folder = tmp_path_factory.mktemp("killed_service")
+    hold = ["--hold-after", "0.3"]
+    cell = DistributedCell(LAPS, folder, cell="nosrv", clock=Clock.PIPELINED,
+                           extra={"robot/sv3x": hold, "robot/up6": hold})
+    try:
+        cell.start()
+        with cell.session() as session:
+            wait_until(lambda: (s := status_of(session, cell, "service")) and s["phase"] == "move"
+                       and s["task_time_s"] > 1.0, 120.0, "the move")
+            cell.children["service"].process.send_signal(signal.SIGKILL)
+            robots = [wait_until(lambda a=a: (s := status_of(session, cell, f"robot/{a}")) and s["safe_hold"] and s,
+                                 30.0, f"the {a}'s hold") for a in ("sv3x", "up6")]
+            time.sleep(1.0)
+    finally:
+        cell.stop()
+    held_at = min(r["hold_tick"] for r in robots)
+    ticks, squeeze, in_claw = true_squeeze_and_slip(folder, arm=1)
+    after = ticks >= held_at
+    return {"robots": robots, "held_at": held_at, "squeeze": squeeze[after], "in_claw": in_claw[after]}
+
+
+def test_a_killed_service_leaves_the_box_held_by_the_robots(killed_service):
+    robots = killed_service["robots"]
+    assert all(r["hold_reason"].startswith("no setpoint for 0.3 s") for r in robots), robots
+    in_claw = killed_service["in_claw"]
+    assert len(in_claw) > 500
+    slip = np.linalg.norm(in_claw - in_claw[0], axis=1).max()
+    assert slip <= 1e-3, f"the box slipped {slip * 1e3:.2f} mm in the UP6's claw"
+
+
+@pytest.mark.xfail(strict=True, reason="open (issue 19): both arms stopping from the move into their own holds "
+                   "swing the true squeeze out of the 20 % band before it settles near its target")
+def test_the_squeeze_stays_within_20_percent_after_the_service_is_killed(killed_service):
+    squeeze, target = killed_service["squeeze"], LAPS.internal_force
+    assert np.abs(squeeze - target).max() <= 0.2 * target, (squeeze.min(), squeeze.max(), squeeze[-1])
