@@ -10,9 +10,10 @@ rate); how many ticks old that setpoint was is counted.
 
 Safe hold: when no setpoint answers a state within `hold_after` [s], or on
 SIGTERM, the controller holds its grasp frame where it is with the last
-commanded grasp wrench (so the box keeps its share of support and its
-squeeze), and stays so until it exits; it never waits for the service to
-send torques.
+commanded grasp wrench (so the box keeps its share of support), its claw's
+push into the box kept at what its wrist sensor read as the hold began (the
+squeeze's share of this arm), and stays so until it exits; it never waits
+for the service to send torques.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from clients.builders import build_robot
 from clients.robot.controller import READINGS_IN_FRAME
 from clients.robot.native_frames import OUT_NONFINITE, REFUSED, SATURATED, NativeFrames
 from models.cell import Cell, CellConfig
+from models.so3 import matrix_from_quaternion
 from service.cooperation.clock import SETPOINT_LAG, Clock
 from service.cooperation.task import TaskConfig
 from service.network.transport import (
@@ -50,8 +52,20 @@ from service.network.transport import (
 )
 from service.wire.admission import SequenceWindow
 from service.wire.bounds import WireBounds
-from service.wire.messages import SETPOINT_WIRE_WRENCH, ArmSetpoint, prepare_wire_codecs
-from service.wire.protocol import Decoder, Kind, ProtocolError, encode_body, key, query_key
+from service.wire.messages import ARM_STATE_WIRE, SETPOINT_WIRE_WRENCH, ArmSetpoint, prepare_wire_codecs
+from service.wire.protocol import ARM_PREFIX, HEADER, Decoder, Kind, ProtocolError, encode_body, key, query_key
+
+STATE_WIRE_QUATERNION = ARM_STATE_WIRE["pose"].start + 3 + np.arange(4)
+STATE_WIRE_FORCE = ARM_STATE_WIRE["wrench"].start + np.arange(3)
+SETPOINT_WIRE_FORCE = SETPOINT_WIRE_WRENCH.start + np.arange(3)
+"""Where a state's grasp quaternion and force, and a setpoint's force, lie among the body's floats."""
+_F8 = np.dtype("<f8")
+_BODY_AT = HEADER.size + ARM_PREFIX.size
+
+HOLD_FORCE_KI = 20.0
+"""[1/s] integral gain of the hold's push loop: the feedforward follows the push's error at about 3 Hz."""
+HOLD_FORCE_RANGE = 20.0
+"""[N] at most this much push added or taken by the hold's loop."""
 
 HOLD_ON_EXIT = 0.2
 """[s] a stopping controller keeps answering sensor frames with safe-hold torques before it exits."""
@@ -178,6 +192,7 @@ class RobotProcess:
         if sent_ns is not None:
             self.sensor_latency_us.append((arrived - sent_ns) * 1e-3)
         if self.hold is not None:
+            self._hold_squeeze(state)
             return state, self._answer(self._hold_setpoint)
         if self.realtime and self.setpoint is not None:
             self.setpoint_age.append(self.tick - self.setpoint_tick)
@@ -259,11 +274,29 @@ class RobotProcess:
             hold = ArmSetpoint(arm.pose.copy(), np.zeros(6), np.zeros(6), wrench)
             self.hold = hold._replace(wire=hold.wire_body())
             self._hold_setpoint = self.setpoint_form(self.hold.wire)
+            self._hold_normal, self._hold_integral = None, 0.0
             self.hold_reason, self.hold_tick = reason, self.tick
         self.silent_since = None
         if 0 <= self.tick and self.answered < self.tick:
             return self._answer(self._hold_setpoint)
         return None
+
+    def _hold_squeeze(self, state: bytes) -> None:
+        """In the hold, keep this claw's push along its grasp axis (into the box: the squeeze's share of this
+        arm) at what its own wrist sensor read when the hold began: the wrench's feedforward moves by HOLD_FORCE_KI
+        times the push's error integrated, within +-HOLD_FORCE_RANGE. Without it the squeeze drifts once the
+        service's internal-force loop is gone: the arms' position loops alone do not keep it."""
+        body = np.frombuffer(state, _F8, ARM_STATE_WIRE.size, _BODY_AT)
+        if self._hold_normal is None:
+            self._hold_normal = matrix_from_quaternion(body[STATE_WIRE_QUATERNION])[:, 2]
+            self._hold_push = float(body[STATE_WIRE_FORCE] @ self._hold_normal)
+        push = float(body[STATE_WIRE_FORCE] @ self._hold_normal)
+        limit = HOLD_FORCE_RANGE / HOLD_FORCE_KI
+        self._hold_integral = min(max(self._hold_integral + (self._hold_push - push) * self.config.period, -limit),
+                                  limit)
+        wire = np.array(self.hold.wire)
+        wire[SETPOINT_WIRE_FORCE] += self._hold_normal * (HOLD_FORCE_KI * self._hold_integral)
+        self._hold_setpoint = self.setpoint_form(wire)
 
     def hold_due(self) -> bool:
         """The setpoints have been silent for hold_after (lockstep: since the unanswered state went out)."""
