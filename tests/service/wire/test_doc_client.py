@@ -1,0 +1,145 @@
+"""A client written from docs/protocol.md alone: its tables parsed into a decoder that uses nothing of tandem's
+code, which must read every kind of a running cell's messages as tandem's Decoder does."""
+
+from __future__ import annotations
+
+import re
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.wire.protocol import Decoder, Kind
+
+DOC = (Path(__file__).parents[3] / "docs" / "protocol.md").read_text()
+TYPES = {"u16": "H", "u32": "I", "u64": "Q", "f64": "d"}
+
+
+def doc_header() -> str:
+    """The header's struct format from the doc's header table (offset, type)."""
+    table = DOC[DOC.index("## Header") : DOC.index("## Bodies")]
+    rows = re.findall(r"^\| (\d+) \| ([^|]+) \|", table, re.M)
+    fmt, at = "<", 0
+    for offset, kind in rows:
+        assert int(offset) == at, (offset, at)
+        kind = kind.strip()
+        code = "4s" if kind == "4 bytes" else TYPES[kind]
+        fmt += code
+        at += struct.calcsize("<" + code)
+    return fmt
+
+
+def doc_bodies() -> dict[int, tuple[int, list[tuple[str, int]]]]:
+    """kind code -> (size [bytes], [(field, floats), ...]) from the doc's body table."""
+    table = DOC[DOC.index("| kind (code) |") : DOC.index("Status (6)")]
+    out = {}
+    for name, code, size, fields in re.findall(r"^\| ([a-z ]+) \((\d)\) \| (\d+) \| (.+) \|$", table, re.M):
+        out[int(code)] = (int(size), [(f, int(n)) for f, n in re.findall(r"([a-z_]+) \((\d+)\)", fields)])
+    return out
+
+
+def doc_status() -> tuple[str, dict[str, list[str]]]:
+    """The status body's struct format and its codes (phase, priority, task state) from the doc's paragraph."""
+    text = " ".join(DOC[DOC.index("Status (6)") : DOC.index("## What a decoder must refuse")].split())
+    body = text[text.index("at offset 24") :]
+    fmt = "<" + "".join("4x" if t == "4 bytes of padding" else TYPES[t]
+                        for t in re.findall(r"\b(u32|u64|f64|4 bytes of padding)\b", body))
+    codes = {}
+    for field in ("phase", "priority", "task state"):
+        listed = re.search(rf"u32 {field} \(([^)]*)\)", body).group(1)
+        codes[field] = [name for _, name in sorted((int(c), n) for c, n in re.findall(r"(\d+) ([a-z_]+)", listed))]
+    return fmt, codes
+
+
+def doc_decode(data: bytes) -> dict:
+    """The message as the doc describes it."""
+    header = struct.Struct(doc_header())
+    magic, version, kind, sequence, time = header.unpack_from(data)
+    out = {"magic": magic, "version": version, "kind": kind, "sequence": sequence, "time": time}
+    if kind == 6:
+        fmt, codes = doc_status()
+        phase, priority, state, solves, failures, fallbacks, pos, rot, internal = struct.unpack_from(
+            fmt, data, header.size)
+        out.update(phase=codes["phase"][phase], priority=codes["priority"][priority], state=codes["task state"][state],
+                   solves=solves, failures=failures, fallbacks=fallbacks, position_error=pos, orientation_error=rot,
+                   internal_force_error=internal)
+        return out
+    size, fields = doc_bodies()[kind]
+    assert len(data) == size
+    (out["arm"],) = struct.unpack_from("<I", data, header.size)
+    floats = np.frombuffer(data, "<f8", offset=header.size + 8)
+    at = 0
+    for name, n in fields:
+        out[name] = floats[at : at + n] if n > 1 else float(floats[at])
+        at += n
+    assert at == floats.size
+    return out
+
+
+@pytest.fixture(scope="module")
+def captured() -> list[bytes]:
+    """Every message of 120 lockstep ticks of the processes' own handlers (no network): frames, states,
+    setpoints, torques, status; and an object state."""
+    from clients.plant.node import PlantNodeConfig, PlantProcess
+    from clients.robot.node import RobotNodeConfig, RobotProcess
+    from service.cooperation.task import builtin_task
+    from service.network.node import ServeConfig, ServiceProcess
+    from service.network.transport import MemoryPublisher
+    from service.wire.protocol import encode_body, message_floats
+
+    task = builtin_task("rectangle")
+    plant = PlantProcess(PlantNodeConfig(task=task))
+    robots = [RobotProcess(RobotNodeConfig(task=task, arm=a)) for a in plant.arms]
+    service = ServiceProcess(ServeConfig(task=task, autostart=True))
+    frames, setpoints = [MemoryPublisher() for _ in robots], [MemoryPublisher() for _ in robots]
+    messages = []
+    for _ in range(120):
+        plant.publish_frame(frames)
+        for k, robot in enumerate(robots):
+            frame = frames[k].sent.pop()
+            state, _ = robot.on_sensors(frame, None)
+            messages += [frame, state]
+            service.on_state(k, state, None)
+        assert service.ready()
+        service.cycle(setpoints)
+        messages.append(service.status_message())
+        for k, robot in enumerate(robots):
+            setpoint = setpoints[k].sent.pop()
+            torques = robot.on_setpoint(setpoint, None)
+            messages += [setpoint, torques]
+            plant.on_torques(k, torques, None)
+        plant.step()
+    rng = np.random.default_rng(5)
+    messages.append(encode_body(Kind.OBJECT_STATE, 7, 0.007, 0, rng.normal(size=message_floats(Kind.OBJECT_STATE))))
+    return messages
+
+
+def test_the_docs_tables_are_the_codes():
+    """Sizes, field orders and codes as the doc lists them, against the code's tables."""
+    from service.cooperation.states import Phase, TaskState
+    from service.wire.protocol import FIELDS, HEADER, STATUS_BODY, message_size
+    from solvers.priority import Priority
+
+    assert struct.calcsize(doc_header()) == HEADER.size
+    fmt, codes = doc_status()
+    assert fmt.replace("4x", "I") == STATUS_BODY.format  # the padding: a u32 that must be 0
+    assert codes == {"phase": list(Phase), "priority": list(Priority), "task state": list(TaskState)}
+    bodies = doc_bodies()
+    assert {code: size for code, (size, _) in bodies.items()} == {k.value: message_size(k) for k in FIELDS}
+    assert {code: fields for code, (_, fields) in bodies.items()} == {k.value: list(f) for k, f in FIELDS.items()}
+
+
+def test_a_client_from_the_doc_reads_every_kind_as_tandem_does(captured):
+    decoder = Decoder()
+    seen = set()
+    for message in captured:
+        ours, theirs = decoder.decode(message), doc_decode(message)
+        assert ours is not None and theirs["magic"] == b"TNDM" and theirs["version"] == 2
+        assert (theirs["kind"], theirs["sequence"], theirs["time"]) == (ours.kind, ours.sequence, ours.sim_time)
+        if ours.kind != Kind.STATUS:
+            assert theirs["arm"] == ours.arm
+        for name, value in ours.values.items():
+            np.testing.assert_array_equal(theirs[name], value, err_msg=f"{ours.kind.name}.{name}")
+        seen.add(ours.kind)
+    assert seen == set(Kind)
