@@ -23,6 +23,9 @@ OLD_BY = 100
 """[ticks] an old sequence number is at least this far behind the newest tick seen (replays too)."""
 FAR_AHEAD = 100_000
 """[ticks] a far-ahead sequence number is at least this far past the newest tick seen."""
+STATUS_FAR_AHEAD = 1 << 32
+"""A far-ahead status sequence number is at least this far past the newest status seen (the status counter's
+window is wide: clients/runs/distributed.STATUS_AHEAD)."""
 
 ARM_CATEGORIES = ("truncated", "extended", "magic", "version", "kind", "nonfinite", "huge", "out_of_range",
                   "quaternion", "other_arm", "sequence_zero", "sequence_old", "sequence_ahead", "sequence_max",
@@ -123,7 +126,7 @@ class HostileSet:
         if category == "sequence_zero":
             sequence = 0
         elif category == "sequence_ahead":
-            sequence = status_sequence + FAR_AHEAD + int(rng.integers(0, 2**62))
+            sequence = status_sequence + STATUS_FAR_AHEAD + int(rng.integers(0, 2**62))
         elif category == "sequence_max":
             sequence = 2**64 - 1
         phase = int(rng.integers(7, 2**32)) if category == "status_code" else 5  # 5: done

@@ -179,13 +179,20 @@ class DistributedCell:
         self.stop()
 
 
+STATUS_AHEAD = 1 << 24
+"""How far the service's status counter may run ahead of the newest status a reader took (the first: of 0).
+The counter is no tick: it runs on at least five times a second from the service's start, so a reader that
+joins late (a slow start, a monitor) sees a high first number; 2**24 is some 39 days of it."""
+
+
 class StatusReader:
     """The service's status messages as a launcher takes them: decoded, and only in sequence (the service's
-    status counter: a replay, or a number far ahead, is refused and counted in `decoder.refused`)."""
+    status counter: a replay, or a number more than STATUS_AHEAD ahead, is refused and counted in
+    `decoder.refused`)."""
 
     def __init__(self):
         self.decoder = Decoder(Kind.STATUS)
-        self.window = SequenceWindow()
+        self.window = SequenceWindow(ahead=STATUS_AHEAD)
 
     def read(self, payload: bytes):
         """The status message, or None when refused."""

@@ -146,3 +146,24 @@ def test_any_hostile_set_is_refused_by_a_running_cells_receivers(attacked, seed,
     for stream, payload, _ in hostile.messages(count, loop.plant.frame.tick, loop.status_sequence, loop.captured):
         loop.deliver(stream, payload)
     assert loop.refused() == before + count
+
+
+def test_a_status_reader_that_joins_late_takes_the_status():
+    """The status counter runs on five times a second from the service's start: a launcher that subscribes
+    after a slow start sees a high first number and must take it (with a window of 64 it refused every status,
+    and waited for a `done` it had been sent)."""
+    from clients.runs.distributed import STATUS_AHEAD
+    from service.cooperation.states import Phase, TaskState
+    from service.wire.protocol import encode
+    from solvers.priority import Priority
+
+    def status(sequence: int) -> bytes:
+        return encode(Kind.STATUS, sequence, 1.0, phase=Phase.DONE, priority=Priority.HIC_FIRST,
+                      state=TaskState.DONE, solves=1, failures=0, fallbacks=0, position_error=0.0,
+                      orientation_error=0.0, internal_force_error=0.0)
+
+    reader = StatusReader()
+    assert reader.read(status(500)) is not None
+    assert reader.read(status(501)) is not None
+    assert reader.read(status(400)) is None and reader.decoder.refused["old"] == 1
+    assert reader.read(status(501 + STATUS_AHEAD + 1)) is None and reader.decoder.refused["ahead"] == 1
