@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections import Counter
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -45,9 +44,9 @@ from service.network.transport import (
     wait_for_subscribers,
 )
 from service.recording.run_log import RunLog
-from service.wire.admission import BEHIND_TICKS, SequenceWindow
+from service.wire.admission import BEHIND_TICKS, Stream
 from service.wire.bounds import WireBounds
-from service.wire.protocol import Decoder, Kind, encode_body, key, message_floats, query_key
+from service.wire.protocol import Decoder, Kind, encode_body, key, message_floats, query_key, refusals
 
 
 @dataclass
@@ -80,14 +79,13 @@ class PlantProcess:
                                             seed=config.seed))
         self.arms = [s.name for s in self.plant.cell.specs]
         bounds = WireBounds.for_cell(self.plant.cell)
-        self.decoders = [Decoder(Kind.TORQUE_COMMAND, arm=k, bounds=bounds) for k in range(len(self.arms))]
+        # torques answer the frame this process published: at most its tick; in real time up to BEHIND_TICKS
+        # late, on the other clocks not at all (the plant has stepped on without them)
+        self.streams = [Stream(Decoder(Kind.TORQUE_COMMAND, arm=k, bounds=bounds)) for k in range(len(self.arms))]
+        self.behind = BEHIND_TICKS if config.clock == Clock.REALTIME else 0
         n, dof = self.plant.n_arms, self.plant.dof
         self.torques = np.zeros((n, dof))  # the newest received, per arm
         self.torque_tick = [-1] * n  # the tick each of those answered (a list: read twice a message)
-        # torques answer the frame this process published: at most its tick; in real time up to BEHIND_TICKS
-        # late, on the other clocks not at all (the plant has stepped on without them)
-        self.windows = [SequenceWindow() for _ in range(n)]
-        self.behind = BEHIND_TICKS if config.clock == Clock.REALTIME else 0
         self.misses = np.zeros(n, dtype=int)
         self.brakes = Brakes(self.plant)  # the drives' hold of an arm whose controller is gone or silent
         self.silent = [0] * n  # ticks in a row each arm's torques were missing
@@ -116,18 +114,11 @@ class PlantProcess:
     def on_torques(self, arm: int, payload: bytes, sent_ns: int | None) -> None:
         """Take arm `arm`'s torques (from its key) if they are valid, of that arm, and answer a frame not
         answered yet: refused and counted otherwise."""
-        decoder = self.decoders[arm]
-        msg = decoder.decode(payload)
+        msg = self.streams[arm].read(payload, own_tick=self.frame.tick, behind=self.behind)
         if msg is None:
-            return
-        window = self.windows[arm]
-        reason = window.refusal(msg.sequence, own_tick=self.frame.tick, behind=self.behind)
-        if reason is not None:
-            decoder.overrule(reason)
             return
         if sent_ns is not None:
             self.latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
-        window.take(msg.sequence)
         self.torques[arm] = msg.body  # the six torques [N m]
         self.torque_tick[arm] = msg.sequence
 
@@ -173,7 +164,7 @@ class PlantProcess:
             "late_share": dict(zip(self.arms, (self.late / max(1, self.frame.tick)).tolist())),
             "overruns": self.overruns, "braked": self.brakes.report(self.arms),
             "torques_tick": dict(zip(self.arms, self.torque_tick)),
-            "refused": dict(sum((d.refused for d in self.decoders), Counter())),
+            "refused": refusals(s.decoder for s in self.streams),
             "torque_latency_us": latency_stats(self.latency_us),
             "loop_latency_us": latency_stats(self.cycle_us),
         }

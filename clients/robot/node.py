@@ -50,17 +50,15 @@ from service.network.transport import (
     stop_on_signals,
     subscribed,
 )
-from service.wire.admission import SequenceWindow
+from service.wire.admission import SequenceWindow, Stream
 from service.wire.bounds import WireBounds
 from service.wire.messages import ARM_STATE_WIRE, SETPOINT_WIRE_WRENCH, ArmSetpoint, prepare_wire_codecs
-from service.wire.protocol import ARM_PREFIX, HEADER, Decoder, Kind, ProtocolError, encode_body, key, query_key
+from service.wire.protocol import Decoder, Kind, ProtocolError, arm_body, encode_body, key, query_key, refusals
 
 STATE_WIRE_QUATERNION = ARM_STATE_WIRE["pose"].start + 3 + np.arange(4)
 STATE_WIRE_FORCE = ARM_STATE_WIRE["wrench"].start + np.arange(3)
 SETPOINT_WIRE_FORCE = SETPOINT_WIRE_WRENCH.start + np.arange(3)
 """Where a state's grasp quaternion and force, and a setpoint's force, lie among the body's floats."""
-_F8 = np.dtype("<f8")
-_BODY_AT = HEADER.size + ARM_PREFIX.size
 
 HOLD_FORCE_KI = 20.0
 """[1/s] integral gain of the hold's push loop: the feedforward follows the push's error at about 3 Hz."""
@@ -131,8 +129,9 @@ class RobotProcess:
         self.setpoints = Decoder(Kind.ARM_SETPOINT, arm=self.index, bounds=bounds)
         # frames: past the newest taken by a bounded jump (in real time, and the wall clock's ticks since);
         # setpoints answer the state this process sent: at most its frame's tick
-        self.frames = SequenceWindow(period=config.period if config.clock == Clock.REALTIME else None)
-        self.setpoint_window = SequenceWindow()
+        period = config.period if config.clock == Clock.REALTIME else None
+        self.frames = Stream(self.sensors, SequenceWindow(period=period))
+        self.setpoint_stream = Stream(self.setpoints)
         prepare_wire_codecs()  # before the cell can see this process: the first cycle must not wait for a compiler
         self.native = NativeFrames.build(self.controller, self.index, bounds) if native else None
         self.tick = -1  # of the last sensor frame
@@ -170,22 +169,17 @@ class RobotProcess:
         arrived = time.monotonic_ns() if sent_ns is not None else 0  # the hop's end, before any work on it
         native = self.native
         if native is None:
-            msg = self.sensors.decode(payload)
+            msg = self.frames.read(payload)
             if msg is None:
                 return None, None
-            reason = self.frames.refusal(msg.sequence)
-            if reason is not None:
-                self.sensors.overrule(reason)
-                return None, None
-            self.frames.take(msg.sequence)
             self.tick, self.time = msg.sequence, msg.sim_time
             state = encode_body(Kind.ARM_STATE, self.tick, self.time, self.index,
                                 self.controller.state_body_from(msg.body[READINGS_IN_FRAME]))
         else:
-            code = native.frame(payload, *self.frames.span())
+            code = native.frame(payload, *self.frames.window.span())
             if code == 0 or code == OUT_NONFINITE:  # the frame taken (as the Python path takes it before encoding)
                 self.tick, self.time = native.tick, native.time
-                self.frames.take(self.tick)
+                self.frames.window.take(self.tick)
             if not _taken(self.sensors, code, "ARM_STATE"):
                 return None, None
             state = native.state_message
@@ -209,21 +203,17 @@ class RobotProcess:
         answered, or, pipelined, kept for the next frame)."""
         arrived = time.monotonic_ns() if sent_ns is not None else 0
         native = self.native
-        window = self.setpoint_window
         if native is None:
-            msg = self.setpoints.decode(payload)
+            msg = self.setpoint_stream.read(payload, own_tick=self.tick)
             if msg is None:
-                return None
-            reason = window.refusal(msg.sequence, own_tick=self.tick)
-            if reason is not None:
-                self.setpoints.overrule(reason)
                 return None
             sequence, setpoint = msg.sequence, msg.body  # read as it came: the command graph reads the body
         else:
+            window = self.setpoint_stream.window
             if not _taken(self.setpoints, native.setpoint(payload, *window.span(own_tick=self.tick)), "ARM_SETPOINT"):
                 return None
             sequence, setpoint = native.sequence, payload
-        window.take(sequence)
+            window.take(sequence)
         if self.hold is not None or self.tick < 0:
             return None
         if sent_ns is not None:
@@ -274,7 +264,7 @@ class RobotProcess:
             hold = ArmSetpoint(arm.pose.copy(), np.zeros(6), np.zeros(6), wrench)
             self.hold = hold._replace(wire=hold.wire_body())
             self._hold_setpoint = self.setpoint_form(self.hold.wire)
-            self._hold_normal, self._hold_integral = None, 0.0
+            self._hold_normal, self._hold_push, self._hold_integral = None, None, 0.0
             self.hold_reason, self.hold_tick = reason, self.tick
         self.silent_since = None
         if 0 <= self.tick and self.answered < self.tick:
@@ -286,11 +276,12 @@ class RobotProcess:
         arm) at what its own wrist sensor read when the hold began: the wrench's feedforward moves by HOLD_FORCE_KI
         times the push's error integrated, within +-HOLD_FORCE_RANGE. Without it the squeeze drifts once the
         service's internal-force loop is gone: the arms' position loops alone do not keep it."""
-        body = np.frombuffer(state, _F8, ARM_STATE_WIRE.size, _BODY_AT)
+        body = arm_body(state)
         if self._hold_normal is None:
             self._hold_normal = matrix_from_quaternion(body[STATE_WIRE_QUATERNION])[:, 2]
-            self._hold_push = float(body[STATE_WIRE_FORCE] @ self._hold_normal)
         push = float(body[STATE_WIRE_FORCE] @ self._hold_normal)
+        if self._hold_push is None:
+            self._hold_push = push
         limit = HOLD_FORCE_RANGE / HOLD_FORCE_KI
         self._hold_integral = min(max(self._hold_integral + (self._hold_push - push) * self.config.period, -limit),
                                   limit)
@@ -310,7 +301,7 @@ class RobotProcess:
             "commands": self.commands, "late_setpoints": self.late, "safe_hold": self.hold is not None,
             "hold_reason": self.hold_reason, "hold_tick": self.hold_tick,
             "torque_saturated_cycles": self.controller.saturated,
-            "refused": dict(self.sensors.refused + self.setpoints.refused),
+            "refused": refusals((self.sensors, self.setpoints)),
             "loop": self.meter.report(),
             "clock": self.config.clock,
             "peers_gone": [] if self.peers is None else

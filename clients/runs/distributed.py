@@ -30,7 +30,7 @@ from service.cooperation.clock import Clock
 from service.cooperation.states import Phase
 from service.cooperation.task import TaskConfig, task_for_clock
 from service.network.transport import Endpoints, Inbox, open_session
-from service.wire.admission import SequenceWindow
+from service.wire.admission import SequenceWindow, Stream
 from service.wire.protocol import Decoder, Kind, key
 
 STOP_WAIT = 2.0
@@ -185,26 +185,15 @@ The counter is no tick: it runs on at least five times a second from the service
 joins late (a slow start, a monitor) sees a high first number; 2**24 is some 39 days of it."""
 
 
-class StatusReader:
+class StatusReader(Stream):
     """The service's status messages as a launcher takes them: decoded, and only in sequence (the service's
     status counter: a replay, or a number more than STATUS_AHEAD ahead, is refused and counted in
     `decoder.refused`)."""
 
-    def __init__(self):
-        self.decoder = Decoder(Kind.STATUS)
-        self.window = SequenceWindow(ahead=STATUS_AHEAD)
+    __slots__ = ()
 
-    def read(self, payload: bytes):
-        """The status message, or None when refused."""
-        msg = self.decoder.decode(payload)
-        if msg is None:
-            return None
-        reason = self.window.refusal(msg.sequence)
-        if reason is not None:
-            self.decoder.overrule(reason)
-            return None
-        self.window.take(msg.sequence)
-        return msg
+    def __init__(self):
+        super().__init__(Decoder(Kind.STATUS), SequenceWindow(ahead=STATUS_AHEAD))
 
 
 def follow(cell: DistributedCell, session, timeout: float,

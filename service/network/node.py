@@ -14,7 +14,6 @@ import json
 import os
 import socket
 import time
-from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -45,10 +44,10 @@ from service.network.transport import (
     stop_on_signals,
 )
 from service.recording.run_log import RunLog
-from service.wire.admission import OLD, SequenceWindow
+from service.wire.admission import SequenceWindow, Stream
 from service.wire.bounds import WireBounds
 from service.wire.messages import ArmState, prepare_wire_codecs
-from service.wire.protocol import Decoder, Kind, encode, encode_body, key, query_key
+from service.wire.protocol import Decoder, Kind, encode, encode_body, key, query_key, refusals
 
 STATUS_EVERY = 50
 """Cycles between two status messages (and at every phase change)."""
@@ -102,11 +101,11 @@ class ServiceProcess:
             print(note, flush=True)
         self.service = CoordinationService.for_cell(task, cell, config.period)
         bounds = WireBounds.for_cell(cell)
-        self.decoders = [Decoder(Kind.ARM_STATE, arm=k, bounds=bounds) for k in range(len(self.arms))]
         # each arm's states: past the newest taken by a bounded jump (in real time, and the ticks of the wall
         # clock since): a state far ahead is refused, never adopted
         period = config.period if config.clock == Clock.REALTIME else None
-        self.windows = [SequenceWindow(period=period) for _ in self.arms]
+        self.streams = [Stream(Decoder(Kind.ARM_STATE, arm=k, bounds=bounds), SequenceWindow(period=period))
+                        for k in range(len(self.arms))]
         prepare_wire_codecs()  # before the cell can see this process: the first cycle must not wait for a compiler
         # per arm: the states of ticks newer than the last cycle, tick -> (sim time, wire body), and the body
         # each arm was last cycled with (a lost arm's stands in for it); the cycle reads the bodies as they came
@@ -134,19 +133,11 @@ class ServiceProcess:
     def on_state(self, arm: int, payload: bytes, sent_ns: int | None) -> None:
         """Keep arm `arm`'s state (from its key) of a tick newer than the last cycle, if it is valid, of that arm
         and within its stream's window: refused and counted otherwise."""
-        decoder = self.decoders[arm]
-        msg = decoder.decode(payload)
+        msg = self.streams[arm].read(payload, past=self.last_tick)  # a tick cycled on already is old
         if msg is None:
-            return
-        reason = self.windows[arm].refusal(msg.sequence)
-        if reason is None and msg.sequence <= self.last_tick:
-            reason = OLD  # a tick cycled on already
-        if reason is not None:
-            decoder.overrule(reason)
             return
         if sent_ns is not None:
             self.latency_us.append((time.monotonic_ns() - sent_ns) * 1e-3)
-        self.windows[arm].take(msg.sequence)
         self.state_at[arm] = time.monotonic()
         pending = self.pending[arm]
         pending[msg.sequence] = (msg.sim_time, msg.body)
@@ -156,7 +147,7 @@ class ServiceProcess:
 
     def refused(self) -> dict[str, int]:
         """The states refused, by reason, over every arm's stream."""
-        return dict(sum((d.refused for d in self.decoders), Counter()))
+        return refusals(s.decoder for s in self.streams)
 
     def ready(self) -> bool:
         """Every live arm has a state of one tick newer than the last cycle (in real time the newest such tick

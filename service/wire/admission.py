@@ -70,3 +70,29 @@ class SequenceWindow:
         self.newest = sequence
         if self.period is not None:
             self._taken_at = self._clock()
+
+
+class Stream:
+    """One stream as its receiver takes it: decoded by `decoder` (a protocol.Decoder: its checks, its counts),
+    then its sequence number within `window`; a message refused by either is counted in `decoder.refused`."""
+
+    __slots__ = ("decoder", "window")
+
+    def __init__(self, decoder, window: SequenceWindow | None = None):
+        self.decoder = decoder
+        self.window = window if window is not None else SequenceWindow()
+
+    def read(self, payload: bytes, own_tick: int | None = None, behind: int = BEHIND_TICKS, past: int = -1):
+        """The message, taken, or None when refused. own_tick, behind: as SequenceWindow.span; past: a sequence
+        number the receiver has gone past already (refused as OLD up to it)."""
+        msg = self.decoder.decode(payload)
+        if msg is None:
+            return None
+        reason = self.window.refusal(msg.sequence, own_tick, behind)
+        if reason is None and msg.sequence <= past:
+            reason = OLD
+        if reason is not None:
+            self.decoder.overrule(reason)
+            return None
+        self.window.take(msg.sequence)
+        return msg

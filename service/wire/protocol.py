@@ -223,6 +223,20 @@ def _all_finite(values: np.ndarray) -> bool:
     return 0 not in np.isfinite(values).tobytes()
 
 
+def arm_body(data: bytes) -> np.ndarray:
+    """The floats of an arm kind's message after its header and arm index (a view; unchecked: for a message
+    this process made or a Decoder took)."""
+    return np.frombuffer(data, _F8, -1, _BODY_AT)
+
+
+def refusals(decoders) -> dict[str, int]:
+    """The refusals of several decoders (one per stream of a receiver), summed by reason."""
+    total: Counter = Counter()
+    for decoder in decoders:
+        total.update(decoder.refused)
+    return dict(total)
+
+
 class Decoder:
     """Decodes the kinds it expects; refuses anything else and counts why (`refused`)."""
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import signal
 import time
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -43,6 +44,18 @@ def true_squeeze_and_slip(folder, arm: int) -> tuple[np.ndarray, np.ndarray, np.
     return truth["tick"], np.array(squeeze), np.array(in_claw)
 
 
+@contextmanager
+def kill_in_the_move(cell: DistributedCell, role: str):
+    """Start `cell`, SIGKILL its `role` process a second into the move, and give the launcher's session."""
+    cell.start()
+    with cell.session() as session:
+        wait_until(lambda: (s := status_of(session, cell, "service")) and s["phase"] == "move"
+                   and s["task_time_s"] > 1.0, 120.0, "the move")
+        cell.children[role].process.send_signal(signal.SIGKILL)
+        cell.children[role].process.wait(timeout=10)
+        yield session
+
+
 @pytest.fixture(scope="module")
 def killed_robot(tmp_path_factory) -> dict:
     """A pipelined cell whose UP6 controller is killed (SIGKILL) in the middle of the move, then left to hold
@@ -50,12 +63,7 @@ def killed_robot(tmp_path_factory) -> dict:
     folder = tmp_path_factory.mktemp("killed_robot")
     cell = DistributedCell(LAPS, folder, cell="kill", clock=Clock.PIPELINED)
     try:
-        cell.start()
-        with cell.session() as session:
-            wait_until(lambda: (s := status_of(session, cell, "service")) and s["phase"] == "move"
-                       and s["task_time_s"] > 1.0, 120.0, "the move")
-            cell.children["robot/up6"].process.send_signal(signal.SIGKILL)
-            cell.children["robot/up6"].process.wait(timeout=10)
+        with kill_in_the_move(cell, "robot/up6") as session:
             wait_until(lambda: (s := status_of(session, cell, "plant")) and s["braked"] and s, 30.0, "the brake")
             time.sleep(1.0)  # the cell held for a while
     finally:
@@ -98,11 +106,7 @@ def killed_service(tmp_path_factory) -> dict:
     cell = DistributedCell(LAPS, folder, cell="nosrv", clock=Clock.PIPELINED,
                            extra={"robot/sv3x": hold, "robot/up6": hold})
     try:
-        cell.start()
-        with cell.session() as session:
-            wait_until(lambda: (s := status_of(session, cell, "service")) and s["phase"] == "move"
-                       and s["task_time_s"] > 1.0, 120.0, "the move")
-            cell.children["service"].process.send_signal(signal.SIGKILL)
+        with kill_in_the_move(cell, "service") as session:
             robots = [wait_until(lambda a=a: (s := status_of(session, cell, f"robot/{a}")) and s["safe_hold"] and s,
                                  30.0, f"the {a}'s hold") for a in ("sv3x", "up6")]
             time.sleep(1.0)

@@ -57,8 +57,8 @@ class Loop:
             assert self.status.read(payload) is None
 
     def refused(self) -> int:
-        counts = [self.plant.decoders, [r.sensors for r in self.robots], [r.setpoints for r in self.robots],
-                  self.service.decoders, [self.status.decoder]]
+        counts = [[s.decoder for s in self.plant.streams], [r.sensors for r in self.robots],
+                  [r.setpoints for r in self.robots], [s.decoder for s in self.service.streams], [self.status.decoder]]
         return sum(sum(d.refused.values()) for group in counts for d in group)
 
     def run(self, hostile: HostileSet | None = None, per_stage: int = 0) -> tuple[list, list, Counter]:
