@@ -192,9 +192,8 @@ class ServiceProcess:
             if self.final_setpoints is None and self.last_setpoints is not None:
                 self.final_setpoints = [np.array(body) for body in self.last_setpoints]
             for k in live if self.final_setpoints is not None else ():
-                publishers[k].put(encode_body(Kind.ARM_SETPOINT, tick, t, k, self.final_setpoints[k]),
-                                  attachment=send_stamp(tick))
-            return
+                publishers[k].put(encode_body(Kind.ARM_SETPOINT, tick, t, k, self.final_setpoints[k]))
+            return  # unstamped: the setpoint latency counts the task's cycles only, not the hold's repeats
         self.meter.tick()
         setpoints, record = service.cycle_bodies(bodies, ticks)
         for k in live:
