@@ -29,8 +29,9 @@ from pathlib import Path
 import numpy as np
 
 from clients.builders import plant_config_for
-from clients.runs.distributed import DistributedCell, follow, free_ports, merge_records
+from clients.runs.distributed import DistributedCell, follow, free_ports
 from clients.runs.in_process import InProcessCell
+from clients.runs.records import merge_records
 from clients.runs.report import summarize
 from models.box import BoxSpec
 from models.errors import TandemError

@@ -17,6 +17,11 @@ SAFE_STOP_EXIT = 3
 """Exit status of a run whose task ended in a safe stop (the run folder is written all the same)."""
 
 
+CELL_FAILED_EXIT = 4
+"""Exit status of a distributed run one of whose processes died or did not stop cleanly (the run folder holds
+what the processes recorded)."""
+
+
 def exit_if_stopped(summary: dict) -> None:
     """A run's last word: exit SAFE_STOP_EXIT, with the reason on stderr, when its task ended in a safe stop."""
     reason = summary.get("stop_reason")

@@ -18,7 +18,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from clients.cli.common import exit_if_stopped, fail, task_config
+from clients.cli.common import CELL_FAILED_EXIT, exit_if_stopped, fail, task_config
 from clients.cli.network import register as register_network
 from clients.cli.network import rt_priority_option
 from service.cooperation.clock import Clock
@@ -492,19 +492,26 @@ def _run_distributed(task: str, as_json: bool, out: str, noise: bool, mismatch: 
         fail(f"interrupted: the cell was stopped in order (service, robot controllers, plant); logs in {folder}")
     run_dir, summary = write_run(result, out, folder)
     summary["distributed"] = {"clock": clock, "wall_s": processes["wall_s"], "plant": processes["plant"],
-                              "service_loop": processes["service_loop"], "exit_codes": processes["exit_codes"]}
+                              "service_loop": processes["service_loop"], "exit_codes": processes["exit_codes"],
+                              "failure": processes["failure"], "missing": processes["missing"]}
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     if as_json:
         print(json.dumps(summary))
     else:
         print_summary(summary)
         p = processes["plant"]
-        console.print(f"distributed ({clock}): {processes['wall_s']:.1f} s of wall time, "
-                      f"{processes['service_loop']['cycles_per_s']:.0f} cycles/s over the task "
-                      f"({p['loop']['cycles_per_s']:.0f} at the plant, to its stop); misses {p['misses']}, "
-                      f"late {p['late']}")
-    for warning in distributed_warnings(processes["plant"], clock, summary["cycles"]):
+        if p and processes["service_loop"]:
+            console.print(f"distributed ({clock}): {processes['wall_s']:.1f} s of wall time, "
+                          f"{processes['service_loop']['cycles_per_s']:.0f} cycles/s over the task "
+                          f"({p['loop']['cycles_per_s']:.0f} at the plant, to its stop); misses {p['misses']}, "
+                          f"late {p['late']}")
+    for warning in distributed_warnings(processes["plant"], clock, summary["cycles"]) if processes["plant"] else ():
         print(f"tandem: warning: {warning}", file=sys.stderr)
+    for line in processes["missing"]:
+        print(f"tandem: missing from the record: {line}", file=sys.stderr)
+    if processes["failure"]:
+        print(f"tandem: the cell failed: {processes['failure']} (what survived is in {run_dir})", file=sys.stderr)
+        raise typer.Exit(code=CELL_FAILED_EXIT)
     exit_if_stopped(summary)
 
 

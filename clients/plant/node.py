@@ -12,7 +12,6 @@ by then is counted late (while its controller is alive).
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from dataclasses import dataclass, field
@@ -43,7 +42,8 @@ from service.network.transport import (
     stop_on_signals,
     wait_for_subscribers,
 )
-from service.recording.run_log import RunLog
+from service.recording.row_file import RowFile
+from service.recording.snapshot import JsonSnapshot
 from service.wire.admission import BEHIND_TICKS, Stream
 from service.wire.bounds import WireBounds
 from service.wire.protocol import Decoder, Kind, encode_body, key, message_floats, query_key, refusals
@@ -93,8 +93,14 @@ class PlantProcess:
         self.overruns = 0  # realtime: ticks the plant itself started late
         self.latency_us = recent_samples()  # torque message latency (send to receive)
         self.cycle_us = recent_samples()  # realtime: wall time from publishing tick k to its last torques [us]
-        self.records: list[tuple[int, np.ndarray, np.ndarray]] = []  # (tick, truth_state_row, torques applied)
         self.frame = self.plant.reset()
+        self.record_file: RowFile | None = None  # a row a tick: the true state when its frame went out, the torques
+        self.snapshot: JsonSnapshot | None = None  # plant.json, rewritten every second
+        if config.record is not None:
+            config.record.mkdir(parents=True, exist_ok=True)
+            columns = [("tick", ()), ("truth_state", (len(self.plant.truth_state_row()),)), ("torques", (n, dof))]
+            self.record_file = RowFile(config.record / "plant.mcap", columns, name="plant")
+            self.snapshot = JsonSnapshot(config.record / "plant.json")
         self.meter = LoopMeter()
         self._frame_bodies = np.zeros((len(self.arms), message_floats(Kind.SENSOR_FRAME)))
         self._truth = self.plant.truth_state_row()  # the true state when the current frame went out (record)
@@ -150,8 +156,10 @@ class PlantProcess:
                 brakes.engage(k, f"no torques for {BRAKE_AFTER_TICKS} ticks")
         for k in brakes.engaged:
             self.torques[k] = brakes.torques(k)
-        if self.config.record is not None:  # the state taken when this tick's frame went out, and its torques
-            self.records.append((self.frame.tick, self._truth, self.torques.copy()))  # rows made at exit
+        if self.record_file is not None:  # the state taken when this tick's frame went out, and its torques
+            self.record_file.append(self.frame.tick, self._truth, self.torques)
+            if self.snapshot.due():
+                self.snapshot.write(self.status())
         self.meter.tick()
         self.frame = self.plant.step(self.torques)
 
@@ -169,18 +177,11 @@ class PlantProcess:
             "loop_latency_us": latency_stats(self.cycle_us),
         }
 
-    def write_record(self) -> None:
-        folder = self.config.record
-        if folder is None:
-            return
-        folder.mkdir(parents=True, exist_ok=True)
-        log = RunLog()
-        for tick, truth, torques in self.records:
-            log.add(tick=tick, truth=self.plant.truth_row(torques, truth))
-        columns = self.plant.expand_truth(log.arrays())
-        np.savez(folder / "plant.npz", **columns, latency_us=np.array(self.latency_us),
-                 cycle_us=np.array(self.cycle_us))
-        (folder / "plant.json").write_text(json.dumps(self.status()))
+    def close_record(self) -> None:
+        """The last rows, the file's footer and the final plant.json."""
+        if self.record_file is not None:
+            self.record_file.close()
+            self.snapshot.write(self.status(), final=True)
 
 
 def main(config: PlantNodeConfig) -> int:
@@ -222,7 +223,7 @@ def main(config: PlantNodeConfig) -> int:
             inbox.check()
         finally:
             inbox.close()
-            proc.write_record()
+            proc.close_record()
             token.undeclare()
             presence.undeclare()
             for entity in (*subscribers, status_query, who, *sensor_pubs):

@@ -256,21 +256,8 @@ class Plant:
         return (d.xpos[box], d.xmat[box], d.qvel[dof : dof + 6], q, *wrenches)
 
     def truth_columns(self, rows: np.ndarray) -> dict[str, np.ndarray]:
-        """Rows of `truth_row` (ticks x width) as the log's columns: true_position [m], true_rotation (3x3),
-        true_twist [m/s; rad/s] (world), true_q [rad], wrench_sensor_true [N; N m], env_true [N], torques [N m]."""
-        n, dof = self.n_arms, self.dof
-        rows = np.asarray(rows, dtype=float).reshape(-1, 18 + n * dof + n * 6 + 1 + n * dof)
-        rotation = rows[:, 3:12].reshape(-1, 3, 3)
-        at = 18 + n * dof
-        return {
-            "true_position": rows[:, :3], "true_rotation": rotation,
-            # the free joint's angular velocity is in the box's axes
-            "true_twist": np.concatenate([rows[:, 12:15], np.einsum("kij,kj->ki", rotation, rows[:, 15:18])], axis=1),
-            "true_q": rows[:, 18:at].reshape(-1, n, dof),
-            "wrench_sensor_true": -rows[:, at : at + 6 * n].reshape(-1, n, 6),
-            "env_true": rows[:, at + 6 * n],
-            "torques": rows[:, at + 6 * n + 1 :].reshape(-1, n, dof),
-        }
+        """`truth_columns` of this plant's rows."""
+        return truth_columns(rows, self.n_arms, self.dof)
 
     def expand_truth(self, columns: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """A run log's arrays with its "truth" rows (`truth_row`, one a tick) replaced by their columns."""
@@ -293,3 +280,21 @@ class Plant:
             wrench_sensor=self._sensor_wrench(),
             wall_force=self._wall_force,
         )
+
+
+def truth_columns(rows: np.ndarray, n: int, dof: int) -> dict[str, np.ndarray]:
+    """Rows of `truth_row` (ticks x width) as the log's columns: true_position [m], true_rotation (3x3),
+    true_twist [m/s; rad/s] (world), true_q [rad], wrench_sensor_true [N; N m], env_true [N], torques [N m];
+    for n arms of dof joints."""
+    rows = np.asarray(rows, dtype=float).reshape(-1, 18 + n * dof + n * 6 + 1 + n * dof)
+    rotation = rows[:, 3:12].reshape(-1, 3, 3)
+    at = 18 + n * dof
+    return {
+        "true_position": rows[:, :3], "true_rotation": rotation,
+        # the free joint's angular velocity is in the box's axes
+        "true_twist": np.concatenate([rows[:, 12:15], np.einsum("kij,kj->ki", rotation, rows[:, 15:18])], axis=1),
+        "true_q": rows[:, 18:at].reshape(-1, n, dof),
+        "wrench_sensor_true": -rows[:, at : at + 6 * n].reshape(-1, n, 6),
+        "env_true": rows[:, at + 6 * n],
+        "torques": rows[:, at + 6 * n + 1 :].reshape(-1, n, dof),
+    }

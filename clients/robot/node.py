@@ -18,7 +18,6 @@ for the service to send torques.
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from dataclasses import dataclass, field
@@ -50,6 +49,7 @@ from service.network.transport import (
     stop_on_signals,
     subscribed,
 )
+from service.recording.snapshot import JsonSnapshot
 from service.wire.admission import SequenceWindow, Stream
 from service.wire.bounds import WireBounds
 from service.wire.messages import ARM_STATE_WIRE, SETPOINT_WIRE_WRENCH, ArmSetpoint, prepare_wire_codecs
@@ -154,6 +154,7 @@ class RobotProcess:
         self.sensor_latency_us = recent_samples()  # plant -> this controller [us]
         self.setpoint_latency_us = recent_samples()  # service -> this controller [us]
         self.meter = LoopMeter()
+        self.snapshot: JsonSnapshot | None = None  # robot-ARM.json, once there is a record folder
         self.peers = None  # the cell's Presence, once the process is on the network: status names who is gone
 
     def setpoint_form(self, body: np.ndarray) -> np.ndarray | bytes:
@@ -311,11 +312,14 @@ class RobotProcess:
             "setpoint_latency_us": latency_stats(self.setpoint_latency_us),
         }
 
-    def write_record(self) -> None:
+    def keep_record(self, final: bool = False) -> None:
+        """robot-ARM.json: the status, rewritten once a second and at exit (final)."""
         if self.config.record is None:
             return
-        self.config.record.mkdir(parents=True, exist_ok=True)
-        (self.config.record / f"robot-{self.config.arm}.json").write_text(json.dumps(self.status()))
+        if self.snapshot is None:
+            self.snapshot = JsonSnapshot(self.config.record / f"robot-{self.config.arm}.json")
+        if final or self.snapshot.due():
+            self.snapshot.write(self.status(), final=final)
 
 
 def main(config: RobotNodeConfig) -> int:
@@ -374,8 +378,9 @@ def main(config: RobotNodeConfig) -> int:
                         timeout = min(timeout, max(0.0, exit_at - time.monotonic()))
                     if token is None:
                         timeout = min(timeout, 0.01)  # a look at the subscribers again soon
-                item = inbox.get(timeout=timeout)
+                item = inbox.get(timeout=min(timeout, 1.0))
                 with inbox.lock:
+                    proc.keep_record()
                     if proc.hold_due():
                         torques = proc.start_hold(f"no setpoint for {config.hold_after:g} s after tick {proc.tick}")
                         if torques is not None:
@@ -392,7 +397,7 @@ def main(config: RobotNodeConfig) -> int:
             inbox.close()
             if token is not None:
                 token.undeclare()  # first: a real-time plant counts a live, silent arm late
-            proc.write_record()
+            proc.keep_record(final=True)
             proc.peers.undeclare()
             for entity in (*subscribers, status_query, who, state_pub, torque_pub):
                 entity.undeclare()

@@ -21,9 +21,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
-from clients.runs.result import RunResult, derive_truth
+from clients.runs.records import RecordsError, merge_records
+from clients.runs.result import RunResult
 from models.cell import Cell, CellConfig
 from models.errors import TandemError
 from service.cooperation.clock import Clock
@@ -226,50 +225,36 @@ def follow(cell: DistributedCell, session, timeout: float,
         sub.undeclare()
 
 
-def merge_records(folder: Path, task: TaskConfig) -> RunResult:
-    """The run log from the processes' records: service rows joined with the plant's rows of the same tick."""
-    service = dict(np.load(folder / "service.npz"))
-    plant = dict(np.load(folder / "plant.npz"))
-    info = json.loads((folder / "service.json").read_text())
-    index = {int(t): i for i, t in enumerate(plant["tick"])}
-    missing = [int(t) for t in service["tick"] if int(t) not in index]
-    if missing:
-        raise LaunchError(f"the plant recorded no step for {len(missing)} ticks the service cycled "
-                          f"(first {missing[0]})")
-    rows = np.array([index[int(t)] for t in service["tick"]], dtype=int)
-    log = {k: v for k, v in service.items() if k != "tick"}
-    for name, values in plant.items():
-        if name not in ("tick", "latency_us", "cycle_us"):
-            log[name] = values[rows]
-    cell = Cell(CellConfig(grasp=task.grasp, wall=task.wall))
-    saturated = []
-    for arm in (s.name for s in cell.specs):
-        robot = json.loads((folder / f"robot-{arm}.json").read_text())
-        saturated.append(int(robot["torque_saturated_cycles"]))
-    return RunResult(task=task, log=derive_truth(log, cell), cycles=int(info["cycles"]),
-                     qp_solves=info["qp_solves"], qp_failures=info["qp_failures"],
-                     qp_fallbacks=info["qp_fallbacks"], qp_fast=info["qp_fast"], stop_reason=info["stop_reason"],
-                     saturated_cycles=saturated)
-
-
 def run_distributed(task: TaskConfig, folder: Path, clock: Clock = Clock.LOCKSTEP, noise: bool = True,
                     mismatch: bool = True, seed: int = 0, timeout: float = 1800.0,
                     progress: Callable[[float, str], None] | None = None,
                     rt_priority: int | None = None) -> tuple[RunResult, dict]:
-    """Run `task` on four processes; the merged result and the processes' own reports (exit codes, counters)."""
+    """Run `task` on four processes; the merged result and the processes' own reports (exit codes, counters).
+    A process that dies, or a task not done within `timeout`, stops the cell: what the processes recorded is
+    merged all the same, and report["failure"] says what went wrong (None: nothing), report["missing"] what the
+    records lack."""
     cell = DistributedCell(task, folder, clock=clock, noise=noise, mismatch=mismatch, seed=seed,
                            rt_priority=rt_priority)
     started = time.monotonic()
+    failure = None
     with cell:
         with cell.session() as session:
-            follow(cell, session, timeout, progress)
+            try:
+                follow(cell, session, timeout, progress)
+            except LaunchError as err:  # a process died or the task hung: the cell is stopped, its records kept
+                failure = str(err)
         wall = time.monotonic() - started
         codes = cell.stop()
     bad = {r: c for r, c in codes.items() if c != 0}
-    if bad:
-        raise LaunchError(f"processes did not stop cleanly: {bad}; see the logs in {folder}")
-    plant = json.loads((folder / "plant.json").read_text())
-    service_loop = json.loads((folder / "service.json").read_text())["loop"]  # the task's cycles, first to last
-    report = {"wall_s": wall, "exit_codes": codes, "plant": plant, "service_loop": service_loop}
+    if bad and failure is None:
+        failure = f"processes did not stop cleanly: {bad}; see the logs in {folder}"
     ran = task_for_clock(task, clock)[0]  # the gain the service lowered to
-    return merge_records(folder, ran), report
+    try:
+        result = merge_records(folder, ran)
+    except RecordsError as err:
+        raise LaunchError(f"{failure or 'the run failed'}; and {err}") from err
+    plant = json.loads((folder / "plant.json").read_text()) if (folder / "plant.json").exists() else {}
+    service = json.loads((folder / "service.json").read_text()) if (folder / "service.json").exists() else {}
+    report = {"wall_s": wall, "exit_codes": codes, "plant": plant, "service_loop": service.get("loop", {}),
+              "failure": failure, "missing": result.missing}
+    return result, report

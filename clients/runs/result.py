@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -53,3 +53,4 @@ class RunResult:
     qp_fast: int
     stop_reason: str | None
     saturated_cycles: list[int]
+    missing: list[str] = field(default_factory=list)  # a distributed run's: what its records lack, one line each

@@ -23,7 +23,7 @@ from models.so3 import inverse_transform
 from service.cooperation.states import Phase, TaskState
 from service.cooperation.supervisor import Supervisor, TaskClock
 from service.cooperation.task import TaskConfig, task_from_dict
-from service.coordination.cycle_graph import LOGGED_SLICES, CycleGraph, scalar_inputs
+from service.coordination.cycle_graph import LOGGED_SLICES, CycleGraph, logged_layout, scalar_inputs
 from service.coordination.distributor import FrictionSpec, LoadDistributor
 from service.coordination.force_estimation import make_estimator
 from service.coordination.hic import HybridImpedanceController
@@ -107,6 +107,34 @@ class CycleRecord(NamedTuple):
             "env_estimate": self.env_estimate, "wrench_command": self.wrench_command,
             "qp_status": self.qp_status, "qp_iterations": self.qp_iterations, "qp_time_us": self.qp_time_us,
             "fallback": self.fallback,
+        }
+
+    TEXT = ("phase", "priority", "qp_status")
+    """The fields that are strs."""
+
+    @staticmethod
+    def row_columns(n: int) -> list[tuple[str, tuple[int, ...]]]:
+        """The record's fields as a record file's columns, (name, shape) in field order, for n arms."""
+        logged = (logged_layout(n).size,)
+        shapes = {"object_pose": (4, 4), "wrench_command": (6,), "grasp_command": (n, 6), "logged": logged}
+        return [(name, shapes.get(name, ())) for name in CycleRecord._fields]
+
+    @staticmethod
+    def log_from_rows(rows: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """`columns()` of many cycles at once, from a record file's columns (first axis: cycle)."""
+        pose, logged = rows["object_pose"], rows["logged"]
+        part = {name: logged[:, where] for name, where in LOGGED_SLICES.items()}
+        return {
+            "phase": rows["phase"], "priority": rows["priority"], "ref_position": part["ref_position"],
+            "ref_rotation": part["ref_rotation"].reshape(-1, 3, 3), "measured_position": pose[:, :3, 3],
+            "measured_rotation": pose[:, :3, :3], "measured_twist": part["object_twist"],
+            "measured_object_wrench": part["object_wrench"], "grasp_command": rows["grasp_command"],
+            "grasp_measured": part["grasp_measured"].reshape(len(logged), -1, 6),
+            "squeeze_desired": rows["squeeze_desired"], "squeeze_measured": rows["squeeze_measured"],
+            "env_command": part["env_command"], "env_estimate": part["env_estimate"],
+            "wrench_command": rows["wrench_command"], "qp_status": rows["qp_status"],
+            "qp_iterations": rows["qp_iterations"].astype(int), "qp_time_us": rows["qp_time_us"],
+            "fallback": rows["fallback"].astype(bool),
         }
 
 

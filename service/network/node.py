@@ -43,7 +43,8 @@ from service.network.transport import (
     send_stamp,
     stop_on_signals,
 )
-from service.recording.run_log import RunLog
+from service.recording.row_file import RowFile
+from service.recording.snapshot import JsonSnapshot
 from service.wire.admission import SequenceWindow, Stream
 from service.wire.bounds import WireBounds
 from service.wire.messages import ArmState, prepare_wire_codecs
@@ -120,7 +121,13 @@ class ServiceProcess:
         self.last_tick = -1
         self.cycles = 0
         self.meter = LoopMeter()
-        self.records: list[tuple] = []  # (tick, sim time, the CycleRecord's fields) a cycle: the columns at exit
+        self.record_file: RowFile | None = None  # the cycles' rows, written as they go
+        self.snapshot: JsonSnapshot | None = None  # service.json, rewritten every second
+        if config.record is not None:
+            config.record.mkdir(parents=True, exist_ok=True)
+            columns = [("tick", ()), ("t", ()), *CycleRecord.row_columns(len(self.arms))]
+            self.record_file = RowFile(config.record / "service.mcap", columns, text=CycleRecord.TEXT, name="service")
+            self.snapshot = JsonSnapshot(config.record / "service.json")
         self.events: list[str] = [] if note is None else [note]
         self.latency_us = recent_samples()  # robot -> service [us]
         self.status_sequence = 0
@@ -202,8 +209,8 @@ class ServiceProcess:
         self.cycles += 1
         self.last_record = record
         self.last_setpoints = setpoints
-        if self.config.record is not None:  # kept whole: the columns are made once, at exit, not in the loop
-            self.records.append((tick, t, *record))  # a plain tuple: untracked by the garbage collector
+        if self.record_file is not None:
+            self.record_file.append(tick, t, *record)
 
     def status(self) -> dict:
         """What `tandem status` shows: task state, phase, errors, counters, rates."""
@@ -322,23 +329,26 @@ class ServiceProcess:
                   if k not in self.lost]
         return max(newest) - min(newest) if newest else 0
 
-    def write_record(self) -> None:
-        folder = self.config.record
-        if folder is None:
-            return
-        folder.mkdir(parents=True, exist_ok=True)
-        log = RunLog()
-        for tick, t, *fields in self.records:
-            log.add(tick=tick, t=t, **CycleRecord._make(fields).columns())
-        columns = log.arrays()
-        np.savez(folder / "service.npz", **columns)
+    def report(self) -> dict:
+        """service.json: the status, the task's counters, its events and the refusals."""
         c = self.service.distributor.counters
         sup = self.service.supervisor
-        (folder / "service.json").write_text(json.dumps({
-            **self.status(), "cycles": self.cycles, "qp_solves": c.solves, "qp_failures": c.failures,
-            "qp_fallbacks": c.fallbacks, "qp_fast": c.fast, "stop_reason": sup.stop_reason if sup else None,
-            "events": self.events, "refused": self.refused(),
-        }))
+        return {**self.status(), "cycles": self.cycles, "qp_solves": c.solves, "qp_failures": c.failures,
+                "qp_fallbacks": c.fallbacks, "qp_fast": c.fast, "stop_reason": sup.stop_reason if sup else None,
+                "events": self.events, "refused": self.refused()}
+
+    def keep_record(self) -> None:
+        """The loop's share of the record: rows waiting written once old, service.json rewritten once a second."""
+        if self.record_file is not None:
+            self.record_file.flush_if_due()
+            if self.snapshot.due():
+                self.snapshot.write(self.report())
+
+    def close_record(self) -> None:
+        """The last rows, the file's footer and the final service.json."""
+        if self.record_file is not None:
+            self.record_file.close()
+            self.snapshot.write(self.report(), final=True)
 
 
 def check_owner(session, cell: str, endpoints: Endpoints, timeout: float) -> None:
@@ -433,11 +443,12 @@ def main(config: ServeConfig) -> int:
                         publish_status()
                         proc._last_phase = phase
                 proc.watch(time.monotonic())
+                proc.keep_record()
                 if time.monotonic() >= next_status:  # also when nothing cycles: a status lost is sent again
                     publish_status()
         finally:
             proc.service.safe_stop("service stopped")
-            proc.write_record()
+            proc.close_record()
             token.undeclare()
             presence.undeclare()
             for entity in (*subscribers, *queryables, who, *setpoint_pubs, status_pub):

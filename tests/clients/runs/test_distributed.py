@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 
 from clients.builders import plant_config_for
-from clients.runs.distributed import DistributedCell, merge_records, run_distributed
+from clients.runs.distributed import DistributedCell, run_distributed
 from clients.runs.in_process import InProcessCell
+from clients.runs.records import merge_records
 from clients.runs.report import summarize
 from service.cooperation.clock import SETPOINT_LAG, Clock
 from service.cooperation.task import Phases, RectanglePath, TaskConfig, builtin_task, task_for_clock

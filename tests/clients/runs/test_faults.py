@@ -5,6 +5,7 @@ on."""
 from __future__ import annotations
 
 import json
+import os
 import signal
 import time
 from contextlib import contextmanager
@@ -14,9 +15,11 @@ import pytest
 
 from clients.robot.arm_model import cell_arm_models
 from clients.runs.distributed import DistributedCell
+from clients.runs.records import merge_records, plant_truth
 from models.cell import Cell, CellConfig
 from models.grasp import internal_map, squeeze_directions
 from service.cooperation.clock import Clock
+from service.recording.row_file import read_rows
 from tests.clients.runs.test_distributed import SHORT, status_of, wait_until
 
 pytestmark = pytest.mark.multiprocess
@@ -28,8 +31,9 @@ LAPS = SHORT.model_copy(update={"name": "laps", "path": SHORT.path.model_copy(up
 def true_squeeze_and_slip(folder, arm: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """From the plant's record: its ticks, the true squeeze along the grasp line [N] and the box's centre in arm
     `arm`'s grasp frame [m] (its change is the box's slip in that claw)."""
-    truth = dict(np.load(folder / "plant.npz"))
-    models = cell_arm_models(Cell(CellConfig()))
+    cell = Cell(CellConfig())
+    models = cell_arm_models(cell)
+    truth = plant_truth(read_rows(folder / "plant.mcap"), len(models), cell.specs[0].dof)
     e_hash = internal_map(len(models))
     squeeze, in_claw = [], []
     for q, sensor, box in zip(truth["true_q"], truth["wrench_sensor_true"], truth["true_position"]):
@@ -73,7 +77,7 @@ def killed_robot(tmp_path_factory) -> dict:
     ticks, squeeze, in_claw = true_squeeze_and_slip(folder, arm=1)
     after = ticks >= killed_at
     return {"plant": plant, "service": json.loads((folder / "service.json").read_text()), "killed_at": killed_at,
-            "squeeze": squeeze[after], "in_claw": in_claw[after]}
+            "squeeze": squeeze[after], "in_claw": in_claw[after], "folder": folder}
 
 
 def test_a_killed_robot_controllers_arm_is_held_at_once_and_the_box_kept(killed_robot):
@@ -88,6 +92,18 @@ def test_a_killed_robot_controllers_arm_is_held_at_once_and_the_box_kept(killed_
     slip = np.linalg.norm(in_claw - in_claw[0], axis=1).max()
     assert slip <= 1e-3, f"the box slipped {slip * 1e3:.2f} mm in the held UP6's claw"
     assert "lost the up6" in killed_robot["service"]["stop_reason"]
+
+
+def test_a_killed_robot_controllers_report_is_at_most_a_second_old_and_the_run_merges(killed_robot):
+    folder, plant = killed_robot["folder"], killed_robot["plant"]
+    robot = json.loads((folder / "robot-up6.json").read_text())
+    assert robot["final"] is False  # the snapshot it wrote while running
+    ticks_a_second = plant["loop"]["cycles_per_s"]
+    assert 0 <= killed_robot["killed_at"] - robot["tick"] <= 1.5 * ticks_a_second, (robot["tick"], ticks_a_second)
+    result = merge_records(folder, LAPS)
+    assert any(line.startswith("robot/up6: its report is the last one") for line in result.missing), result.missing
+    assert not any(line.startswith(("service", "plant", "robot/sv3x")) for line in result.missing), result.missing
+    assert len(result.log["t"]) == result.cycles  # every cycle of the service, with the plant's truth
 
 
 @pytest.mark.xfail(strict=True, reason="open (issue 19): with one arm held by its drives and the other by the "
@@ -115,7 +131,8 @@ def killed_service(tmp_path_factory) -> dict:
     held_at = min(r["hold_tick"] for r in robots)
     ticks, squeeze, in_claw = true_squeeze_and_slip(folder, arm=1)
     after = ticks >= held_at
-    return {"robots": robots, "held_at": held_at, "squeeze": squeeze[after], "in_claw": in_claw[after]}
+    return {"robots": robots, "held_at": held_at, "squeeze": squeeze[after], "in_claw": in_claw[after],
+            "folder": folder}
 
 
 def test_a_killed_service_leaves_the_box_held_by_the_robots(killed_service):
@@ -127,8 +144,44 @@ def test_a_killed_service_leaves_the_box_held_by_the_robots(killed_service):
     assert slip <= 1e-3, f"the box slipped {slip * 1e3:.2f} mm in the UP6's claw"
 
 
+def test_a_killed_services_rows_reach_its_last_second_and_the_run_merges(killed_service):
+    folder = killed_service["folder"]
+    rows = read_rows(folder / "service.mcap")
+    assert not rows.complete and rows.rows > 0
+    plant = json.loads((folder / "plant.json").read_text())
+    ticks_a_second = plant["loop"]["cycles_per_s"]
+    last_setpoint = killed_service["held_at"] - 0.3 * ticks_a_second  # the robots held 0.3 s after it
+    assert last_setpoint - rows.columns["tick"][-1] <= 1.5 * ticks_a_second, (rows.columns["tick"][-1], last_setpoint)
+    result = merge_records(folder, LAPS)
+    assert any(line.startswith("service: its rows end at tick") for line in result.missing), result.missing
+    assert len(result.log["t"]) == rows.rows
+
+
 @pytest.mark.xfail(strict=True, reason="open (issue 19): both arms stopping from the move into their own holds "
                    "swing the true squeeze out of the 20 % band before it settles near its target")
 def test_the_squeeze_stays_within_20_percent_after_the_service_is_killed(killed_service):
     squeeze, target = killed_service["squeeze"], LAPS.internal_force
     assert np.abs(squeeze - target).max() <= 0.2 * target, (squeeze.min(), squeeze.max(), squeeze[-1])
+
+
+def test_a_run_whose_process_dies_says_so_and_keeps_what_survived(tmp_path):
+    """run_distributed with the UP6's controller killed in the move: the run is merged from what the processes
+    recorded, the failure named, and the dead controller's report marked as not final."""
+    from clients.runs.distributed import run_distributed
+
+    killed = []
+
+    def kill_the_up6(sim_time: float, phase: str) -> None:
+        report = tmp_path / "robot-up6.json"
+        if not killed and phase == "move" and sim_time > 1.0 and report.exists():
+            pid = json.loads(report.read_text())["pid"]
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+
+    result, report = run_distributed(SHORT, tmp_path, clock=Clock.PIPELINED, progress=kill_the_up6)
+    assert killed
+    assert "robot/up6" in report["failure"], report["failure"]
+    assert report["exit_codes"]["robot/up6"] == -signal.SIGKILL
+    assert any(line.startswith("robot/up6: its report is the last one") for line in report["missing"])
+    assert "lost the up6" in result.stop_reason
+    assert 1000 < len(result.log["t"]) == result.cycles

@@ -13,8 +13,9 @@ import zenoh
 
 from clients.builders import plant_config_for
 from clients.checks.hostile import HostileSet
-from clients.runs.distributed import DistributedCell, StatusReader, follow, merge_records
+from clients.runs.distributed import DistributedCell, StatusReader, follow
 from clients.runs.in_process import InProcessCell
+from clients.runs.records import merge_records
 from models.cell import Cell, CellConfig
 from service.cooperation.clock import SETPOINT_LAG, Clock
 from service.cooperation.states import Phase
@@ -108,10 +109,11 @@ def test_hostile_messages_change_nothing_in_a_running_pipelined_cell(tmp_path):
     sent = sum(attacker.sent.values())
     assert sent >= 2_000, "the task ended before the attack had begun in earnest"
 
-    records = [json.loads((tmp_path / name).read_text())
-               for name in ("plant.json", "service.json", "robot-sv3x.json", "robot-up6.json")]
-    refused = sum(sum(r["refused"].values()) for r in records) + sum(reader.decoder.refused.values())
-    assert refused == sent, (attacker.sent, [r["refused"] for r in records], reader.decoder.refused)
+    records = {name: json.loads((tmp_path / f"{name}.json").read_text())["refused"]
+               for name in ("plant", "service", "robot-sv3x", "robot-up6")}
+    records["launcher"] = dict(reader.decoder.refused)
+    refused = sum(sum(r.values()) for r in records.values())
+    assert refused == sent, f"refused {refused} of {sent} sent {dict(attacker.sent)}: {records}"
 
     task = task_for_clock(SHORT, clock)[0]
     local = InProcessCell(task, plant_config_for(task), setpoint_delay=SETPOINT_LAG[clock]).run()

@@ -96,25 +96,33 @@ def test_with_the_plant_as_clock_the_service_cycles_on_every_tick_in_order(clock
     assert not proc.ready() and proc.cycles == 2
 
 
-def test_the_kept_records_hold_nothing_the_garbage_collector_tracks(tmp_path, rectangle_task, rectangle_cell):
-    """A service process keeps a record a cycle for its log; kept as objects, each full collection went over
-    all of them (34-37 ms for 60000: a real-time run's setpoints 63 ticks old once). Plain tuples of arrays,
-    floats and strings drop out of the collector's lists at its first pass; the log they make is whole."""
-    import gc
+def test_the_record_holds_every_cycle_as_it_was(tmp_path, rectangle_task, rectangle_cell):
+    """The rows the service writes as it goes read back as the cycles' records, field for field, and
+    service.json is the final report."""
+    import json
+
+    from service.coordination.coordinator import CycleRecord
+    from service.recording.row_file import read_rows
 
     proc = ServiceProcess(ServeConfig(task=rectangle_task, autostart=True, record=tmp_path))
-    cell = rectangle_cell
     publishers = [MemoryPublisher(), MemoryPublisher()]
-    for tick in range(30):
+    seen = []
+    for tick in range(300):
         for arm in (0, 1):
-            proc.on_state(arm, _state_message(cell, arm, tick), None)
+            proc.on_state(arm, _state_message(rectangle_cell, arm, tick), None)
         assert proc.ready()
         proc.cycle(publishers)
-    gc.collect()
-    assert len(proc.records) == 30 and not any(gc.is_tracked(r) for r in proc.records)
-    proc.write_record()
-    log = np.load(tmp_path / "service.npz")
-    assert log["grasp_measured"].shape == (30, 2, 6) and list(log["tick"]) == list(range(30))
+        seen.append({k: np.array(v) for k, v in proc.last_record.columns().items()})
+        proc.keep_record()
+    proc.close_record()
+    record = read_rows(tmp_path / "service.mcap")
+    assert record.complete and record.rows == 300 and list(record.columns["tick"]) == list(range(300))
+    log = CycleRecord.log_from_rows(record.columns)
+    assert set(log) == set(seen[0])
+    for name in log:
+        np.testing.assert_array_equal(log[name], np.array([row[name] for row in seen]), err_msg=name)
+    report = json.loads((tmp_path / "service.json").read_text())
+    assert report["final"] is True and report["cycles"] == 300
 
 
 def _started(task, cell, clock=Clock.LOCKSTEP) -> ServiceProcess:
