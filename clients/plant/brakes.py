@@ -19,9 +19,17 @@ BRAKE_AFTER_TICKS = 20
 HOLD_KP, HOLD_KV, HOLD_KI = 1.0e4, 200.0, 1.0e5
 """[1/s^2], [1/s], [1/s^3] the hold's joint-space gains, times the arm's inertia matrix: 100 rad/s, critically
 damped, with a slow integral that takes out the box's share of weight (kv kp > ki: stable)."""
-STOP_TIME = 0.02
-"""[s] time constant of the stop: the held posture glides from where the arm was, at the speed it had, to rest
-(q_b + dq_b T (1 - exp(-t / T))), so a moving arm is stopped, not snapped back, and the box is not jolted."""
+STOP_TIME = 0.03
+"""[s] time constant of the stop (`stop_glide`): the held posture glides from where the arm was, at the speed it
+had, to rest, so a moving arm is stopped, not snapped back, and the box is not jolted."""
+
+
+def stop_glide(t: float, time_constant: float = STOP_TIME) -> tuple[float, float, float]:
+    """A stop from speed v0 to rest without a jump in acceleration (critically damped): after t [s] the
+    position has moved by v0 times the first number [s], the speed is v0 times the second, the acceleration v0
+    times the third [1/s]. The speed is v0 (1 + t/T) exp(-t/T); the whole travel 2 v0 T."""
+    u, decay = t / time_constant, np.exp(-t / time_constant)
+    return time_constant * (2.0 - (2.0 + u) * decay), (1.0 + u) * decay, -u * decay / time_constant
 
 
 class Brakes:
@@ -36,10 +44,13 @@ class Brakes:
         self._speed = np.zeros((n, dof))  # and its joint speeds then [rad/s]
         self._since = np.zeros(n)  # [s] of holding
         self._integral = np.zeros((n, dof))
+        self._taken_over: list[np.ndarray | None] = [None] * n  # the last torques, until the first hold's
         self._inertia = np.zeros((plant.model.nv, plant.model.nv))
 
-    def engage(self, arm: int, reason: str) -> None:
-        """Hold arm `arm` where it stands from now on (nothing if it is held already)."""
+    def engage(self, arm: int, reason: str, torques: np.ndarray | None = None) -> None:
+        """Hold arm `arm` where it stands from now on (nothing if it is held already). torques: the last ones
+        applied to it [N m], which the hold takes over without a jump (its integral starts where they leave it:
+        the arm's push on the box and its share of the box's weight stay); None: from gravity alone."""
         if arm in self.engaged:
             return
         data = self.plant.data
@@ -47,21 +58,25 @@ class Brakes:
         self._speed[arm] = data.qvel[self.plant.dof_adr[arm]]
         self._since[arm] = 0.0
         self._integral[arm] = 0.0
+        self._taken_over[arm] = None if torques is None else np.array(torques, dtype=float)
         self.engaged[arm] = (self.plant.tick, reason)
 
     def torques(self, arm: int) -> np.ndarray:
         """The holding torques of a held arm for the coming period, from the simulation's state now."""
         plant, data = self.plant, self.plant.data
         dofs, period = plant.dof_adr[arm], plant.config.control_period
-        decay = np.exp(-self._since[arm] / STOP_TIME)
-        target = self._posture[arm] + self._speed[arm] * STOP_TIME * (1.0 - decay)
+        travel, speed, acceleration = stop_glide(self._since[arm])
+        target = self._posture[arm] + self._speed[arm] * travel
         error = target - data.qpos[plant.qpos_adr[arm]]
         self._integral[arm] += error * period
         self._since[arm] += period
         mujoco.mj_fullM(plant.model, data, self._inertia)
         inertia = self._inertia[np.ix_(dofs, dofs)]
-        command = (HOLD_KP * error + HOLD_KV * (self._speed[arm] * decay - data.qvel[dofs])
-                   + HOLD_KI * self._integral[arm])
+        if self._taken_over[arm] is not None:  # bumpless: at t = 0 the command below gives the last torques
+            self._integral[arm] = np.linalg.solve(inertia, self._taken_over[arm] - data.qfrc_bias[dofs]) / HOLD_KI
+            self._taken_over[arm] = None
+        command = (self._speed[arm] * acceleration + HOLD_KP * error
+                   + HOLD_KV * (self._speed[arm] * speed - data.qvel[dofs]) + HOLD_KI * self._integral[arm])
         return data.qfrc_bias[dofs] + inertia @ command
 
     def report(self, names: list[str]) -> dict:

@@ -144,7 +144,8 @@ class PlantProcess:
         """A robot controller's liveliness token went: the drives hold its arm from this tick on."""
         arm = role.removeprefix("robot/")
         if arm in self.arms:
-            self.brakes.engage(self.arms.index(arm), "its controller's liveliness token went")
+            k = self.arms.index(arm)
+            self.brakes.engage(k, "its controller's liveliness token went", self.torques[k])
 
     def step(self) -> None:
         """Hold the arms whose torques stopped, record the row of this tick (true state, torques applied) and step
@@ -153,7 +154,7 @@ class PlantProcess:
         for k, answered in enumerate(self.torque_tick):
             self.silent[k] = 0 if answered >= tick else self.silent[k] + 1
             if self.silent[k] >= BRAKE_AFTER_TICKS and k not in brakes.engaged:
-                brakes.engage(k, f"no torques for {BRAKE_AFTER_TICKS} ticks")
+                brakes.engage(k, f"no torques for {BRAKE_AFTER_TICKS} ticks", self.torques[k])
         for k in brakes.engaged:
             self.torques[k] = brakes.torques(k)
         if self.record_file is not None:  # the state taken when this tick's frame went out, and its torques

@@ -26,10 +26,12 @@ from pathlib import Path
 import numpy as np
 
 from clients.builders import build_robot
+from clients.plant.brakes import stop_glide
 from clients.robot.controller import READINGS_IN_FRAME
 from clients.robot.native_frames import OUT_NONFINITE, REFUSED, SATURATED, NativeFrames
 from models.cell import Cell, CellConfig
-from models.so3 import matrix_from_quaternion
+from models.so3 import exp as so3_exp
+from models.so3 import matrix_from_quaternion, quaternion_from_matrix
 from service.cooperation.clock import SETPOINT_LAG, Clock
 from service.cooperation.task import TaskConfig
 from service.network.transport import (
@@ -52,18 +54,31 @@ from service.network.transport import (
 from service.recording.snapshot import JsonSnapshot
 from service.wire.admission import SequenceWindow, Stream
 from service.wire.bounds import WireBounds
-from service.wire.messages import ARM_STATE_WIRE, SETPOINT_WIRE_WRENCH, ArmSetpoint, prepare_wire_codecs
+from service.wire.messages import (
+    ARM_SETPOINT_WIRE,
+    ARM_STATE_WIRE,
+    SETPOINT_WIRE_WRENCH,
+    ArmSetpoint,
+    prepare_wire_codecs,
+)
 from service.wire.protocol import Decoder, Kind, ProtocolError, arm_body, encode_body, key, query_key, refusals
 
 STATE_WIRE_QUATERNION = ARM_STATE_WIRE["pose"].start + 3 + np.arange(4)
 STATE_WIRE_FORCE = ARM_STATE_WIRE["wrench"].start + np.arange(3)
 SETPOINT_WIRE_FORCE = SETPOINT_WIRE_WRENCH.start + np.arange(3)
-"""Where a state's grasp quaternion and force, and a setpoint's force, lie among the body's floats."""
+SETPOINT_POSITION = ARM_SETPOINT_WIRE["pose"].start + np.arange(3)
+SETPOINT_QUATERNION = ARM_SETPOINT_WIRE["pose"].start + 3 + np.arange(4)
+SETPOINT_TWIST, SETPOINT_ACCELERATION = ARM_SETPOINT_WIRE["twist"], ARM_SETPOINT_WIRE["acceleration"]
+"""Where a state's grasp quaternion and force, and a setpoint's force, pose, twist and acceleration lie among
+the body's floats."""
 
-HOLD_FORCE_KI = 20.0
-"""[1/s] integral gain of the hold's push loop: the feedforward follows the push's error at about 3 Hz."""
+HOLD_FORCE_KI = 50.0
+"""[1/s] integral gain of the hold's push loop: the feedforward follows the push's error at about 8 Hz."""
 HOLD_FORCE_RANGE = 20.0
 """[N] at most this much push added or taken by the hold's loop."""
+
+PUSH_SEEN_TIME = 0.1
+"""[s] time constant of the low-pass of the claw's measured force before a hold: the push the hold keeps."""
 
 HOLD_ON_EXIT = 0.2
 """[s] a stopping controller keeps answering sensor frames with safe-hold torques before it exits."""
@@ -142,6 +157,7 @@ class RobotProcess:
         self.hold_reason: str | None = None
         self.hold_tick: int | None = None  # the frame on which the hold began
         self._hold_setpoint = None  # the hold as _answer takes it (setpoint_form)
+        self._force_seen: np.ndarray | None = None  # [N] the claw's measured force, low-passed (world axes)
         self._last_setpoint = None  # the last one answered with: its grasp wrench is the one a hold keeps
         self.late = 0
         self.commands = 0
@@ -189,6 +205,11 @@ class RobotProcess:
         if self.hold is not None:
             self._hold_squeeze(state)
             return state, self._answer(self._hold_setpoint)
+        force = arm_body(state)[STATE_WIRE_FORCE]  # the claw's force on the box, low-passed: a hold's push
+        if self._force_seen is None:
+            self._force_seen = np.array(force)
+        else:
+            self._force_seen += (force - self._force_seen) * (self.config.period / PUSH_SEEN_TIME)
         if self.realtime and self.setpoint is not None:
             self.setpoint_age.append(self.tick - self.setpoint_tick)
             return state, self._answer(self.setpoint)
@@ -255,16 +276,23 @@ class RobotProcess:
         return native.torque_message
 
     def start_hold(self, reason: str) -> bytes | None:
-        """Enter the safe hold at the current pose, keeping the last commanded grasp wrench; the torques'
-        message for the current frame if it is unanswered."""
+        """Enter the safe hold: the grasp frame glides to rest from the last setpoint's pose, at its speed, as
+        the drives stop an arm (stop_glide), keeping the last commanded grasp wrench and the claw's push; the
+        torques' message for the current frame if it is unanswered."""
         if self.hold is None:
             arm = self.controller.model
             last = self._last_setpoint
-            wrench = (np.zeros(6) if last is None else
-                      np.array(_setpoint_body(last)[SETPOINT_WIRE_WRENCH]))
-            hold = ArmSetpoint(arm.pose.copy(), np.zeros(6), np.zeros(6), wrench)
+            if last is None:  # no setpoint yet: from where the arm is
+                start = ArmSetpoint(arm.pose.copy(), np.array(arm.twist), np.zeros(6), np.zeros(6))
+            else:  # from the last setpoint's pose and twist: the push of the arm's impedance stays as it was
+                start = ArmSetpoint.from_wire_body(np.array(_setpoint_body(last)))
+            self._hold_from = (np.array(start.pose), np.array(start.twist))
+            hold = ArmSetpoint(np.array(start.pose), np.zeros(6), np.zeros(6), np.array(start.wrench))
             self.hold = hold._replace(wire=hold.wire_body())
-            self._hold_setpoint = self.setpoint_form(self.hold.wire)
+            self._hold_ticks = 0
+            wire = np.array(self.hold.wire)
+            self._glide(wire)  # the first frame's, at the speed the last setpoint had
+            self._hold_setpoint = self.setpoint_form(wire)
             self._hold_normal, self._hold_push, self._hold_integral = None, None, 0.0
             self.hold_reason, self.hold_tick = reason, self.tick
         self.silent_since = None
@@ -273,22 +301,44 @@ class RobotProcess:
         return None
 
     def _hold_squeeze(self, state: bytes) -> None:
-        """In the hold, keep this claw's push along its grasp axis (into the box: the squeeze's share of this
-        arm) at what its own wrist sensor read when the hold began: the wrench's feedforward moves by HOLD_FORCE_KI
-        times the push's error integrated, within +-HOLD_FORCE_RANGE. Without it the squeeze drifts once the
-        service's internal-force loop is gone: the arms' position loops alone do not keep it."""
+        """In the hold: the grasp frame's glide to rest for this frame, and this claw's push along its grasp axis
+        (into the box: the squeeze's share of this arm) kept at what its own wrist sensor read before the hold
+        (low-passed over PUSH_SEEN_TIME): the wrench's feedforward moves by HOLD_FORCE_KI times the push's
+        error integrated, within +-HOLD_FORCE_RANGE. Without it the squeeze drifts once the service's
+        internal-force loop is gone: the arms' position loops alone do not keep it."""
         body = arm_body(state)
         if self._hold_normal is None:
             self._hold_normal = matrix_from_quaternion(body[STATE_WIRE_QUATERNION])[:, 2]
+            seen = body[STATE_WIRE_FORCE] if self._force_seen is None else self._force_seen
+            self._hold_push = float(seen @ self._hold_normal)
         push = float(body[STATE_WIRE_FORCE] @ self._hold_normal)
-        if self._hold_push is None:
-            self._hold_push = push
         limit = HOLD_FORCE_RANGE / HOLD_FORCE_KI
         self._hold_integral = min(max(self._hold_integral + (self._hold_push - push) * self.config.period, -limit),
                                   limit)
         wire = np.array(self.hold.wire)
+        self._glide(wire)
         wire[SETPOINT_WIRE_FORCE] += self._hold_normal * (HOLD_FORCE_KI * self._hold_integral)
         self._hold_setpoint = self.setpoint_form(wire)
+
+    def _glide(self, wire: np.ndarray) -> None:
+        """The hold's pose, twist and acceleration this frame: from the pose and twist it began with, to rest
+        as the drives stop an arm (clients/plant/brakes.py stop_glide), so two arms stopped alike keep the box."""
+        pose, twist = self._hold_from
+        travel, speed, acceleration = stop_glide(self._hold_ticks * self.config.period)
+        self._hold_ticks += 1
+        moved = twist * travel
+        wire[SETPOINT_POSITION] = pose[:3, 3] + moved[:3]
+        wire[SETPOINT_QUATERNION] = quaternion_from_matrix(so3_exp(moved[3:]) @ pose[:3, :3])
+        wire[SETPOINT_TWIST] = twist * speed
+        wire[SETPOINT_ACCELERATION] = twist * acceleration
+
+    def peer_gone(self, role: str) -> bytes | None:
+        """A peer's liveliness token went: the service or another arm's controller gone, the task cannot go
+        on, and this arm holds its grasp at once (as the drives hold an arm whose controller is gone); the
+        torques' message for the current frame, if any."""
+        if role == "service" or (role.startswith("robot/") and role != f"robot/{self.config.arm}"):
+            return self.start_hold(f"the {role} process is gone (its liveliness token went)")
+        return None
 
     def hold_due(self) -> bool:
         """The setpoints have been silent for hold_after (lockstep: since the unanswered state went out)."""
@@ -357,7 +407,7 @@ def main(config: RobotNodeConfig) -> int:
             session.declare_subscriber(key(cell, Kind.ARM_SETPOINT, arm), inbox.handled(on_setpoint)),
         ]
         status_query = session.declare_queryable(query_key(cell, f"robot/{arm}", "status"), inbox.queries("status"))
-        proc.peers = Presence(session, cell)
+        proc.peers = Presence(session, cell, on_change=lambda role, alive: None if alive else inbox.put("lost", role))
         # the token once the service and the plant subscribe (the plant starts ticking when it sees it): a
         # message put before its subscriber is known is lost, and a lost first state leaves a frame unanswered
         token = None
@@ -390,6 +440,10 @@ def main(config: RobotNodeConfig) -> int:
                     tag, payload, _ = item
                     if tag == "error":
                         raise payload
+                    if tag == "lost":
+                        torques = proc.peer_gone(payload)
+                        if torques is not None:
+                            send_torques(torques)
                     if tag == "status":
                         reply_json(payload, query_key(cell, f"robot/{arm}", "status"), proc.status())
             inbox.check()

@@ -58,8 +58,11 @@ def true_squeeze_after_the_service_goes(gone_at: int) -> np.ndarray:
 @pytest.mark.slow
 @pytest.mark.parametrize("gone_at", [1500, 6000])
 def test_the_hold_settles_the_squeeze_within_20_percent(gone_at):
-    """Gone in the move: 1.5 s later the true squeeze is within 20 % of the task's (the arms' position loops
-    alone, without the hold's push loop, left 4.4 N of 10 when the service went at tick 1500)."""
+    """Gone in the move: the true squeeze stays within 20 % of the task's on every tick of the hold and ends
+    within 2 %."""
     squeeze = true_squeeze_after_the_service_goes(gone_at)
-    assert abs(squeeze[gone_at - 1] - LAPS.internal_force) < 1.0, "the squeeze before the loss"
-    assert abs(squeeze[-1] - LAPS.internal_force) <= 0.2 * LAPS.internal_force, squeeze[-1]
+    target = LAPS.internal_force
+    assert abs(squeeze[gone_at - 1] - target) < 1.0, "the squeeze before the loss"
+    held = squeeze[gone_at:]
+    assert np.abs(held - target).max() <= 0.2 * target, (held.min(), held.max())
+    assert abs(held[-1] - target) <= 0.02 * target, held[-1]
