@@ -74,6 +74,9 @@ the body's floats."""
 
 HOLD_FORCE_KI = 50.0
 """[1/s] integral gain of the hold's push loop: the feedforward follows the push's error at about 8 Hz."""
+HOLD_FORCE_KP = 0.5
+"""[-] proportional gain of the hold's push loop: half the push's error added to the feedforward at once (for
+the stop against an arm its drives hold stiffly)."""
 HOLD_FORCE_RANGE = 20.0
 """[N] at most this much push added or taken by the hold's loop."""
 
@@ -303,9 +306,9 @@ class RobotProcess:
     def _hold_squeeze(self, state: bytes) -> None:
         """In the hold: the grasp frame's glide to rest for this frame, and this claw's push along its grasp axis
         (into the box: the squeeze's share of this arm) kept at what its own wrist sensor read before the hold
-        (low-passed over PUSH_SEEN_TIME): the wrench's feedforward moves by HOLD_FORCE_KI times the push's
-        error integrated, within +-HOLD_FORCE_RANGE. Without it the squeeze drifts once the service's
-        internal-force loop is gone: the arms' position loops alone do not keep it."""
+        (low-passed over PUSH_SEEN_TIME): the wrench's feedforward moves by HOLD_FORCE_KP times the push's error
+        and HOLD_FORCE_KI times its integral (within +-HOLD_FORCE_RANGE). Without it the squeeze drifts once the
+        service's internal-force loop is gone: the arms' position loops alone do not keep it."""
         body = arm_body(state)
         if self._hold_normal is None:
             self._hold_normal = matrix_from_quaternion(body[STATE_WIRE_QUATERNION])[:, 2]
@@ -317,7 +320,8 @@ class RobotProcess:
                                   limit)
         wire = np.array(self.hold.wire)
         self._glide(wire)
-        wire[SETPOINT_WIRE_FORCE] += self._hold_normal * (HOLD_FORCE_KI * self._hold_integral)
+        wire[SETPOINT_WIRE_FORCE] += self._hold_normal * (HOLD_FORCE_KI * self._hold_integral
+                                                          + HOLD_FORCE_KP * (self._hold_push - push))
         self._hold_setpoint = self.setpoint_form(wire)
 
     def _glide(self, wire: np.ndarray) -> None:
@@ -336,7 +340,8 @@ class RobotProcess:
         """A peer's liveliness token went: the service or another arm's controller gone, the task cannot go
         on, and this arm holds its grasp at once (as the drives hold an arm whose controller is gone); the
         torques' message for the current frame, if any."""
-        if role == "service" or (role.startswith("robot/") and role != f"robot/{self.config.arm}"):
+        if role == "service" or (role.count("/") == 1 and role.startswith("robot/")
+                                 and role != f"robot/{self.config.arm}"):
             return self.start_hold(f"the {role} process is gone (its liveliness token went)")
         return None
 
@@ -411,11 +416,14 @@ def main(config: RobotNodeConfig) -> int:
         # the token once the service and the plant subscribe (the plant starts ticking when it sees it): a
         # message put before its subscriber is known is lost, and a lost first state leaves a frame unanswered
         token = None
+        held_token = None  # declared once in the safe hold: the service stops the task on seeing it
         exit_at = None
         try:
             while exit_at is None or time.monotonic() < exit_at:
                 if token is None and subscribed([state_pub, torque_pub]):
                     token = session.liveliness().declare_token(alive_key(cell, f"robot/{arm}"))
+                if proc.hold is not None and held_token is None and token is not None:
+                    held_token = session.liveliness().declare_token(alive_key(cell, f"robot/{arm}/held"))
                 with inbox.lock:
                     if stop.is_set() and exit_at is None:
                         exit_at = time.monotonic() + HOLD_ON_EXIT
@@ -449,6 +457,8 @@ def main(config: RobotNodeConfig) -> int:
             inbox.check()
         finally:
             inbox.close()
+            if held_token is not None:
+                held_token.undeclare()
             if token is not None:
                 token.undeclare()  # first: a real-time plant counts a live, silent arm late
             proc.keep_record(final=True)

@@ -21,6 +21,7 @@ import numpy as np
 
 from models.cell import Cell, CellConfig
 from models.errors import ConfigError
+from models.so3 import quaternion_from_matrix
 from service.cooperation.clock import Clock
 from service.cooperation.states import Phase
 from service.cooperation.task import REALTIME_INTERNAL_KI, TaskConfig, task_for_clock
@@ -52,6 +53,10 @@ from service.wire.protocol import Decoder, Kind, encode, encode_body, key, query
 
 STATUS_EVERY = 50
 """Cycles between two status messages (and at every phase change)."""
+OBJECT_EVERY = 10
+"""Cycles between two object states (the object's pose, twist and wrenches as the service synthesized them)."""
+HELD_GRACE = 0.05
+"""[s] between a robot's held token and the safe stop it causes: time for a loss it answers to be heard first."""
 STATUS_INTERVAL = 0.2
 """[s] of wall time at most between two status messages, whether the service cycles or not (a task done, a
 cell stalled): a subscriber that lost one learns the state soon after."""
@@ -116,6 +121,7 @@ class ServiceProcess:
         self._newest = config.clock == Clock.REALTIME  # ready() takes the newest complete tick, not the oldest
         self.dropped_states = 0  # states dropped unused: one arm more than PENDING_TICKS ahead of another
         self.lost: set[int] = set()
+        self.held_since: dict[int, float] = {}  # arms whose controller said it holds, and since when [s, wall]
         self.state_at = [0.0] * len(self.arms)  # [s] wall time each arm's newest state was taken
         self.cycled_at = 0.0  # [s] wall time of the last cycle
         self.last_tick = -1
@@ -132,6 +138,7 @@ class ServiceProcess:
         self.latency_us = recent_samples()  # robot -> service [us]
         self.status_sequence = 0
         self.last_record = None
+        self.object_publisher = None  # where the object state goes every OBJECT_EVERY cycles, once on the network
         self.last_setpoints: list | None = None  # the last cycle's setpoint bodies (views of its outputs)
         self.final_setpoints: list | None = None  # copies of them once the task is done: the final hold
         self._last_phase = None
@@ -206,6 +213,8 @@ class ServiceProcess:
         for k in live:
             publishers[k].put(encode_body(Kind.ARM_SETPOINT, tick, t, k, setpoints[k]),
                               attachment=send_stamp(tick))
+        if self.object_publisher is not None and self.cycles % OBJECT_EVERY == 0:
+            self.object_publisher.put(encode_body(Kind.OBJECT_STATE, tick, t, 0, object_state_body(record)))
         self.cycles += 1
         self.last_record = record
         self.last_setpoints = setpoints
@@ -298,14 +307,26 @@ class ServiceProcess:
         self.events.append(f"lost the {self.arms[arm]} {why} at cycle {self.cycles}")
         self.service.safe_stop(f"lost the {self.arms[arm]} {why}")
 
+    def held(self, arm: int) -> None:
+        """An arm's controller is in its safe hold (it declared its held token): it takes no more setpoints, so
+        the task stops safely, HELD_GRACE later (watch): a hold that answers a peer's loss leaves the loss, whose
+        token may come later, as the stop's reason."""
+        self.events.append(f"the {self.arms[arm]} robot controller went into its safe hold at cycle {self.cycles}")
+        self.held_since.setdefault(arm, time.monotonic())
+
     def lose_plant(self) -> None:
         """The plant's process is gone: no state will come; the task stops safely and the status says why."""
         self.events.append(f"lost the plant at cycle {self.cycles}")
         self.service.safe_stop("lost the plant")
 
     def watch(self, now: float) -> None:
-        """Real time: an arm whose states have stopped for WATCHDOG_TICKS periods while another arm's came is
-        lost (a stalled or cut-off controller): the task stops safely instead of waiting for it."""
+        """A held arm's stop, once its grace is over; real time: an arm whose states have stopped for
+        WATCHDOG_TICKS periods while another arm's came is lost (a stalled or cut-off controller): the task stops
+        safely instead of waiting for it."""
+        for arm, since in list(self.held_since.items()):
+            if now - since >= HELD_GRACE:
+                del self.held_since[arm]
+                self.service.safe_stop(f"the {self.arms[arm]} robot controller is in its safe hold")
         if not self._newest or self.last_tick < 0:
             return
         limit = WATCHDOG_TICKS * self.config.period
@@ -349,6 +370,14 @@ class ServiceProcess:
         if self.record_file is not None:
             self.record_file.close()
             self.snapshot.write(self.report(), final=True)
+
+
+def object_state_body(record: CycleRecord) -> np.ndarray:
+    """The OBJECT_STATE body of a cycle: the object's pose (position, quaternion) and twist synthesized from the
+    arms' states, W F_C from their sensors and the F_e estimate (world frame)."""
+    pose = record.object_pose
+    return np.concatenate((pose[:3, 3], quaternion_from_matrix(pose[:3, :3]), record.object_twist,
+                           record.object_wrench, record.env_estimate))
 
 
 def check_owner(session, cell: str, endpoints: Endpoints, timeout: float) -> None:
@@ -407,9 +436,16 @@ def main(config: ServeConfig) -> int:
         setpoint_pubs = [session.declare_publisher(key(cell, Kind.ARM_SETPOINT, arm), express=True)
                          for arm in proc.arms]
         status_pub = session.declare_publisher(key(cell, Kind.STATUS))
+        proc.object_publisher = session.declare_publisher(key(cell, Kind.OBJECT_STATE))
         roles = {f"robot/{arm}": k for k, arm in enumerate(proc.arms)}
-        presence = Presence(session, cell, on_change=lambda role, alive: (
-            None if alive or role not in (*roles, "plant") else inbox.put("lost", roles.get(role, role))))
+
+        def on_presence(role: str, alive: bool) -> None:
+            if alive and role.removesuffix("/held") in roles and role.endswith("/held"):
+                inbox.put("held", roles[role.removesuffix("/held")])  # a robot in its safe hold says so
+            elif not alive and role in (*roles, "plant"):
+                inbox.put("lost", roles.get(role, role))
+
+        presence = Presence(session, cell, on_change=on_presence)
         # (no wait for the setpoints' subscribers: a robot declares its own before it sends the state that a
         # setpoint answers, on the same link)
         token = session.liveliness().declare_token(alive_key(cell, "service"))
@@ -422,13 +458,17 @@ def main(config: ServeConfig) -> int:
 
         try:
             while not stop.is_set():
-                item = inbox.get(timeout=max(0.0, min(0.2, next_status - time.monotonic())))
+                wait = min(0.2, next_status - time.monotonic(), HELD_GRACE if proc.held_since else 0.2)
+                item = inbox.get(timeout=max(0.0, wait))
                 while item is not None:  # everything waiting, then a cycle on each tick ready (real time: one)
                     tag, payload, sent = item
                     if tag.startswith("state:"):
                         proc.on_state(int(tag[6:]), payload, sent)
                     elif tag.startswith("query:"):
                         proc.answer(tag[6:], payload)
+                    elif tag == "held":
+                        proc.held(payload)
+                        publish_status()
                     elif tag == "lost":
                         if payload == "plant":
                             proc.lose_plant()
@@ -451,6 +491,6 @@ def main(config: ServeConfig) -> int:
             proc.close_record()
             token.undeclare()
             presence.undeclare()
-            for entity in (*subscribers, *queryables, who, *setpoint_pubs, status_pub):
+            for entity in (*subscribers, *queryables, who, *setpoint_pubs, status_pub, proc.object_publisher):
                 entity.undeclare()
     return 0

@@ -183,9 +183,8 @@ def test_operator_verbs_on_real_processes(tmp_path):
         _assert_all_exited(cell)
 
 
-def test_a_silent_service_puts_the_arms_in_safe_hold_and_a_lost_arm_stops_the_task(tmp_path):
-    cell = DistributedCell(SHORT, tmp_path, cell="loss", autostart=False,
-                           extra={"robot/sv3x": ["--hold-after", "0.3"], "robot/up6": ["--hold-after", "0.3"]})
+def test_a_lost_arm_stops_the_task_and_the_other_arm_holds_at_once(tmp_path):
+    cell = DistributedCell(SHORT, tmp_path, cell="loss", autostart=False)
     try:
         cell.start()
         with cell.session() as session:
@@ -203,11 +202,10 @@ def test_a_silent_service_puts_the_arms_in_safe_hold_and_a_lost_arm_stops_the_ta
             assert "token" in plant["braked"]["up6"]["reason"] and "sv3x" not in plant["braked"]
             assert plant["misses"]["sv3x"] == 0
             assert "lost the up6 robot controller" in status["stop_reason"]
-            # the service dies too: the SV3X hears no setpoint and holds its arm
-            cell.children["service"].process.send_signal(signal.SIGKILL)
+            # the SV3X's controller saw the UP6's token go too: it holds its grasp by itself
             hold = wait_until(lambda: (s := status_of(session, cell, "robot/sv3x")) and s["safe_hold"] and s, 30.0,
-                         "the SV3X's safe hold")
-            assert hold["hold_reason"].startswith("no setpoint for 0.3 s")
+                              "the SV3X's safe hold")
+            assert hold["hold_reason"].startswith("the robot/up6 process is gone"), hold["hold_reason"]
         codes = cell.stop()
         assert codes["robot/sv3x"] == 0 and codes["plant"] == 0
     finally:

@@ -106,13 +106,11 @@ def test_a_killed_robot_controllers_report_is_at_most_a_second_old_and_the_run_m
     assert len(result.log["t"]) == result.cycles  # every cycle of the service, with the plant's truth
 
 
-def test_the_squeeze_stays_within_30_percent_after_a_robot_controller_is_killed(killed_robot):
+def test_the_squeeze_stays_within_20_percent_after_a_robot_controller_is_killed(killed_robot):
     """The drives hold the lost arm, taking over its last torques; the other arm holds its grasp at once, both
-    stopping alike (stop_glide) with the survivor's push kept by its own wrist sensor. Measured: 6.8-8.7 N at
-    the least, some 20-25 ticks into the stop, at most 11.6 N (10 N asked): within 30 %, not yet the 20 % of
-    issue 19."""
+    stopping alike (stop_glide), the survivor's push kept by its own wrist sensor."""
     squeeze, target = killed_robot["squeeze"], LAPS.internal_force
-    assert np.abs(squeeze - target).max() <= 0.3 * target, (squeeze.min(), squeeze.max(), squeeze[-1])
+    assert np.abs(squeeze - target).max() <= 0.2 * target, (squeeze.min(), squeeze.max(), squeeze[-1])
     assert abs(squeeze[-1] - target) <= 0.05 * target, squeeze[-1]
 
 
@@ -187,3 +185,39 @@ def test_a_run_whose_process_dies_says_so_and_keeps_what_survived(tmp_path):
     assert any(line.startswith("robot/up6: its report is the last one") for line in report["missing"])
     assert "lost the up6" in result.stop_reason
     assert 1000 < len(result.log["t"]) == result.cycles
+
+
+def test_a_stalled_service_puts_the_arms_in_their_hold_and_stops_the_task_when_it_resumes(tmp_path):
+    """SIGSTOP of the service for 0.5 s in the move: its token stays, its setpoints stop; each robot holds by
+    its own rule (no setpoint for 0.3 s) and says so with its held token; the service, resumed, stops the task
+    on seeing them (the robots no longer take setpoints), and the task ends, never a silent freeze."""
+    hold = ["--hold-after", "0.3"]
+    cell = DistributedCell(LAPS, tmp_path, cell="stall", clock=Clock.PIPELINED,
+                           extra={"robot/sv3x": hold, "robot/up6": hold})
+    try:
+        cell.start()
+        with cell.session() as session:
+            wait_until(lambda: (s := status_of(session, cell, "service")) and s["phase"] == "move"
+                       and s["task_time_s"] > 1.0, 120.0, "the move")
+            service = cell.children["service"].process
+            service.send_signal(signal.SIGSTOP)
+            time.sleep(0.5)
+            service.send_signal(signal.SIGCONT)
+            robots = [wait_until(lambda a=a: (s := status_of(session, cell, f"robot/{a}")) and s["safe_hold"] and s,
+                                 30.0, f"the {a}'s hold") for a in ("sv3x", "up6")]
+            assert all(r["hold_reason"].startswith("no setpoint for 0.3 s") for r in robots), robots
+            status = wait_until(lambda: (s := status_of(session, cell, "service")) and s["state"] in ("stopped", "done")
+                                and s, 30.0, "the service to stop the task")
+            assert "in its safe hold" in status["stop_reason"], status["stop_reason"]
+        assert cell.stop() == {"service": 0, "robot/sv3x": 0, "robot/up6": 0, "plant": 0}
+    finally:
+        cell.stop()
+    ticks, squeeze, in_claw = true_squeeze_and_slip(tmp_path, arm=1)
+    held_at = min(r["hold_tick"] for r in robots)
+    plant = json.loads((tmp_path / "plant.json").read_text())
+    after = (ticks >= held_at) & (ticks < min(b["tick"] for b in plant["braked"].values()))
+    assert after.sum() > 100
+    slip = np.linalg.norm(in_claw[after] - in_claw[after][0], axis=1).max()
+    assert slip <= 1e-3, f"the box slipped {slip * 1e3:.2f} mm in the UP6's claw"
+    assert np.abs(squeeze[after] - LAPS.internal_force).max() <= 0.2 * LAPS.internal_force, (
+        squeeze[after].min(), squeeze[after].max())

@@ -143,3 +143,71 @@ def test_a_client_from_the_doc_reads_every_kind_as_tandem_does(captured):
             np.testing.assert_array_equal(theirs[name], value, err_msg=f"{ours.kind.name}.{name}")
         seen.add(ours.kind)
     assert seen == set(Kind)
+
+
+@pytest.mark.multiprocess
+def test_a_client_from_the_doc_reads_a_live_cell_as_its_records_say(tmp_path):
+    """Every message of a pipelined cell on the wire, captured by a subscriber to the cell's keys, read with the
+    doc's decoder: as tandem reads it, and agreeing with the processes' records (the torques the plant applied,
+    the grasp wrenches and object poses the service computed, the frames' ticks and true joints)."""
+    import zenoh
+
+    from clients.runs.distributed import DistributedCell, follow
+    from clients.runs.records import merge_records, plant_truth
+    from service.cooperation.clock import Clock
+    from service.network.node import ServeConfig
+    from service.recording.row_file import read_rows
+    from tests.clients.runs.test_distributed import SHORT
+
+    captured: list[tuple[str, bytes]] = []
+    cell = DistributedCell(SHORT, tmp_path, cell="doclive", clock=Clock.PIPELINED)
+    with cell, cell.session() as session:
+        sub = session.declare_subscriber(f"tandem/{cell.cell}/*/**", zenoh.handlers.Callback(
+            lambda sample: captured.append((str(sample.key_expr), sample.payload.to_bytes())), indirect=True))
+        try:
+            assert follow(cell, session, 300.0) == "done"
+        finally:
+            sub.undeclare()
+        assert set(cell.stop().values()) == {0}
+    wire = [(k, m) for k, m in captured if "/alive/" not in k and "/query/" not in k and "/who" not in k]
+    assert len(wire) > 10_000, len(wire)
+
+    decoder, seen = Decoder(), {}
+    for key_expr, message in wire:
+        ours, theirs = decoder.decode(message), doc_decode(message)
+        assert ours is not None, key_expr
+        assert (theirs["kind"], theirs["sequence"], theirs["time"]) == (ours.kind, ours.sequence, ours.sim_time)
+        for name, value in ours.values.items():
+            np.testing.assert_array_equal(theirs[name], value, err_msg=f"{ours.kind.name}.{name}")
+        seen.setdefault(theirs["kind"], []).append(theirs)
+    assert set(seen) == {k.value for k in Kind}, sorted(seen)
+
+    plant_rows = read_rows(tmp_path / "plant.mcap")
+    truth = plant_truth(plant_rows, 2, 6)
+    at_tick = {int(t): i for i, t in enumerate(truth["tick"])}
+    service = read_rows(tmp_path / "service.mcap").columns
+    cycle_of = {int(t): i for i, t in enumerate(service["tick"])}
+    run = merge_records(tmp_path, SHORT)
+    period = ServeConfig(task=SHORT).period
+
+    frames = seen[Kind.SENSOR_FRAME.value]
+    assert all(abs(f["time"] - f["sequence"] * period) < 1e-9 for f in frames)
+    for f in frames[::50]:
+        np.testing.assert_allclose(f["q"], truth["true_q"][at_tick[f["sequence"]], f["arm"]], atol=2e-3)
+    torques = [m for m in seen[Kind.TORQUE_COMMAND.value] if m["sequence"] in at_tick]
+    assert len(torques) > 1000
+    for m in torques:  # what the plant applied on that tick is what the controller sent for it
+        np.testing.assert_array_equal(truth["torques"][at_tick[m["sequence"]], m["arm"]], m["torques"])
+    setpoints = [m for m in seen[Kind.ARM_SETPOINT.value] if m["sequence"] in cycle_of]
+    assert len(setpoints) > 1000
+    for m in setpoints:
+        np.testing.assert_allclose(m["wrench"], service["grasp_command"][cycle_of[m["sequence"]], m["arm"]],
+                                   rtol=0, atol=1e-9)
+    objects = seen[Kind.OBJECT_STATE.value]
+    assert len(objects) > 100
+    for m in objects:
+        i = cycle_of[m["sequence"]]
+        np.testing.assert_allclose(m["pose"][:3], service["object_pose"][i][:3, 3], rtol=0, atol=1e-12)
+    statuses = seen[Kind.STATUS.value]
+    assert statuses[-1]["phase"] == "done"
+    assert max(s["solves"] for s in statuses) == run.qp_solves
