@@ -55,6 +55,9 @@ STATUS_EVERY = 50
 """Cycles between two status messages (and at every phase change)."""
 OBJECT_EVERY = 10
 """Cycles between two object states (the object's pose, twist and wrenches as the service synthesized them)."""
+WATCHDOG_GRACE = 0.5
+"""[s] of wall time after the first cycle before the real-time watchdog judges the arms' states: the processes'
+first real-time frames carry one-time work (a state 20 periods late then is a slow start, not a stall)."""
 HELD_GRACE = 0.05
 """[s] between a robot's held token and the safe stop it causes: time for a loss it answers to be heard first."""
 STATUS_INTERVAL = 0.2
@@ -124,6 +127,7 @@ class ServiceProcess:
         self.held_since: dict[int, float] = {}  # arms whose controller said it holds, and since when [s, wall]
         self.state_at = [0.0] * len(self.arms)  # [s] wall time each arm's newest state was taken
         self.cycled_at = 0.0  # [s] wall time of the last cycle
+        self.first_cycled_at = 0.0  # [s] and of the first
         self.last_tick = -1
         self.cycles = 0
         self.meter = LoopMeter()
@@ -197,6 +201,8 @@ class ServiceProcess:
         ticks = tick - self.last_tick if self.last_tick >= 0 else 1  # real time: more than one after a skip
         self.last_tick = tick
         self.cycled_at = time.monotonic()
+        if self.cycles == 0:
+            self.first_cycled_at = self.cycled_at
         service = self.service
         if service.supervisor is None:
             service.start([ArmState.from_wire_body(b) for b in bodies], running=self.config.autostart)
@@ -327,7 +333,7 @@ class ServiceProcess:
             if now - since >= HELD_GRACE:
                 del self.held_since[arm]
                 self.service.safe_stop(f"the {self.arms[arm]} robot controller is in its safe hold")
-        if not self._newest or self.last_tick < 0:
+        if not self._newest or self.last_tick < 0 or now - self.first_cycled_at < WATCHDOG_GRACE:
             return
         limit = WATCHDOG_TICKS * self.config.period
         heard = [(k, t) for k, t in enumerate(self.state_at) if k not in self.lost]
