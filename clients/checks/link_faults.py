@@ -218,8 +218,8 @@ class _Connection:
             daemon=True,
             name=f"link-faults-{self.forwarder.port}-{self.index}-{what}",
         )
+        self.forwarder._track(thread)
         thread.start()
-        self.forwarder._track(thread)  # started first: a thread not yet started would be pruned as ended
 
     def _guarded(self, target) -> None:
         try:
@@ -365,8 +365,8 @@ class Forwarder:
         self.port: int = self._listener.getsockname()[1]
         self._wake_r, self._wake_w = os.pipe()
         self._accepting = threading.Thread(target=self._accept_loop, daemon=True, name=f"link-faults-{self.port}")
-        self._accepting.start()
         self._track(self._accepting)
+        self._accepting.start()
 
     # faults
 
@@ -504,7 +504,7 @@ class Forwarder:
                     self._refused += 1
                 else:
                     self._accepted += 1
-                    self._threads = [t for t in self._threads if t.is_alive()]
+                    self._threads = [t for t in self._threads if t.ident is None or t.is_alive()]  # (or to start)
             if refuse:
                 client.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, _RESET)
                 client.close()

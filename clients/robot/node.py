@@ -74,9 +74,9 @@ the body's floats."""
 
 HOLD_FORCE_KI = 50.0
 """[1/s] integral gain of the hold's push loop: the feedforward follows the push's error at about 8 Hz."""
-HOLD_FORCE_KP = 0.5
-"""[-] proportional gain of the hold's push loop: half the push's error added to the feedforward at once (for
-the stop against an arm its drives hold stiffly)."""
+HOLD_FORCE_KP = 1.0
+"""[-] proportional gain of the hold's push loop: the push's error added to the feedforward at once (for the
+stop against an arm its drives hold stiffly)."""
 HOLD_FORCE_RANGE = 20.0
 """[N] at most this much push added or taken by the hold's loop."""
 
