@@ -34,16 +34,19 @@ Multicast = Annotated[bool | None, typer.Option(help="Zenoh multicast scouting (
                                                      "is given)")]
 LowLatency = Annotated[bool, typer.Option(help="Zenoh's low-latency transport; every process of the cell must "
                                                "agree (run --distributed sets it)")]
+Gossip = Annotated[bool, typer.Option(help="Zenoh's gossip: learn of peers from peers and link to them (off: only "
+                                           "the endpoints named)")]
 TaskOpt = Annotated[str, typer.Option("--task", help="rectangle, wall, frictional, or a task file")]
 Record = Annotated[Path | None, typer.Option(help="folder to write this process's record to at exit")]
 
 
-def endpoints(listen, connect, multicast, mode: str = "peer", lowlatency: bool = False):
+def endpoints(listen, connect, multicast, mode: str = "peer", lowlatency: bool = False, gossip: bool = True):
     from models.errors import ConfigError
     from service.network.transport import Endpoints, zenoh_config
 
     listen, connect = tuple(listen or ()), tuple(connect or ())
-    e = Endpoints(listen, connect, multicast if multicast is not None else not (listen or connect), mode, lowlatency)
+    e = Endpoints(listen, connect, multicast if multicast is not None else not (listen or connect), mode, lowlatency,
+                  gossip)
     try:
         zenoh_config(e)
     except ConfigError as err:
@@ -73,7 +76,7 @@ def _run_process(main, config) -> None:
 
 def plant_cmd(
     task: TaskOpt = "rectangle", cell: Cell = "cell", listen: Listen = None, connect: Connect = None,
-    multicast: Multicast = None, lowlatency: LowLatency = False,
+    multicast: Multicast = None, lowlatency: LowLatency = False, gossip: Gossip = True,
     clock: Annotated[Clock, typer.Option(help="lockstep or pipelined (the plant is the clock; the same for the "
                                               "plant) or realtime (1 kHz wall clock)")]
     = Clock.LOCKSTEP,
@@ -91,8 +94,8 @@ def plant_cmd(
     from clients.plant.node import PlantNodeConfig, main
 
     _run_process(main, PlantNodeConfig(
-        task=task_config(task), cell=cell, endpoints=endpoints(listen, connect, multicast, lowlatency=lowlatency),
-        clock=clock, noise=noise,
+        task=task_config(task), cell=cell,
+        endpoints=endpoints(listen, connect, multicast, lowlatency=lowlatency, gossip=gossip), clock=clock, noise=noise,
         mismatch=mismatch, seed=seed, deadline=deadline, startup_timeout=startup_timeout, record=record,
         max_seconds=max_seconds, rt_priority=rt_priority))
 
@@ -100,7 +103,7 @@ def plant_cmd(
 def robot_cmd(
     arm: Annotated[str, typer.Argument(help="the arm: sv3x or up6")],
     task: TaskOpt = "rectangle", cell: Cell = "cell", listen: Listen = None, connect: Connect = None,
-    multicast: Multicast = None, lowlatency: LowLatency = False,
+    multicast: Multicast = None, lowlatency: LowLatency = False, gossip: Gossip = True,
     hold_after: Annotated[float, typer.Option(help="[s] without a setpoint before the safe hold",
                                               min=0.002, max=60.0)] = 1.0,
     clock: Annotated[Clock, typer.Option(help="lockstep (answer each setpoint), pipelined (answer frame k "
@@ -115,15 +118,15 @@ def robot_cmd(
     names = ("sv3x", "up6")
     if arm not in names:
         fail(f"arm must be one of {', '.join(names)}, got {arm!r}")
-    _run_process(main, RobotNodeConfig(task=config, arm=arm, cell=cell,
-                                       endpoints=endpoints(listen, connect, multicast, lowlatency=lowlatency),
+    cell_endpoints = endpoints(listen, connect, multicast, lowlatency=lowlatency, gossip=gossip)
+    _run_process(main, RobotNodeConfig(task=config, arm=arm, cell=cell, endpoints=cell_endpoints,
                                        hold_after=hold_after,
                                        record=record, clock=clock, rt_priority=rt_priority))
 
 
 def serve_cmd(
     task: TaskOpt = "rectangle", cell: Cell = "cell", listen: Listen = None, connect: Connect = None,
-    multicast: Multicast = None, lowlatency: LowLatency = False,
+    multicast: Multicast = None, lowlatency: LowLatency = False, gossip: Gossip = True,
     autostart: Annotated[bool, typer.Option(help="start the task at once (else: tandem task start)")] = False,
     record: Record = None,
     clock: Annotated[Clock, typer.Option(help="lockstep, or pipelined or realtime (the robots apply setpoints "
@@ -134,8 +137,8 @@ def serve_cmd(
     """The coordination service: arm states in, setpoints out; status, config and command queries."""
     from service.network.node import ServeConfig, main
 
-    _run_process(main, ServeConfig(task=task_config(task), cell=cell,
-                                   endpoints=endpoints(listen, connect, multicast, lowlatency=lowlatency),
+    cell_endpoints = endpoints(listen, connect, multicast, lowlatency=lowlatency, gossip=gossip)
+    _run_process(main, ServeConfig(task=task_config(task), cell=cell, endpoints=cell_endpoints,
                                    autostart=autostart, record=record, clock=clock))
 
 

@@ -112,16 +112,34 @@ class DistributedCell:
                 args[role] += ["--rt-priority", str(rt_priority)]
         for role, more in (extra or {}).items():
             args[role] = args[role] + more
-        def wiring(role: str) -> list[str]:
-            if router is not None:
-                return ["--connect", router, "--no-multicast"]
-            # the mesh is ours alone: Zenoh's low-latency transport on every link
-            return [*endpoint_args(self.endpoints[role], [self.endpoints[o] for o in roles if o != role]),
-                    "--lowlatency"]
-
         self.router = router
-        self.args = {r: [sys.executable, "-m", "clients.cli.main", *a, *wiring(r)] for r, a in args.items()}
+        self.connects = {r: [self.endpoints[o] for o in roles if o != r] for r in roles}  # the full mesh
+        self.gossip = True
+        self._verbs = args
+        self.args: dict[str, list[str]] = {}
+        self._build_args()
         self.children: dict[str, Child] = {}
+
+    def _build_args(self) -> None:
+        def wiring(role: str) -> list[str]:
+            if self.router is not None:
+                return ["--connect", self.router, "--no-multicast"]
+            # the mesh is ours alone: Zenoh's low-latency transport on every link
+            return [*endpoint_args(self.endpoints[role], self.connects[role]), "--lowlatency",
+                    *([] if self.gossip else ["--no-gossip"])]
+
+        self.args = {r: [sys.executable, "-m", "clients.cli.main", *a, *wiring(r)] for r, a in self._verbs.items()}
+
+    def route(self, source: str, target: str, through: str) -> None:
+        """Before start(): `source` reaches `target` only by the endpoint `through` (a forwarder to target's
+        listen endpoint, clients/checks/link_faults.py), `target` does not connect to `source`, and no process
+        gossips (with gossip the two learn each other's endpoints from a third and link directly)."""
+        if self.children or self.router is not None:
+            raise RuntimeError("route() is for a loopback mesh not started yet")
+        self.connects[source] = [through if e == self.endpoints[target] else e for e in self.connects[source]]
+        self.connects[target] = [e for e in self.connects[target] if e != self.endpoints[source]]
+        self.gossip = False
+        self._build_args()
 
     def start(self) -> None:
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -138,7 +156,7 @@ class DistributedCell:
         if self.router is not None:
             return open_session(Endpoints(connect=(self.router,)))
         return open_session(Endpoints(listen=(self.own_endpoint,), connect=tuple(self.endpoints.values()),
-                                      lowlatency=True))
+                                      lowlatency=True, gossip=self.gossip))
 
     def dead(self) -> list[str]:
         """Roles whose process has exited."""

@@ -50,6 +50,8 @@ class Endpoints:
     mode: peer (peer-to-peer, no router needed) or client (through a router).
     lowlatency: Zenoh's low-latency unicast transport (no batching queue, QoS off): less latency a hop, so
     more cycles per second; every session on the link must set it alike.
+    gossip: Zenoh's gossip scouting, by which a peer learns of others from the peers it has and links to them;
+    off, a peer links only to whom it names and who names it.
     """
 
     listen: tuple[str, ...] = ()
@@ -57,6 +59,7 @@ class Endpoints:
     multicast: bool = False
     mode: str = "peer"
     lowlatency: bool = False
+    gossip: bool = True
 
     def links(self) -> int:
         """Links a session on these endpoints should come to have: a client one (its router or peer), a
@@ -80,6 +83,8 @@ def zenoh_config(endpoints: Endpoints) -> zenoh.Config:
     if endpoints.connect:
         config.insert_json5("connect/endpoints", json.dumps(list(endpoints.connect)))
     config.insert_json5("scouting/multicast/enabled", json.dumps(endpoints.multicast))
+    if not endpoints.gossip:
+        config.insert_json5("scouting/gossip/enabled", "false")
     if endpoints.lowlatency:
         config.insert_json5("transport/unicast/lowlatency", "true")
         config.insert_json5("transport/unicast/qos/enabled", "false")

@@ -144,10 +144,15 @@ def test_a_lost_plant_stops_the_task_and_says_so(rectangle_task, rectangle_cell)
 def test_in_real_time_an_arm_whose_states_stop_is_lost(rectangle_task, rectangle_cell):
     """Real time: the UP6's states stop while the SV3X's come: lost once 20 periods of wall time have passed,
     not before; the task stops safely."""
-    from service.network.node import WATCHDOG_TICKS
+    from service.network.node import WATCHDOG_GRACE, WATCHDOG_TICKS
 
     proc = _started(rectangle_task, rectangle_cell, Clock.REALTIME)
     now = proc.state_at[0]
+    proc.state_at[0] = now + 2 * WATCHDOG_TICKS * 1e-3
+    proc.watch(now + 2 * WATCHDOG_TICKS * 1e-3)
+    assert not proc.lost, "within the start's grace a late arm is a slow start"
+    proc.state_at[0] = now
+    proc.first_cycled_at -= WATCHDOG_GRACE
     proc.state_at[0] = now + 0.5 * WATCHDOG_TICKS * 1e-3  # the SV3X still talking
     proc.watch(now + 0.5 * WATCHDOG_TICKS * 1e-3)
     assert not proc.lost
@@ -165,10 +170,11 @@ def test_in_real_time_states_that_share_no_tick_stop_the_task_and_say_why(rectan
     """Both arms talk, but the UP6's states lag the SV3X's by more than the service keeps: no tick is common,
     nothing can be cycled on. After 20 periods of that the task stops, saying how far apart they are (it used
     to report running while frozen)."""
-    from service.network.node import WATCHDOG_TICKS
+    from service.network.node import WATCHDOG_GRACE, WATCHDOG_TICKS
 
     task, cell = rectangle_task, rectangle_cell
     proc = _started(task, cell, Clock.REALTIME)
+    proc.first_cycled_at -= WATCHDOG_GRACE
     for tick in range(1, 140):  # the service keeps the newest 64 of them: 76-139
         proc.on_state(0, _state_message(cell, 0, tick), None)
     for tick in range(1, 30):
