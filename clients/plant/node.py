@@ -224,11 +224,11 @@ def main(config: PlantNodeConfig) -> int:
             inbox.check()
         finally:
             inbox.close()
-            proc.close_record()
             token.undeclare()
             presence.undeclare()
             for entity in (*subscribers, status_query, who, *sensor_pubs):
                 entity.undeclare()
+            proc.close_record()  # last: a message that came is in it, counted
     return 0
 
 

@@ -461,8 +461,8 @@ def main(config: RobotNodeConfig) -> int:
                 held_token.undeclare()
             if token is not None:
                 token.undeclare()  # first: a real-time plant counts a live, silent arm late
-            proc.keep_record(final=True)
             proc.peers.undeclare()
             for entity in (*subscribers, status_query, who, state_pub, torque_pub):
                 entity.undeclare()
+            proc.keep_record(final=True)  # last: a message that came is in it, counted
     return 0

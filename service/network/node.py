@@ -494,9 +494,9 @@ def main(config: ServeConfig) -> int:
                     publish_status()
         finally:
             proc.service.safe_stop("service stopped")
-            proc.close_record()
             token.undeclare()
             presence.undeclare()
             for entity in (*subscribers, *queryables, who, *setpoint_pubs, status_pub, proc.object_publisher):
                 entity.undeclare()
+            proc.close_record()  # last: every state taken is in it, counted
     return 0

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 from collections import Counter
@@ -22,7 +21,7 @@ from service.cooperation.states import Phase
 from service.cooperation.task import task_for_clock
 from service.network.transport import Endpoints, open_session
 from service.wire.protocol import Kind
-from tests.clients.runs.test_distributed import SHORT, assert_same_run
+from tests.clients.runs.test_distributed import SHORT, assert_same_run, status_of
 from tests.clients.runs.test_hostile import HOSTILE_FROM
 
 pytestmark = pytest.mark.multiprocess
@@ -39,6 +38,7 @@ class Attacker:
         self.captured: dict[str, list[bytes]] = {}
         self.newest_tick = 0
         self.sent: Counter = Counter()
+        self.sent_to: Counter = Counter()  # by key
         self.finished = threading.Event()
         self.stop = threading.Event()
         self._watch = [session.declare_subscriber(s.key, self._seen(s.key)) for s in self.hostile.streams
@@ -73,6 +73,7 @@ class Attacker:
                         return
                     self._publishers[stream.key].put(payload)
                     self.sent[category] += 1
+                    self.sent_to[stream.key] += 1
                 sent += batch
         finally:
             self.finished.set()
@@ -82,15 +83,32 @@ class Attacker:
             entity.undeclare()
 
 
+LONG = SHORT.model_copy(update={"name": "long", "path": SHORT.path.model_copy(update={"laps": 20, "peak_speed": 0.07})})
+"""SHORT twenty times round, slower: long enough for 100 000 hostile messages at the rate an attacker reaches here."""
+
+
 def test_hostile_messages_change_nothing_in_a_running_pipelined_cell(tmp_path):
+    sent = _attack(tmp_path, SHORT, count=20_000)
+    assert sent >= 2_000, "the task ended before the attack had begun in earnest"
+
+
+@pytest.mark.slow
+def test_100_000_hostile_messages_change_nothing(tmp_path):
+    assert _attack(tmp_path, LONG, count=100_000) == 100_000, "the task ended before the whole set was sent"
+
+
+def _attack(tmp_path, task, count: int) -> int:
+    """Send up to `count` hostile messages into a pipelined cell running `task`, from a peer of its own: every
+    process exits cleanly, every message is refused and counted, and the run equals the in-process run sample
+    for sample. The number sent."""
     clock = Clock.PIPELINED
     reader = StatusReader()
-    cell = DistributedCell(SHORT, tmp_path, clock=clock)
+    cell = DistributedCell(task, tmp_path, clock=clock)
     with cell:
         # the attacker: a peer of its own on the mesh (an outsider), the launcher's session beside it
         outsider = Endpoints(connect=(*cell.endpoints.values(), cell.own_endpoint), lowlatency=True)
         with cell.session() as session, open_session(outsider) as attack_session:
-            attacker = Attacker(attack_session, cell, reader, count=20_000)
+            attacker = Attacker(attack_session, cell, reader, count=count)
             attacker.thread.start()
             def stop_before_the_end(_time: float, phase: str) -> None:
                 # the launcher stops listening at done: what is sent from settle on has time to arrive
@@ -103,20 +121,27 @@ def test_hostile_messages_change_nothing_in_a_running_pipelined_cell(tmp_path):
                 attacker.stop.set()
                 attacker.thread.join(timeout=30.0)
                 attacker.close()
-            time.sleep(0.5)  # the last hostile messages handled before the processes stop
+            time.sleep(2.0)  # the last hostile messages handled before the processes stop
+            # counted now, not from the files at exit: a stopping robot's last torques may come after the plant
+            # has stepped on without the arm its drives then hold (refused as old: genuine, not hostile)
+            counted = {role.replace("/", "-"): status_of(session, cell, role)["refused"]
+                       for role in ("plant", "service", "robot/sv3x", "robot/up6")}
         codes = cell.stop()
     assert codes == {"service": 0, "robot/sv3x": 0, "robot/up6": 0, "plant": 0}
     sent = sum(attacker.sent.values())
-    assert sent >= 2_000, "the task ended before the attack had begun in earnest"
 
-    records = {name: json.loads((tmp_path / f"{name}.json").read_text())["refused"]
-               for name in ("plant", "service", "robot-sv3x", "robot-up6")}
-    records["launcher"] = dict(reader.decoder.refused)
-    refused = sum(sum(r.values()) for r in records.values())
-    assert refused == sent, f"refused {refused} of {sent} sent {dict(attacker.sent)}: {records}"
-
-    task = task_for_clock(SHORT, clock)[0]
+    task = task_for_clock(task, clock)[0]
     local = InProcessCell(task, plant_config_for(task), setpoint_delay=SETPOINT_LAG[clock]).run()
     distributed = merge_records(tmp_path, task)
     assert distributed.cycles == local.cycles
     assert_same_run(local.log, distributed.log)
+    records = {**counted, "launcher": dict(reader.decoder.refused)}
+    receivers = {"plant": "/torques", "service": "/state", "robot-sv3x": "/sv3x", "robot-up6": "/up6",
+                 "launcher": "/service/status"}  # which keys each one reads (a robot: its frames and setpoints)
+    sent_to = {who: sum(n for k, n in attacker.sent_to.items() if k.endswith(tail) and (
+        who.startswith("robot") == ("/sensors/" in k or "/setpoint/" in k))) for who, tail in receivers.items()}
+    refused_by = {who: sum(r.values()) for who, r in records.items()}
+    assert refused_by == sent_to, f"refused {refused_by}, sent {sent_to}: {records}"
+    assert sum(refused_by.values()) == sent
+
+    return sent
