@@ -345,6 +345,12 @@ class RobotProcess:
             return self.start_hold(f"the {role} process is gone (its liveliness token went)")
         return None
 
+    def peer_held(self, role: str) -> bytes | None:
+        """Another arm's controller declared its held token: it follows no setpoint now, so neither does this
+        one (two force loops on one squeeze, the service's through this arm and the held arm's own, would work
+        against each other): it holds at once; the torques' message for the current frame, if any."""
+        return self.start_hold(f"the {role.removesuffix('/held')} controller is in its safe hold")
+
     def hold_due(self) -> bool:
         """The setpoints have been silent for hold_after (lockstep: since the unanswered state went out)."""
         return (self.hold is None and self.silent_since is not None
@@ -412,7 +418,8 @@ def main(config: RobotNodeConfig) -> int:
             session.declare_subscriber(key(cell, Kind.ARM_SETPOINT, arm), inbox.handled(on_setpoint)),
         ]
         status_query = session.declare_queryable(query_key(cell, f"robot/{arm}", "status"), inbox.queries("status"))
-        proc.peers = Presence(session, cell, on_change=lambda role, alive: None if alive else inbox.put("lost", role))
+        proc.peers = Presence(session, cell, on_change=lambda role, alive: inbox.put("lost" if not alive else (
+            "held" if role.endswith("/held") and role != f"robot/{arm}/held" else "alive"), role))
         # the token once the service and the plant subscribe (the plant starts ticking when it sees it): a
         # message put before its subscriber is known is lost, and a lost first state leaves a frame unanswered
         token = None
@@ -448,8 +455,8 @@ def main(config: RobotNodeConfig) -> int:
                     tag, payload, _ = item
                     if tag == "error":
                         raise payload
-                    if tag == "lost":
-                        torques = proc.peer_gone(payload)
+                    if tag in ("lost", "held"):
+                        torques = proc.peer_gone(payload) if tag == "lost" else proc.peer_held(payload)
                         if torques is not None:
                             send_torques(torques)
                     if tag == "status":

@@ -125,7 +125,8 @@ def test_a_stalled_plant_or_robot_controller_pauses_the_cell_or_stops_it_by_rule
             if run[f"robot-{arm}"]["hold_tick"] is not None and run[f"robot-{arm}"]["hold_tick"] < last_cycle}
     reason = run["service"]["stop_reason"]
     if held:
-        assert all(r["hold_reason"].startswith("no setpoint for 0.3 s") for r in held.values()), held
+        assert any(r["hold_reason"].startswith("no setpoint for 0.3 s") for r in held.values()), held
+        assert len(held) == 2, "one arm held, the other not"
         assert "in its safe hold" in reason, reason
     else:
         assert reason.startswith("service stopped"), reason
@@ -133,5 +134,5 @@ def test_a_stalled_plant_or_robot_controller_pauses_the_cell_or_stops_it_by_rule
 
 
 def _rate(run: dict) -> float:
-    """[ticks/s] the plant ran at."""
-    return run["plant"]["loop"]["cycles_per_s"]
+    """[ticks/s] the cell ran at, as its processes last reported (a killed one's report may be older)."""
+    return max(run[name]["loop"]["cycles_per_s"] for name in ("plant", "robot-sv3x", "robot-up6"))

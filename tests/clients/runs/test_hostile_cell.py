@@ -83,7 +83,7 @@ class Attacker:
             entity.undeclare()
 
 
-LONG = SHORT.model_copy(update={"name": "long", "path": SHORT.path.model_copy(update={"laps": 20, "peak_speed": 0.07})})
+LONG = SHORT.model_copy(update={"name": "long", "path": SHORT.path.model_copy(update={"laps": 20, "peak_speed": 0.05})})
 """SHORT twenty times round, slower: long enough for 100 000 hostile messages at the rate an attacker reaches here."""
 
 
