@@ -24,12 +24,15 @@ STOP_TIME = 0.03
 had, to rest, so a moving arm is stopped, not snapped back, and the box is not jolted."""
 
 
-def stop_glide(t: float, time_constant: float = STOP_TIME) -> tuple[float, float, float]:
-    """A stop from speed v0 to rest without a jump in acceleration (critically damped): after t [s] the
-    position has moved by v0 times the first number [s], the speed is v0 times the second, the acceleration v0
-    times the third [1/s]. The speed is v0 (1 + t/T) exp(-t/T); the whole travel 2 v0 T."""
-    u, decay = t / time_constant, np.exp(-t / time_constant)
-    return time_constant * (2.0 - (2.0 + u) * decay), (1.0 + u) * decay, -u * decay / time_constant
+def stop_glide(t: float, time_constant: float = STOP_TIME) -> tuple[float, float, float, float, float, float]:
+    """A stop to rest from speed v0 and acceleration a0 without a jump in either (critically damped): after
+    t [s] the position has moved by v0 times the first number [s] plus a0 times the fourth [s^2], the speed is
+    v0 times the second plus a0 times the fifth [s], the acceleration v0 times the third [1/s] plus a0 times
+    the sixth. With u = t/T: speed v0 (1 + u) exp(-u) + a0 t exp(-u); travel 2 v0 T + a0 T^2 in all."""
+    T = time_constant
+    u, decay = t / T, np.exp(-t / T)
+    return (T * (2.0 - (2.0 + u) * decay), (1.0 + u) * decay, -u * decay / T,
+            T * T * (1.0 - (1.0 + u) * decay), t * decay, (1.0 - u) * decay)
 
 
 class Brakes:
@@ -42,6 +45,7 @@ class Brakes:
         """arm index -> (the plant tick the hold began, why)."""
         self._posture = np.zeros((n, dof))  # where the arm was when the hold began [rad]
         self._speed = np.zeros((n, dof))  # and its joint speeds then [rad/s]
+        self._acceleration = np.zeros((n, dof))  # and accelerations [rad/s^2]
         self._since = np.zeros(n)  # [s] of holding
         self._integral = np.zeros((n, dof))
         self._taken_over: list[np.ndarray | None] = [None] * n  # the last torques, until the first hold's
@@ -56,6 +60,7 @@ class Brakes:
         data = self.plant.data
         self._posture[arm] = data.qpos[self.plant.qpos_adr[arm]]
         self._speed[arm] = data.qvel[self.plant.dof_adr[arm]]
+        self._acceleration[arm] = data.qacc[self.plant.dof_adr[arm]]
         self._since[arm] = 0.0
         self._integral[arm] = 0.0
         self._taken_over[arm] = None if torques is None else np.array(torques, dtype=float)
@@ -65,18 +70,21 @@ class Brakes:
         """The holding torques of a held arm for the coming period, from the simulation's state now."""
         plant, data = self.plant, self.plant.data
         dofs, period = plant.dof_adr[arm], plant.config.control_period
-        travel, speed, acceleration = stop_glide(self._since[arm])
-        target = self._posture[arm] + self._speed[arm] * travel
+        v0, a0 = self._speed[arm], self._acceleration[arm]
+        travel, speed, acceleration, travel_a, speed_a, acceleration_a = stop_glide(self._since[arm])
+        target = self._posture[arm] + v0 * travel + a0 * travel_a
         error = target - data.qpos[plant.qpos_adr[arm]]
         self._integral[arm] += error * period
         self._since[arm] += period
         mujoco.mj_fullM(plant.model, data, self._inertia)
         inertia = self._inertia[np.ix_(dofs, dofs)]
+        glide_acceleration = v0 * acceleration + a0 * acceleration_a
         if self._taken_over[arm] is not None:  # bumpless: at t = 0 the command below gives the last torques
-            self._integral[arm] = np.linalg.solve(inertia, self._taken_over[arm] - data.qfrc_bias[dofs]) / HOLD_KI
+            static = self._taken_over[arm] - data.qfrc_bias[dofs] - inertia @ glide_acceleration
+            self._integral[arm] = np.linalg.solve(inertia, static) / HOLD_KI
             self._taken_over[arm] = None
-        command = (self._speed[arm] * acceleration + HOLD_KP * error
-                   + HOLD_KV * (self._speed[arm] * speed - data.qvel[dofs]) + HOLD_KI * self._integral[arm])
+        command = (glide_acceleration + HOLD_KP * error
+                   + HOLD_KV * (v0 * speed + a0 * speed_a - data.qvel[dofs]) + HOLD_KI * self._integral[arm])
         return data.qfrc_bias[dofs] + inertia @ command
 
     def report(self, names: list[str]) -> dict:

@@ -289,7 +289,7 @@ class RobotProcess:
                 start = ArmSetpoint(arm.pose.copy(), np.array(arm.twist), np.zeros(6), np.zeros(6))
             else:  # from the last setpoint's pose and twist: the push of the arm's impedance stays as it was
                 start = ArmSetpoint.from_wire_body(np.array(_setpoint_body(last)))
-            self._hold_from = (np.array(start.pose), np.array(start.twist))
+            self._hold_from = (np.array(start.pose), np.array(start.twist), np.array(start.acceleration))
             hold = ArmSetpoint(np.array(start.pose), np.zeros(6), np.zeros(6), np.array(start.wrench))
             self.hold = hold._replace(wire=hold.wire_body())
             self._hold_ticks = 0
@@ -327,14 +327,15 @@ class RobotProcess:
     def _glide(self, wire: np.ndarray) -> None:
         """The hold's pose, twist and acceleration this frame: from the pose and twist it began with, to rest
         as the drives stop an arm (clients/plant/brakes.py stop_glide), so two arms stopped alike keep the box."""
-        pose, twist = self._hold_from
-        travel, speed, acceleration = stop_glide(self._hold_ticks * self.config.period)
+        pose, twist, accel = self._hold_from
+        travel, speed, acceleration, travel_a, speed_a, acceleration_a = stop_glide(
+            self._hold_ticks * self.config.period)
         self._hold_ticks += 1
-        moved = twist * travel
+        moved = twist * travel + accel * travel_a
         wire[SETPOINT_POSITION] = pose[:3, 3] + moved[:3]
         wire[SETPOINT_QUATERNION] = quaternion_from_matrix(so3_exp(moved[3:]) @ pose[:3, :3])
-        wire[SETPOINT_TWIST] = twist * speed
-        wire[SETPOINT_ACCELERATION] = twist * acceleration
+        wire[SETPOINT_TWIST] = twist * speed + accel * speed_a
+        wire[SETPOINT_ACCELERATION] = twist * acceleration + accel * acceleration_a
 
     def peer_gone(self, role: str) -> bytes | None:
         """A peer's liveliness token went: the service or another arm's controller gone, the task cannot go

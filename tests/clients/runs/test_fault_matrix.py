@@ -63,11 +63,11 @@ def _box_kept(tmp_path, since: int) -> tuple[float, float, float]:
     return float(squeeze[window].min()), float(squeeze[window].max()), float(slip)
 
 
-def _assert_box_kept(tmp_path, since: int, band: float = 0.2) -> None:
+def _assert_box_kept(tmp_path, since: int) -> None:
     low, high, slip = _box_kept(tmp_path, since)
     target = LAPS.internal_force
     assert slip <= 1e-3, f"the box slipped {slip * 1e3:.2f} mm"
-    assert max(target - low, high - target) <= band * target, (low, high)
+    assert max(target - low, high - target) <= 0.2 * target, (low, high)
 
 
 CLOCKS = [Clock.LOCKSTEP, Clock.PIPELINED]
@@ -75,9 +75,7 @@ CLOCKS = [Clock.LOCKSTEP, Clock.PIPELINED]
 
 
 def test_a_killed_robot_controller_in_lockstep(tmp_path):
-    """As on the pipelined clock (test_faults.py), but the squeeze asserted within 40 % only: killed a second
-    into the move it dipped to 7.1-7.3 N in 2 of 3 runs, some 27 ticks into the stop (9.1 N in the third): the
-    20 % of issue 19 is not met here yet."""
+    """As on the pipelined clock (test_faults.py)."""
     clock = Clock.LOCKSTEP
     run = _fault(tmp_path, clock, "robot/up6", "kill")
     assert run["codes"]["robot/up6"] == -signal.SIGKILL
@@ -86,7 +84,7 @@ def test_a_killed_robot_controller_in_lockstep(tmp_path):
     assert sv3x["hold_reason"].startswith("the robot/up6 process is gone") and sv3x["hold_tick"] - braked["tick"] <= 20
     assert run["service"]["stop_reason"].startswith("lost the up6 robot controller")
     assert run["robot-up6"]["final"] is False and braked["tick"] - run["robot-up6"]["tick"] <= 1.5 * _rate(run)
-    _assert_box_kept(tmp_path, braked["tick"], band=0.4)
+    _assert_box_kept(tmp_path, braked["tick"])
 
 
 def test_a_killed_service_in_lockstep(tmp_path):
