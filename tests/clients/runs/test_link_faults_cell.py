@@ -41,9 +41,10 @@ def test_the_up6_reaches_the_service_only_through_the_forwarder(tmp_path):
         wait_until(lambda: (s := status_of(session, cell, "service")) and s["phase"] == "move", 120.0, "the move")
         forwarder.stall()
         time.sleep(0.3)
-        before = status_of(session, cell, "plant")["tick"]
+        before = wait_until(lambda: status_of(session, cell, "plant"), 30.0, "the plant's status")["tick"]
         time.sleep(0.5)
-        assert status_of(session, cell, "plant")["tick"] == before  # the cell waits for the UP6's state
+        after = wait_until(lambda: status_of(session, cell, "plant"), 30.0, "the plant's status")["tick"]
+        assert after == before  # the cell waits for the UP6's state
         forwarder.resume()
         assert follow(cell, session, 300.0) == "done"
         assert forwarder.stats()["to_target"]["bytes"] > 100_000
@@ -60,7 +61,7 @@ def test_a_pipelined_cell_on_a_slow_link_completes_with_the_clean_figures(tmp_pa
         wait_until(lambda: (s := status_of(session, cell, "plant")) and s["tick"] > 0, 120.0, "the first tick")
         ticks = []
         while time.monotonic() - started < 5.0 and (s := status_of(session, cell, "service")) and s["phase"] != "done":
-            ticks.append(status_of(session, cell, "plant")["tick"])
+            ticks.append(wait_until(lambda: status_of(session, cell, "plant"), 30.0, "the plant's status")["tick"])
             time.sleep(0.5)
         forwarder.delay_s, forwarder.loss = 0.0, 0.0
         assert follow(cell, session, 600.0) == "done"

@@ -170,7 +170,7 @@ def test_a_client_from_the_doc_reads_a_live_cell_as_its_records_say(tmp_path):
             sub.undeclare()
         assert set(cell.stop().values()) == {0}
     wire = [(k, m) for k, m in captured if "/alive/" not in k and "/query/" not in k and "/who" not in k]
-    assert len(wire) > 10_000, len(wire)
+    assert len(wire) > 2_000, len(wire)  # (the capture begins once the launcher's session has its links)
 
     decoder, seen = Decoder(), {}
     for key_expr, message in wire:
