@@ -76,7 +76,8 @@ HOLD_FORCE_KI = 50.0
 """[1/s] integral gain of the hold's push loop: the feedforward follows the push's error at about 8 Hz."""
 HOLD_FORCE_KP = 1.0
 """[-] proportional gain of the hold's push loop: the push's error added to the feedforward at once (for the
-stop against an arm its drives hold stiffly)."""
+stop against an arm its drives hold stiffly). With both arms in their hold the two loops go unstable at about
+1.5 (1.2 is stable: tests/clients/runs/test_hold.py); 0.5 let a lockstep stop dip the squeeze by 28 %."""
 HOLD_FORCE_RANGE = 20.0
 """[N] at most this much push added or taken by the hold's loop."""
 

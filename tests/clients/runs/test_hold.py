@@ -66,3 +66,14 @@ def test_the_hold_settles_the_squeeze_within_20_percent(gone_at):
     held = squeeze[gone_at:]
     assert np.abs(held - target).max() <= 0.2 * target, (held.min(), held.max())
     assert abs(held[-1] - target) <= 0.02 * target, held[-1]
+
+
+@pytest.mark.slow
+def test_the_two_holds_push_loops_stay_stable_with_a_fifth_more_gain(monkeypatch):
+    """Both arms in their hold, each with its push loop on the one squeeze: stable with HOLD_FORCE_KP 20 % above
+    its value (at 1.5 times it the squeeze swung by hundreds of newtons)."""
+    import clients.robot.node as robot_node
+
+    monkeypatch.setattr(robot_node, "HOLD_FORCE_KP", 1.2 * robot_node.HOLD_FORCE_KP)
+    held = true_squeeze_after_the_service_goes(1500)[1500:]
+    assert np.abs(held - LAPS.internal_force).max() <= 0.2 * LAPS.internal_force, (held.min(), held.max())
