@@ -93,6 +93,7 @@ class PlantProcess:
         self.overruns = 0  # realtime: ticks the plant itself started late
         self.latency_us = recent_samples()  # torque message latency (send to receive)
         self.cycle_us = recent_samples()  # realtime: wall time from publishing tick k to its last torques [us]
+        self.on_brake = None  # called with an arm's name when its drives take it (the token that says so)
         self.frame = self.plant.reset()
         self.record_file: RowFile | None = None  # a row a tick: the true state when its frame went out, the torques
         self.snapshot: JsonSnapshot | None = None  # plant.json, rewritten every second
@@ -146,6 +147,11 @@ class PlantProcess:
         if arm in self.arms:
             k = self.arms.index(arm)
             self.brakes.engage(k, "its controller's liveliness token went", self.torques[k])
+            self._say_held(k)
+
+    def _say_held(self, arm: int) -> None:
+        if self.on_brake is not None:
+            self.on_brake(self.arms[arm])
 
     def step(self) -> None:
         """Hold the arms whose torques stopped, record the row of this tick (true state, torques applied) and step
@@ -155,6 +161,7 @@ class PlantProcess:
             self.silent[k] = 0 if answered >= tick else self.silent[k] + 1
             if self.silent[k] >= BRAKE_AFTER_TICKS and k not in brakes.engaged:
                 brakes.engage(k, f"no torques for {BRAKE_AFTER_TICKS} ticks", self.torques[k])
+                self._say_held(k)
         for k in brakes.engaged:
             self.torques[k] = brakes.torques(k)
         if self.record_file is not None:  # the state taken when this tick's frame went out, and its torques
@@ -213,6 +220,9 @@ def main(config: PlantNodeConfig) -> int:
         presence = Presence(session, cell, on_change=lambda role, alive: (
             None if alive or not role.startswith("robot/") else inbox.put("lost", role)))
         token = session.liveliness().declare_token(alive_key(cell, "plant"))
+        held_tokens = []  # plant/held/ARM: the drives hold that arm, so the others hold too and the task stops
+        proc.on_brake = lambda arm: held_tokens.append(
+            session.liveliness().declare_token(alive_key(cell, f"plant/held/{arm}")))
         try:
             presence.wait_for(["service", *(f"robot/{a}" for a in proc.arms)], config.startup_timeout, stop)
             wait_for_subscribers(sensor_pubs, config.startup_timeout, stop)
@@ -224,6 +234,8 @@ def main(config: PlantNodeConfig) -> int:
             inbox.check()
         finally:
             inbox.close()
+            for held in held_tokens:
+                held.undeclare()
             token.undeclare()
             presence.undeclare()
             for entity in (*subscribers, status_query, who, *sensor_pubs):

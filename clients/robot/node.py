@@ -348,9 +348,12 @@ class RobotProcess:
         return None
 
     def peer_held(self, role: str) -> bytes | None:
-        """Another arm's controller declared its held token: it follows no setpoint now, so neither does this
-        one (two force loops on one squeeze, the service's through this arm and the held arm's own, would work
-        against each other): it holds at once; the torques' message for the current frame, if any."""
+        """Another arm's controller declared its held token, or the plant's drives hold another arm: that arm
+        follows no setpoint now, so neither does this one (two force loops on one squeeze, the service's through
+        this arm and the held arm's own, would work against each other): it holds at once; the torques' message
+        for the current frame, if any."""
+        if role.startswith("plant/held/"):
+            return self.start_hold(f"the plant's drives hold the {role.removeprefix('plant/held/')}")
         return self.start_hold(f"the {role.removesuffix('/held')} controller is in its safe hold")
 
     def hold_due(self) -> bool:
@@ -420,8 +423,12 @@ def main(config: RobotNodeConfig) -> int:
             session.declare_subscriber(key(cell, Kind.ARM_SETPOINT, arm), inbox.handled(on_setpoint)),
         ]
         status_query = session.declare_queryable(query_key(cell, f"robot/{arm}", "status"), inbox.queries("status"))
-        proc.peers = Presence(session, cell, on_change=lambda role, alive: inbox.put("lost" if not alive else (
-            "held" if role.endswith("/held") and role != f"robot/{arm}/held" else "alive"), role))
+        def on_presence(role: str, alive: bool) -> None:
+            held = ((role.endswith("/held") and role != f"robot/{arm}/held")
+                    or (role.startswith("plant/held/") and role != f"plant/held/{arm}"))
+            inbox.put("lost" if not alive else "held" if held else "alive", role)
+
+        proc.peers = Presence(session, cell, on_change=on_presence)
         # the token once the service and the plant subscribe (the plant starts ticking when it sees it): a
         # message put before its subscriber is known is lost, and a lost first state leaves a frame unanswered
         token = None

@@ -448,6 +448,8 @@ def main(config: ServeConfig) -> int:
         def on_presence(role: str, alive: bool) -> None:
             if alive and role.removesuffix("/held") in roles and role.endswith("/held"):
                 inbox.put("held", roles[role.removesuffix("/held")])  # a robot in its safe hold says so
+            elif alive and role.startswith("plant/held/") and f"robot/{role[11:]}" in roles:
+                inbox.put("held", roles[f"robot/{role[11:]}"])  # the drives hold that arm
             elif not alive and role in (*roles, "plant"):
                 inbox.put("lost", roles.get(role, role))
 

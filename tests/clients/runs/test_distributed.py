@@ -205,7 +205,9 @@ def test_a_lost_arm_stops_the_task_and_the_other_arm_holds_at_once(tmp_path):
             # the SV3X's controller saw the UP6's token go too: it holds its grasp by itself
             hold = wait_until(lambda: (s := status_of(session, cell, "robot/sv3x")) and s["safe_hold"] and s, 30.0,
                               "the SV3X's safe hold")
-            assert hold["hold_reason"].startswith("the robot/up6 process is gone"), hold["hold_reason"]
+            # (or, should the plant's word come first, because the drives took the UP6)
+            reasons = ("the robot/up6 process is gone", "the plant's drives hold the up6")
+            assert hold["hold_reason"].startswith(reasons), hold["hold_reason"]
         codes = cell.stop()
         assert codes["robot/sv3x"] == 0 and codes["plant"] == 0
     finally:
