@@ -106,6 +106,12 @@ def status_of(session, cell: DistributedCell, role: str) -> dict | None:
     return answers[0] if answers and "error" not in answers[0] else None
 
 
+def wait_for_the_move(session, cell: DistributedCell, after_s: float = 1.0) -> dict:
+    """Wait until the service is `after_s` [s] of task time into the move; its status then."""
+    return wait_until(lambda: (s := status_of(session, cell, "service")) and s["phase"] == "move"
+                      and s["task_time_s"] > after_s and s, 120.0, "the move")
+
+
 def _assert_all_exited(cell: DistributedCell) -> None:
     for role, child in cell.children.items():
         assert child.process.poll() is not None, f"{role} still running"

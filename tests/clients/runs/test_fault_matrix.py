@@ -15,7 +15,7 @@ from clients.runs.distributed import DistributedCell
 from clients.runs.records import merge_records
 from service.cooperation.clock import Clock
 from service.recording.row_file import read_rows
-from tests.clients.runs.test_distributed import status_of, wait_until
+from tests.clients.runs.test_distributed import wait_for_the_move
 from tests.clients.runs.test_faults import LAPS, true_squeeze_and_slip
 
 pytestmark = pytest.mark.multiprocess
@@ -33,8 +33,7 @@ def _fault(tmp_path, clock: Clock, role: str, fault: str) -> dict:
     try:
         cell.start()
         with cell.session() as session:
-            wait_until(lambda: (s := status_of(session, cell, "service")) and s["phase"] == "move"
-                       and s["task_time_s"] > 1.0, 120.0, "the move")
+            wait_for_the_move(session, cell)
             process = cell.children[role].process
             if fault == "kill":
                 process.send_signal(signal.SIGKILL)

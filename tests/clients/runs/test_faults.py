@@ -20,7 +20,7 @@ from models.cell import Cell, CellConfig
 from models.grasp import internal_map, squeeze_directions
 from service.cooperation.clock import Clock
 from service.recording.row_file import read_rows
-from tests.clients.runs.test_distributed import SHORT, status_of, wait_until
+from tests.clients.runs.test_distributed import SHORT, status_of, wait_for_the_move, wait_until
 
 pytestmark = pytest.mark.multiprocess
 
@@ -53,8 +53,7 @@ def kill_in_the_move(cell: DistributedCell, role: str):
     """Start `cell`, SIGKILL its `role` process a second into the move, and give the launcher's session."""
     cell.start()
     with cell.session() as session:
-        wait_until(lambda: (s := status_of(session, cell, "service")) and s["phase"] == "move"
-                   and s["task_time_s"] > 1.0, 120.0, "the move")
+        wait_for_the_move(session, cell)
         cell.children[role].process.send_signal(signal.SIGKILL)
         cell.children[role].process.wait(timeout=10)
         yield session
@@ -171,17 +170,18 @@ def test_a_run_whose_process_dies_says_so_and_keeps_what_survived(tmp_path):
     recorded, the failure named, and the dead controller's report marked as not final."""
     from clients.runs.distributed import run_distributed
 
-    killed = []
+    killed, seen = [], []
 
     def kill_the_up6(sim_time: float, phase: str) -> None:
+        seen.append((round(sim_time, 3), str(phase)))
         report = tmp_path / "robot-up6.json"
         if not killed and phase == "move" and sim_time > 1.0 and report.exists():
             pid = json.loads(report.read_text())["pid"]
             os.kill(pid, signal.SIGKILL)
             killed.append(pid)
 
-    result, report = run_distributed(SHORT, tmp_path, clock=Clock.PIPELINED, progress=kill_the_up6)
-    assert killed
+    result, report = run_distributed(LAPS, tmp_path, clock=Clock.PIPELINED, progress=kill_the_up6)
+    assert killed, (report["failure"], seen[:3], seen[-3:], len(seen))
     assert "robot/up6" in report["failure"], report["failure"]
     assert report["exit_codes"]["robot/up6"] == -signal.SIGKILL
     assert any(line.startswith("robot/up6: its report is the last one") for line in report["missing"])
@@ -199,8 +199,7 @@ def test_a_stalled_service_puts_the_arms_in_their_hold_and_stops_the_task_when_i
     try:
         cell.start()
         with cell.session() as session:
-            wait_until(lambda: (s := status_of(session, cell, "service")) and s["phase"] == "move"
-                       and s["task_time_s"] > 1.0, 120.0, "the move")
+            wait_for_the_move(session, cell)
             service = cell.children["service"].process
             service.send_signal(signal.SIGSTOP)
             time.sleep(0.5)
