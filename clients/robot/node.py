@@ -72,12 +72,16 @@ SETPOINT_TWIST, SETPOINT_ACCELERATION = ARM_SETPOINT_WIRE["twist"], ARM_SETPOINT
 """Where a state's grasp quaternion and force, and a setpoint's force, pose, twist and acceleration lie among
 the body's floats."""
 
-HOLD_FORCE_KI = 50.0
-"""[1/s] integral gain of the hold's push loop: the feedforward follows the push's error at about 8 Hz."""
+HOLD_FORCE_KI = 300.0
+"""[1/s] integral gain of the hold's push loop while the other arm holds by its own loop too (the service gone:
+two loops on one squeeze). Stable with 1.2 times HOLD_FORCE_KP or 1.6 times this; twice this oscillates
+(tests/clients/runs/test_hold.py)."""
+HOLD_FORCE_KI_ALONE = 500.0
+"""[1/s] the same when this arm's loop is the squeeze's only one: the other arm's drives hold it stiffly (its
+controller gone). Stable with 1.2 times HOLD_FORCE_KP and 1.6 times this."""
 HOLD_FORCE_KP = 1.0
-"""[-] proportional gain of the hold's push loop: the push's error added to the feedforward at once (for the
-stop against an arm its drives hold stiffly). With both arms in their hold the two loops go unstable at about
-1.5 (1.2 is stable: tests/clients/runs/test_hold.py); 0.5 let a lockstep stop dip the squeeze by 28 %."""
+"""[-] proportional gain of the hold's push loop: the push's error added to the feedforward at once. The loop
+goes unstable at 1.5 with both arms in their hold, at 3 alone."""
 HOLD_FORCE_RANGE = 20.0
 """[N] at most this much push added or taken by the hold's loop."""
 
@@ -160,6 +164,7 @@ class RobotProcess:
         self.hold: ArmSetpoint | None = None
         self.hold_reason: str | None = None
         self.hold_tick: int | None = None  # the frame on which the hold began
+        self._hold_ki = HOLD_FORCE_KI  # [1/s] the push loop's integral gain in this hold
         self._hold_setpoint = None  # the hold as _answer takes it (setpoint_form)
         self._force_seen: np.ndarray | None = None  # [N] the claw's measured force, low-passed (world axes)
         self._last_setpoint = None  # the last one answered with: its grasp wrench is the one a hold keeps
@@ -279,10 +284,16 @@ class RobotProcess:
                                 else f"the command's compiled graph failed (code {code})")
         return native.torque_message
 
-    def start_hold(self, reason: str) -> bytes | None:
+    def start_hold(self, reason: str, alone: bool = False) -> bytes | None:
         """Enter the safe hold: the grasp frame glides to rest from the last setpoint's pose, at its speed, as
         the drives stop an arm (stop_glide), keeping the last commanded grasp wrench and the claw's push; the
-        torques' message for the current frame if it is unanswered."""
+        torques' message for the current frame if it is unanswered. alone: the other arm is held by its drives,
+        so this arm's push loop is the squeeze's only one (HOLD_FORCE_KI_ALONE); it may be said later, in the
+        hold, and the loop's output does not jump."""
+        if alone and self.hold is not None and self._hold_ki != HOLD_FORCE_KI_ALONE:
+            self._hold_integral *= self._hold_ki / HOLD_FORCE_KI_ALONE
+        if self.hold is None or alone:
+            self._hold_ki = HOLD_FORCE_KI_ALONE if alone else HOLD_FORCE_KI
         if self.hold is None:
             arm = self.controller.model
             last = self._last_setpoint
@@ -308,20 +319,20 @@ class RobotProcess:
         """In the hold: the grasp frame's glide to rest for this frame, and this claw's push along its grasp axis
         (into the box: the squeeze's share of this arm) kept at what its own wrist sensor read before the hold
         (low-passed over PUSH_SEEN_TIME): the wrench's feedforward moves by HOLD_FORCE_KP times the push's error
-        and HOLD_FORCE_KI times its integral (within +-HOLD_FORCE_RANGE). Without it the squeeze drifts once the
-        service's internal-force loop is gone: the arms' position loops alone do not keep it."""
+        and HOLD_FORCE_KI (or _ALONE) times its integral (within +-HOLD_FORCE_RANGE). Without it the squeeze
+        drifts once the service's internal-force loop is gone: the arms' position loops alone do not keep it."""
         body = arm_body(state)
         if self._hold_normal is None:
             self._hold_normal = matrix_from_quaternion(body[STATE_WIRE_QUATERNION])[:, 2]
             seen = body[STATE_WIRE_FORCE] if self._force_seen is None else self._force_seen
             self._hold_push = float(seen @ self._hold_normal)
         push = float(body[STATE_WIRE_FORCE] @ self._hold_normal)
-        limit = HOLD_FORCE_RANGE / HOLD_FORCE_KI
+        limit = HOLD_FORCE_RANGE / self._hold_ki
         self._hold_integral = min(max(self._hold_integral + (self._hold_push - push) * self.config.period, -limit),
                                   limit)
         wire = np.array(self.hold.wire)
         self._glide(wire)
-        wire[SETPOINT_WIRE_FORCE] += self._hold_normal * (HOLD_FORCE_KI * self._hold_integral
+        wire[SETPOINT_WIRE_FORCE] += self._hold_normal * (self._hold_ki * self._hold_integral
                                                           + HOLD_FORCE_KP * (self._hold_push - push))
         self._hold_setpoint = self.setpoint_form(wire)
 
@@ -344,7 +355,8 @@ class RobotProcess:
         torques' message for the current frame, if any."""
         if role == "service" or (role.count("/") == 1 and role.startswith("robot/")
                                  and role != f"robot/{self.config.arm}"):
-            return self.start_hold(f"the {role} process is gone (its liveliness token went)")
+            return self.start_hold(f"the {role} process is gone (its liveliness token went)",
+                                   alone=role != "service")
         return None
 
     def peer_held(self, role: str) -> bytes | None:
@@ -353,7 +365,7 @@ class RobotProcess:
         this arm and the held arm's own, would work against each other): it holds at once; the torques' message
         for the current frame, if any."""
         if role.startswith("plant/held/"):
-            return self.start_hold(f"the plant's drives hold the {role.removeprefix('plant/held/')}")
+            return self.start_hold(f"the plant's drives hold the {role.removeprefix('plant/held/')}", alone=True)
         return self.start_hold(f"the {role.removesuffix('/held')} controller is in its safe hold")
 
     def hold_due(self) -> bool:

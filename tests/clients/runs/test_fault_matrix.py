@@ -74,7 +74,7 @@ CLOCKS = [Clock.LOCKSTEP, Clock.PIPELINED]
 
 
 def test_a_killed_robot_controller_in_lockstep(tmp_path):
-    """As on the pipelined clock (test_faults.py), and within the same 25 %."""
+    """As on the pipelined clock (test_faults.py), and within the same 20 %."""
     clock = Clock.LOCKSTEP
     run = _fault(tmp_path, clock, "robot/up6", "kill")
     assert run["codes"]["robot/up6"] == -signal.SIGKILL
@@ -84,7 +84,7 @@ def test_a_killed_robot_controller_in_lockstep(tmp_path):
     assert sv3x["hold_tick"] - braked["tick"] <= 20
     assert run["service"]["stop_reason"].startswith("lost the up6 robot controller")
     assert run["robot-up6"]["final"] is False and braked["tick"] - run["robot-up6"]["tick"] <= 1.5 * _rate(run)
-    _assert_box_kept(tmp_path, braked["tick"], band=0.25)
+    _assert_box_kept(tmp_path, braked["tick"])
 
 
 def test_a_killed_service_in_lockstep(tmp_path):

@@ -105,12 +105,11 @@ def test_a_killed_robot_controllers_report_is_at_most_a_second_old_and_the_run_m
     assert len(result.log["t"]) == result.cycles  # every cycle of the service, with the plant's truth
 
 
-def test_the_squeeze_stays_within_25_percent_after_a_robot_controller_is_killed(killed_robot):
+def test_the_squeeze_stays_within_20_percent_after_a_robot_controller_is_killed(killed_robot):
     """The drives hold the lost arm, taking over its last torques; the other arm holds its grasp at once, both
-    stopping alike (stop_glide), the survivor's push kept by its own wrist sensor. The least squeeze measured
-    was 7.87-9.64 N (10 N asked), about 25 ticks into the stop: issue 19's 20 % is not met in every run."""
+    stopping alike (stop_glide), the survivor's push kept by its own wrist sensor, its loop the only one."""
     squeeze, target = killed_robot["squeeze"], LAPS.internal_force
-    assert np.abs(squeeze - target).max() <= 0.25 * target, (squeeze.min(), squeeze.max(), squeeze[-1])
+    assert np.abs(squeeze - target).max() <= 0.2 * target, (squeeze.min(), squeeze.max(), squeeze[-1])
     assert abs(squeeze[-1] - target) <= 0.05 * target, squeeze[-1]
 
 

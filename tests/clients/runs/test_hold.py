@@ -1,6 +1,7 @@
-"""The robots' safe hold keeps the squeeze when the service is gone, deterministically (no network): plant,
-robots and service in one lockstep loop through their handlers; at a tick the service stops answering and
-both robots enter their hold."""
+"""The robots' safe hold keeps the squeeze when the service or one arm's controller is gone, deterministically (no
+network): plant, robots and service in one lockstep loop through their handlers; at a tick the service stops
+answering and both robots hold, or the UP6's controller stops and the plant's drives hold its arm while the
+SV3X holds alone."""
 
 from __future__ import annotations
 
@@ -17,18 +18,21 @@ from service.network.transport import MemoryPublisher
 from tests.clients.runs.test_faults import LAPS
 
 HELD_FOR = 1500
-"""[ticks] of holding after the service is gone."""
+"""[ticks] of holding after the loss."""
 
 
-def true_squeeze_after_the_service_goes(gone_at: int) -> np.ndarray:
-    """The true squeeze [N] on every tick of the loop; the service answers ticks before `gone_at` only."""
+def true_squeeze_after_a_loss(gone_at: int, lost: str = "service", held_for: int = HELD_FOR) -> np.ndarray:
+    """The true squeeze [N] on every tick of the loop; the service answers ticks before `gone_at` only.
+    lost: "service" (both robots hold on that tick) or an arm's name (its controller answers no more, the
+    drives hold its arm, the other robot holds alone)."""
     plant = PlantProcess(PlantNodeConfig(task=LAPS))
     robots = [RobotProcess(RobotNodeConfig(task=LAPS, arm=a)) for a in plant.arms]
     service = ServiceProcess(ServeConfig(task=LAPS, autostart=True))
     frames, setpoints = [MemoryPublisher() for _ in robots], [MemoryPublisher() for _ in robots]
     models, e_hash = cell_arm_models(Cell(CellConfig())), internal_map(len(robots))
+    dead = None if lost == "service" else plant.arms.index(lost)
     squeeze = []
-    for tick in range(gone_at + HELD_FOR):
+    for tick in range(gone_at + held_for):
         plant.publish_frame(frames)
         answers = [robot.on_sensors(frames[k].sent.pop(), None) for k, robot in enumerate(robots)]
         if tick < gone_at:
@@ -37,12 +41,16 @@ def true_squeeze_after_the_service_goes(gone_at: int) -> np.ndarray:
             assert service.ready()
             service.cycle(setpoints)
             torques = [robot.on_setpoint(setpoints[k].sent.pop(), None) for k, robot in enumerate(robots)]
-        elif tick == gone_at:
+        elif tick == gone_at and dead is None:
             torques = [robot.start_hold("the service is gone") for robot in robots]
+        elif tick == gone_at:
+            plant.lose(f"robot/{lost}")
+            torques = [None if k == dead else robot.peer_gone(f"robot/{lost}") for k, robot in enumerate(robots)]
         else:
-            torques = [torques for _, torques in answers]  # in the hold each frame is answered at once
+            torques = [None if k == dead else torques for k, (_, torques) in enumerate(answers)]
         for k, message in enumerate(torques):
-            plant.on_torques(k, message, None)
+            if message is not None:
+                plant.on_torques(k, message, None)
         assert plant.complete(), tick
         plant.step()
         true = plant.plant.true_state()
@@ -60,7 +68,7 @@ def true_squeeze_after_the_service_goes(gone_at: int) -> np.ndarray:
 def test_the_hold_settles_the_squeeze_within_20_percent(gone_at):
     """Gone in the move: the true squeeze stays within 20 % of the task's on every tick of the hold and ends
     within 2 %."""
-    squeeze = true_squeeze_after_the_service_goes(gone_at)
+    squeeze = true_squeeze_after_a_loss(gone_at)
     target = LAPS.internal_force
     assert abs(squeeze[gone_at - 1] - target) < 1.0, "the squeeze before the loss"
     held = squeeze[gone_at:]
@@ -75,5 +83,29 @@ def test_the_two_holds_push_loops_stay_stable_with_a_fifth_more_gain(monkeypatch
     import clients.robot.node as robot_node
 
     monkeypatch.setattr(robot_node, "HOLD_FORCE_KP", 1.2 * robot_node.HOLD_FORCE_KP)
-    held = true_squeeze_after_the_service_goes(1500)[1500:]
+    held = true_squeeze_after_a_loss(1500)[1500:]
+    assert np.abs(held - LAPS.internal_force).max() <= 0.2 * LAPS.internal_force, (held.min(), held.max())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("gone_at", [1000, 3700, 10100])
+def test_an_arm_held_by_its_drives_and_one_holding_alone_keep_the_squeeze_within_20_percent(gone_at):
+    """The UP6's controller gone in the move (at ticks where the stop dipped the squeeze most with the shared
+    loop's gains): its drives hold it, the SV3X holds alone with HOLD_FORCE_KI_ALONE, the true squeeze stays
+    within 20 % on every tick and ends within 2 %."""
+    squeeze = true_squeeze_after_a_loss(gone_at, lost="up6")
+    held = squeeze[gone_at:]
+    assert np.abs(held - LAPS.internal_force).max() <= 0.2 * LAPS.internal_force, (held.min(), held.max())
+    assert abs(held[-1] - LAPS.internal_force) <= 0.02 * LAPS.internal_force, held[-1]
+
+
+@pytest.mark.slow
+def test_a_lone_push_loop_stays_stable_with_a_fifth_more_gain(monkeypatch):
+    """The SV3X's push loop the squeeze's only one: stable with HOLD_FORCE_KP 20 % and HOLD_FORCE_KI_ALONE 60 %
+    above their values (at three times HOLD_FORCE_KP the squeeze swung by hundreds of newtons)."""
+    import clients.robot.node as robot_node
+
+    monkeypatch.setattr(robot_node, "HOLD_FORCE_KP", 1.2 * robot_node.HOLD_FORCE_KP)
+    monkeypatch.setattr(robot_node, "HOLD_FORCE_KI_ALONE", 1.6 * robot_node.HOLD_FORCE_KI_ALONE)
+    held = true_squeeze_after_a_loss(3700, lost="up6")[3700:]
     assert np.abs(held - LAPS.internal_force).max() <= 0.2 * LAPS.internal_force, (held.min(), held.max())
