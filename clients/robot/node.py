@@ -6,9 +6,12 @@ pipelined: the torques of tick k apply the setpoint of tick k - 1 (tick 0's its 
 the frame and that setpoint are in.
 realtime: every sensor frame is answered at once with torques from the newest
 setpoint (the arm's own loop keeps the plant's 1 kHz whatever the service's
-rate); how many ticks old that setpoint was is counted.
+rate); how many ticks old that setpoint was is counted. A frame that waited
+more than STALE_FRAME_TICKS periods before this process took it (it was
+stopped, or starved) is dropped unanswered and counted: its tick is gone.
 
-Safe hold: when no setpoint answers a state within `hold_after` [s], or on
+Safe hold: when no setpoint answers a state within `hold_after` [s] (real
+time: also when the newest setpoint is STALE_SETPOINT_TICKS ticks old), or on
 SIGTERM, the controller holds its grasp frame where it is with the last
 commanded grasp wrench (so the box keeps its share of support), its claw's
 push into the box kept at what its wrist sensor read as the hold began (the
@@ -88,6 +91,13 @@ HOLD_FORCE_RANGE = 20.0
 PUSH_SEEN_TIME = 0.1
 """[s] time constant of the low-pass of the claw's measured force before a hold: the push the hold keeps."""
 
+STALE_SETPOINT_TICKS = 50
+"""[ticks] real time: a frame whose newest setpoint is older than this starts the safe hold (the service is
+stalled or gone). Clean real-time runs on two cores saw setpoints up to 19 ticks old."""
+STALE_FRAME_TICKS = 5
+"""[ticks] real time: a sensor frame sent longer ago than this many periods when its handler runs is dropped
+(answering a backlog after a stall would keep the CPU from the other processes for each of its frames)."""
+
 HOLD_ON_EXIT = 0.2
 """[s] a stopping controller keeps answering sensor frames with safe-hold torques before it exits."""
 
@@ -164,6 +174,8 @@ class RobotProcess:
         self.hold: ArmSetpoint | None = None
         self.hold_reason: str | None = None
         self.hold_tick: int | None = None  # the frame on which the hold began
+        self.on_hold = None  # called (no arguments) when a message's handler starts the hold: the main loop wakes
+        self.stale_frames = 0  # real time: frames dropped as too old to answer
         self._hold_ki = HOLD_FORCE_KI  # [1/s] the push loop's integral gain in this hold
         self._hold_setpoint = None  # the hold as _answer takes it (setpoint_form)
         self._force_seen: np.ndarray | None = None  # [N] the claw's measured force, low-passed (world axes)
@@ -171,6 +183,7 @@ class RobotProcess:
         self.late = 0
         self.commands = 0
         self.realtime = config.clock == Clock.REALTIME  # each frame answered at once with the newest setpoint
+        self._stale_frame_ns = STALE_FRAME_TICKS * config.period * 1e9
         self.lag = SETPOINT_LAG.get(config.clock, 0)  # [ticks] the setpoint a frame's torques apply: tick - lag
         # (in setpoint_form) realtime: the newest; pipelined: the newest, for the next frame
         self.setpoint: np.ndarray | bytes | None = None
@@ -193,6 +206,9 @@ class RobotProcess:
         """The arm state's message to publish and the torques' message to send at once (or None), or
         (None, None) if refused or another arm's."""
         arrived = time.monotonic_ns() if sent_ns is not None else 0  # the hop's end, before any work on it
+        if self.realtime and sent_ns is not None and arrived - sent_ns > self._stale_frame_ns:
+            self.stale_frames += 1
+            return None, None
         native = self.native
         if native is None:
             msg = self.frames.read(payload)
@@ -220,7 +236,14 @@ class RobotProcess:
         else:
             self._force_seen += (force - self._force_seen) * (self.config.period / PUSH_SEEN_TIME)
         if self.realtime and self.setpoint is not None:
-            self.setpoint_age.append(self.tick - self.setpoint_tick)
+            age = self.tick - self.setpoint_tick
+            self.setpoint_age.append(age)
+            if age > STALE_SETPOINT_TICKS:
+                torques = self.start_hold(f"no setpoint for {STALE_SETPOINT_TICKS} ticks after tick "
+                                          f"{self.setpoint_tick}")
+                if self.on_hold is not None:
+                    self.on_hold()
+                return state, torques
             return state, self._answer(self.setpoint)
         if self.lag and self.setpoint is not None and self.setpoint_tick == self._due_tick():
             self.silent_since = None
@@ -379,7 +402,7 @@ class RobotProcess:
             "arm": self.config.arm, "tick": self.tick,
             "commands": self.commands, "late_setpoints": self.late, "safe_hold": self.hold is not None,
             "hold_reason": self.hold_reason, "hold_tick": self.hold_tick,
-            "torque_saturated_cycles": self.controller.saturated,
+            "torque_saturated_cycles": self.controller.saturated, "stale_frames": self.stale_frames,
             "refused": refusals((self.sensors, self.setpoints)),
             "loop": self.meter.report(),
             "clock": self.config.clock,
@@ -441,6 +464,7 @@ def main(config: RobotNodeConfig) -> int:
             inbox.put("lost" if not alive else "held" if held else "alive", role)
 
         proc.peers = Presence(session, cell, on_change=on_presence)
+        proc.on_hold = lambda: inbox.put("wake")  # the held token goes out now, not at the loop's next timeout
         # the token once the service and the plant subscribe (the plant starts ticking when it sees it): a
         # message put before its subscriber is known is lost, and a lost first state leaves a frame unanswered
         token = None

@@ -5,6 +5,7 @@ process's record readable, the killed one's up to its last second."""
 from __future__ import annotations
 
 import json
+import os
 import signal
 import time
 
@@ -24,12 +25,18 @@ STALL_S = 0.5
 """[s] of a SIGSTOP."""
 
 
+RT_PRIORITY = 20
+"""SCHED_FIFO priority of the plant and the controllers in the real-time rows (without it a clean real-time run
+on two cores stops itself by rule within seconds)."""
+
+
 def _fault(tmp_path, clock: Clock, role: str, fault: str) -> dict:
     """Run LAPS on `clock`, hit `role` with `fault` a second into the move, let the cell go on for 2 s, stop it;
     the processes' reports (as they last wrote them) and the exit codes."""
     hold = ["--hold-after", "0.3"]
     cell = DistributedCell(LAPS, tmp_path, cell=f"{fault}{clock.value[0]}{role[0]}", clock=clock,
-                           extra={"robot/sv3x": hold, "robot/up6": hold})
+                           extra={"robot/sv3x": hold, "robot/up6": hold},
+                           rt_priority=RT_PRIORITY if clock == Clock.REALTIME else None)
     try:
         cell.start()
         with cell.session() as session:
@@ -130,6 +137,72 @@ def test_a_stalled_plant_or_robot_controller_pauses_the_cell_or_stops_it_by_rule
     else:
         assert reason.startswith("service stopped"), reason
     _assert_box_kept(tmp_path, min([r["hold_tick"] for r in held.values()], default=1000))
+
+
+def _may_run_real_time() -> bool:
+    try:
+        old = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RT_PRIORITY))
+        os.sched_setscheduler(0, old[0], old[1])
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
+real_time = pytest.mark.skipif(not _may_run_real_time(), reason="SCHED_FIFO refused: --rt-priority needs it")
+
+
+@real_time
+def test_a_killed_robot_controller_in_real_time(tmp_path):
+    """The plant's drives hold the lost arm on its token's loss or on 20 ticks without its torques, whichever
+    the wall clock brings first."""
+    run = _fault(tmp_path, Clock.REALTIME, "robot/up6", "kill")
+    braked, sv3x = run["plant"]["braked"]["up6"], run["robot-sv3x"]
+    assert braked["tick"] - run["plant"]["torques_tick"]["up6"] <= 20, braked
+    assert sv3x["hold_reason"].startswith(("the robot/up6 process is gone", "the plant's drives hold the up6"))
+    assert abs(sv3x["hold_tick"] - braked["tick"]) <= 20
+    assert run["service"]["stop_reason"].startswith("lost the up6")
+    _assert_box_kept(tmp_path, braked["tick"])
+
+
+@real_time
+def test_a_killed_service_in_real_time(tmp_path):
+    run = _fault(tmp_path, Clock.REALTIME, "service", "kill")
+    holds = [run[f"robot-{a}"] for a in ("sv3x", "up6")]
+    assert any(h["hold_reason"].startswith("the service process is gone") for h in holds), holds
+    assert max(h["hold_tick"] for h in holds) - min(h["hold_tick"] for h in holds) <= 20, holds
+    _assert_box_kept(tmp_path, min(h["hold_tick"] for h in holds))
+
+
+@real_time
+def test_a_killed_plant_in_real_time(tmp_path):
+    run = _fault(tmp_path, Clock.REALTIME, "plant", "kill")
+    assert run["service"]["stop_reason"].startswith("lost the plant")
+    assert all(code == 0 for role, code in run["codes"].items() if role != "plant"), run["codes"]
+
+
+@real_time
+def test_a_stalled_service_in_real_time_holds_the_arms_within_50_ticks(tmp_path):
+    """The robots answer each frame with the newest setpoint; once it is STALE_SETPOINT_TICKS old they hold,
+    both on the same frame, and the service, resumed, stops the task by rule."""
+    from clients.robot.node import STALE_SETPOINT_TICKS
+
+    run = _fault(tmp_path, Clock.REALTIME, "service", "stop")
+    assert run["codes"] == {"service": 0, "robot/sv3x": 0, "robot/up6": 0, "plant": 0}
+    holds = [run[f"robot-{a}"] for a in ("sv3x", "up6")]
+    assert all(h["hold_reason"].startswith(f"no setpoint for {STALE_SETPOINT_TICKS} ticks") for h in holds), holds
+    assert run["service"]["state"] in ("stopped", "done") and run["service"]["stop_reason"], run["service"]
+    _assert_box_kept(tmp_path, min(h["hold_tick"] for h in holds))
+
+
+@real_time
+def test_a_stalled_plant_in_real_time_is_held_by_rule(tmp_path):
+    run = _fault(tmp_path, Clock.REALTIME, "plant", "stop")
+    assert run["codes"] == {"service": 0, "robot/sv3x": 0, "robot/up6": 0, "plant": 0}
+    holds = [run[f"robot-{a}"] for a in ("sv3x", "up6")]
+    assert all(h["safe_hold"] for h in holds), holds
+    assert run["service"]["stop_reason"], run["service"]
+    _assert_box_kept(tmp_path, min(h["hold_tick"] for h in holds))
 
 
 def _rate(run: dict) -> float:
