@@ -17,12 +17,13 @@ from clients.runs.records import merge_records
 from service.cooperation.clock import SETPOINT_LAG, Clock
 from service.cooperation.task import task_for_clock
 from tests.clients.runs.test_distributed import SHORT, assert_same_run, status_of, wait_until
+from tests.clients.runs.test_faults import LAPS
 
 pytestmark = pytest.mark.multiprocess
 
 
-def _through_a_forwarder(tmp_path, clock: Clock, name: str, **faults) -> tuple[DistributedCell, Forwarder]:
-    cell = DistributedCell(SHORT, tmp_path, cell=name, clock=clock)
+def _through_a_forwarder(tmp_path, clock: Clock, name: str, task=SHORT, **faults) -> tuple[DistributedCell, Forwarder]:
+    cell = DistributedCell(task, tmp_path, cell=name, clock=clock)
     host, port = cell.endpoints["service"].removeprefix("tcp/").rsplit(":", 1)
     forwarder = Forwarder((host, int(port)), **faults)
     cell.route("robot/up6", "service", forwarder.endpoint)
@@ -36,7 +37,7 @@ def _clean_run(clock: Clock):
 
 def test_the_up6_reaches_the_service_only_through_the_forwarder(tmp_path):
     """With the link stalled, the service hears nothing of the UP6 (gossip would have linked them directly)."""
-    cell, forwarder = _through_a_forwarder(tmp_path, Clock.PIPELINED, "routed")
+    cell, forwarder = _through_a_forwarder(tmp_path, Clock.PIPELINED, "routed", task=LAPS)  # a move a poll sees
     with forwarder, cell, cell.session() as session:
         wait_until(lambda: (s := status_of(session, cell, "service")) and s["phase"] == "move", 120.0, "the move")
         forwarder.stall()
