@@ -313,11 +313,11 @@ class RobotProcess:
         torques' message for the current frame if it is unanswered. alone: the other arm is held by its drives,
         so this arm's push loop is the squeeze's only one (HOLD_FORCE_KI_ALONE); it may be said later, in the
         hold, and the loop's output does not jump."""
-        if alone and self.hold is not None and self._hold_ki != HOLD_FORCE_KI_ALONE:
-            self._hold_integral *= self._hold_ki / HOLD_FORCE_KI_ALONE
-        if self.hold is None or alone:
-            self._hold_ki = HOLD_FORCE_KI_ALONE if alone else HOLD_FORCE_KI
+        if self.hold is not None and alone and self._hold_ki != HOLD_FORCE_KI_ALONE:
+            self._hold_integral *= self._hold_ki / HOLD_FORCE_KI_ALONE  # the same output at the new gain
+            self._hold_ki = HOLD_FORCE_KI_ALONE
         if self.hold is None:
+            self._hold_ki = HOLD_FORCE_KI_ALONE if alone else HOLD_FORCE_KI
             arm = self.controller.model
             last = self._last_setpoint
             if last is None:  # no setpoint yet: from where the arm is
