@@ -5,6 +5,11 @@ it (a category 2 stop: the motors powered, the joints held at standstill). The p
 arm whose controller's liveliness token went, or whose torques have not come for BRAKE_AFTER_TICKS ticks:
 from then on that arm's torques are its own gravity and Coriolis terms plus a stiff joint-space hold, scaled by
 its inertia, of a posture that glides to rest from where it was (STOP_TIME), until the plant exits.
+
+The hold's integral acts only while one arm is held. Once a second arm of the chain closed through the box is
+held too, every hold keeps its integral where it is: two position integrators on one stiff chain fight, and
+the squeeze between them drifts without bound; held by proportional and damping terms on the torques they
+had, the arms keep it.
 """
 
 from __future__ import annotations
@@ -74,7 +79,8 @@ class Brakes:
         travel, speed, acceleration, travel_a, speed_a, acceleration_a = stop_glide(self._since[arm])
         target = self._posture[arm] + v0 * travel + a0 * travel_a
         error = target - data.qpos[plant.qpos_adr[arm]]
-        self._integral[arm] += error * period
+        if len(self.engaged) == 1:
+            self._integral[arm] += error * period
         self._since[arm] += period
         mujoco.mj_fullM(plant.model, data, self._inertia)
         inertia = self._inertia[np.ix_(dofs, dofs)]

@@ -26,6 +26,7 @@ from clients.plant.plant import Plant
 from service.cooperation.clock import Clock
 from service.cooperation.task import TaskConfig
 from service.network.transport import (
+    STAMP_EVERY,
     Endpoints,
     Inbox,
     LoopMeter,
@@ -83,6 +84,8 @@ class PlantProcess:
         # late, on the other clocks not at all (the plant has stepped on without them)
         self.streams = [Stream(Decoder(Kind.TORQUE_COMMAND, arm=k, bounds=bounds)) for k in range(len(self.arms))]
         self.behind = BEHIND_TICKS if config.clock == Clock.REALTIME else 0
+        # real time: every frame stamped, for the robots drop every frame that waited too long, not one in 8
+        self.stamp_every = 1 if config.clock == Clock.REALTIME else STAMP_EVERY
         n, dof = self.plant.n_arms, self.plant.dof
         self.torques = np.zeros((n, dof))  # the newest received, per arm
         self.torque_tick = [-1] * n  # the tick each of those answered (a list: read twice a message)
@@ -113,8 +116,9 @@ class PlantProcess:
         bodies = self._frame_bodies  # each arm's: its row of readings (q, dq, wrench_sensor), the contact force
         bodies[:, :-1] = f.readings
         bodies[:, -1] = f.contact_force
+        stamp = send_stamp(f.tick, self.stamp_every)
         for k, pub in enumerate(publishers):
-            pub.put(encode_body(Kind.SENSOR_FRAME, f.tick, f.time, k, bodies[k]), attachment=send_stamp(f.tick))
+            pub.put(encode_body(Kind.SENSOR_FRAME, f.tick, f.time, k, bodies[k]), attachment=stamp)
         if self.config.record is not None:  # the true state now, while the arms compute (off the loop's path)
             self._truth = self.plant.truth_state_row()
 

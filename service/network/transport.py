@@ -245,13 +245,14 @@ def _send_ns(sample: zenoh.Sample) -> int | None:
 STAMP_EVERY = 8
 """Ticks between two stamped ticks: the control messages of ticks k with k % STAMP_EVERY == 0 carry their send
 time (send_stamp), the others none. Per-hop latency is then a sample of one tick in 8; stamping every
-message would cost the cell CPU every cycle and lower the rate it runs at."""
+message would cost the cell CPU every cycle and lower the rate it runs at. A real-time plant stamps every
+sensor frame: a robot controller tells a frame too old to answer by its stamp."""
 
 
-def send_stamp(tick: int) -> bytes | None:
+def send_stamp(tick: int, every: int = STAMP_EVERY) -> bytes | None:
     """The attachment of a control message of plant tick `tick`: now (CLOCK_MONOTONIC [ns]) on every
-    STAMP_EVERY-th tick, else None (no attachment)."""
-    return SEND_TIME.pack(time.monotonic_ns()) if tick % STAMP_EVERY == 0 else None
+    `every`-th tick, else None (no attachment)."""
+    return SEND_TIME.pack(time.monotonic_ns()) if tick % every == 0 else None
 
 
 def alive_key(cell: str, role: str) -> str:

@@ -57,20 +57,22 @@ def _fault(tmp_path, clock: Clock, role: str, fault: str) -> dict:
     return {"codes": codes, **reports}
 
 
-def _box_kept(tmp_path, since: int) -> tuple[float, float, float]:
-    """From tick `since` to the launcher's stop (the drives taking the arms): the true squeeze's least and
-    most [N] and the box's largest slip in the UP6's claw [m]."""
+def _box_kept(tmp_path, since: int, until_tokens_go: bool = False) -> tuple[float, float, float]:
+    """From tick `since` to the launcher's stop (the drives taking the arms, or, until_tokens_go, only those
+    taken as their tokens went): the true squeeze's least and most [N] and the box's largest slip in the
+    UP6's claw [m]."""
     ticks, squeeze, in_claw = true_squeeze_and_slip(tmp_path, arm=1)
     plant = json.loads((tmp_path / "plant.json").read_text())
-    stopped = [b["tick"] for b in plant["braked"].values() if b["tick"] > since + 100]
+    stopped = [b["tick"] for b in plant["braked"].values()
+               if b["tick"] > since + 100 and (not until_tokens_go or "token" in b["reason"])]
     window = (ticks >= since) & (ticks < (min(stopped) if stopped else ticks[-1] + 1))
     assert window.sum() > 500, "the cell did not go on after the fault"
     slip = np.linalg.norm(in_claw[window] - in_claw[window][0], axis=1).max()
     return float(squeeze[window].min()), float(squeeze[window].max()), float(slip)
 
 
-def _assert_box_kept(tmp_path, since: int, band: float = 0.2) -> None:
-    low, high, slip = _box_kept(tmp_path, since)
+def _assert_box_kept(tmp_path, since: int, band: float = 0.2, until_tokens_go: bool = False) -> None:
+    low, high, slip = _box_kept(tmp_path, since, until_tokens_go)
     target = LAPS.internal_force
     assert slip <= 1e-3, f"the box slipped {slip * 1e3:.2f} mm"
     assert max(target - low, high - target) <= band * target, (low, high)
@@ -193,6 +195,22 @@ def test_a_stalled_service_in_real_time_holds_the_arms_within_50_ticks(tmp_path)
     assert all(h["hold_reason"].startswith(f"no setpoint for {STALE_SETPOINT_TICKS} ticks") for h in holds), holds
     assert run["service"]["state"] in ("stopped", "done") and run["service"]["stop_reason"], run["service"]
     _assert_box_kept(tmp_path, min(h["hold_tick"] for h in holds))
+
+
+@real_time
+def test_a_stalled_robot_controller_in_real_time_is_held_by_the_drives_and_the_other_arm_alone(tmp_path):
+    """The stalled arm's drives take it after 20 ticks and the other arm holds alone; resumed, the stalled
+    controller drops the frames that waited (all of them: every real-time frame is stamped) instead of
+    answering them on a core the other arm needs. Should the other arm's torques still come late past their
+    limit, its drives hold it too, and the two drive holds keep the squeeze until the launcher stops the
+    cell."""
+    run = _fault(tmp_path, Clock.REALTIME, "robot/up6", "stop")
+    assert run["codes"] == {"service": 0, "robot/sv3x": 0, "robot/up6": 0, "plant": 0}
+    braked = run["plant"]["braked"]
+    assert braked["up6"]["reason"] == "no torques for 20 ticks", braked
+    assert run["robot-sv3x"]["hold_reason"].startswith("the plant's drives hold the up6"), run["robot-sv3x"]
+    assert run["robot-up6"]["stale_frames"] >= 0.8 * STALL_S * _rate(run), run["robot-up6"]
+    _assert_box_kept(tmp_path, braked["up6"]["tick"], until_tokens_go=True)
 
 
 @real_time

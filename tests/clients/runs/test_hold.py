@@ -21,10 +21,12 @@ HELD_FOR = 1500
 """[ticks] of holding after the loss."""
 
 
-def true_squeeze_after_a_loss(gone_at: int, lost: str = "service", held_for: int = HELD_FOR) -> np.ndarray:
+def true_squeeze_after_a_loss(gone_at: int, lost: str = "service", held_for: int = HELD_FOR,
+                              then_braked_at: int | None = None) -> np.ndarray:
     """The true squeeze [N] on every tick of the loop; the service answers ticks before `gone_at` only.
     lost: "service" (both robots hold on that tick) or an arm's name (its controller answers no more, the
-    drives hold its arm, the other robot holds alone)."""
+    drives hold its arm, the other robot holds alone). then_braked_at: the tick the drives take the other arm
+    too (its torques late for their limit), both arms then held by their drives."""
     plant = PlantProcess(PlantNodeConfig(task=LAPS))
     robots = [RobotProcess(RobotNodeConfig(task=LAPS, arm=a)) for a in plant.arms]
     service = ServiceProcess(ServeConfig(task=LAPS, autostart=True))
@@ -48,8 +50,10 @@ def true_squeeze_after_a_loss(gone_at: int, lost: str = "service", held_for: int
             torques = [None if k == dead else robot.peer_gone(f"robot/{lost}") for k, robot in enumerate(robots)]
         else:
             torques = [None if k == dead else torques for k, (_, torques) in enumerate(answers)]
+        if tick == then_braked_at:
+            plant.brakes.engage(1 - dead, "no torques for 20 ticks", plant.torques[1 - dead])
         for k, message in enumerate(torques):
-            if message is not None:
+            if message is not None and k not in plant.brakes.engaged:
                 plant.on_torques(k, message, None)
         assert plant.complete(), tick
         plant.step()
@@ -74,6 +78,19 @@ def test_the_hold_settles_the_squeeze_within_20_percent(gone_at):
     held = squeeze[gone_at:]
     assert np.abs(held - target).max() <= 0.2 * target, (held.min(), held.max())
     assert abs(held[-1] - target) <= 0.02 * target, held[-1]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("gone_at", [1500, 3700])
+def test_both_arms_held_by_their_drives_keep_the_squeeze(gone_at):
+    """The UP6's controller lost, the SV3X holding alone; 0.4 s later the SV3X's torques late past their limit
+    (a starved core), so the drives hold both arms: the squeeze stays within 20 % and comes to rest (with
+    both holds integrating it drifted to 25 N or to -1.5 N in 2.6 s)."""
+    braked_at = gone_at + 400
+    squeeze = true_squeeze_after_a_loss(gone_at, "up6", held_for=3000, then_braked_at=braked_at)
+    target, both = LAPS.internal_force, squeeze[braked_at:]
+    assert np.abs(both - target).max() <= 0.2 * target, (both.min(), both.max())
+    assert np.ptp(both[-1000:]) <= 0.01 * target, both[-1000:]
 
 
 @pytest.mark.slow
