@@ -185,14 +185,19 @@ def test_a_killed_plant_in_real_time(tmp_path):
 
 @real_time
 def test_a_stalled_service_in_real_time_holds_the_arms_within_50_ticks(tmp_path):
-    """The robots answer each frame with the newest setpoint; once it is STALE_SETPOINT_TICKS old they hold,
-    both on the same frame, and the service, resumed, stops the task by rule."""
+    """The robots answer each frame with the newest setpoint; once it is STALE_SETPOINT_TICKS old they hold
+    (the later one may learn of the other's hold first, from its held token, a tick before its own newest
+    setpoint is that old), and the service, resumed, stops the task by rule."""
     from clients.robot.node import STALE_SETPOINT_TICKS
 
     run = _fault(tmp_path, Clock.REALTIME, "service", "stop")
     assert run["codes"] == {"service": 0, "robot/sv3x": 0, "robot/up6": 0, "plant": 0}
     holds = [run[f"robot-{a}"] for a in ("sv3x", "up6")]
-    assert all(h["hold_reason"].startswith(f"no setpoint for {STALE_SETPOINT_TICKS} ticks") for h in holds), holds
+    reasons = [(h["hold_reason"], h["hold_tick"]) for h in holds]
+    stale = [r.startswith(f"no setpoint for {STALE_SETPOINT_TICKS} ticks") for r, _ in reasons]
+    told = [r.startswith("the robot/") and r.endswith("is in its safe hold") for r, _ in reasons]
+    assert any(stale) and all(a or b for a, b in zip(stale, told)), (reasons, run["plant"]["braked"])
+    assert max(t for _, t in reasons) - min(t for _, t in reasons) <= 5, reasons
     assert run["service"]["state"] in ("stopped", "done") and run["service"]["stop_reason"], run["service"]
     _assert_box_kept(tmp_path, min(h["hold_tick"] for h in holds))
 
