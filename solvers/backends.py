@@ -1,5 +1,9 @@
 """QP backends behind one interface: `solve(problem) -> Solution`.
 
+Each backend also says, as `tie_weight`, the smallest weight its QPs may give an objective beside one of
+weight 1 (0: it takes a positive semidefinite Hessian), and as `primal_tolerance` how far outside a limit
+its answer may lie; solvers.distribution's strict modes use both.
+
 Each backend keeps one solver object per problem shape and name, built on the
 first call and updated and warm-started on the next ones, which is what makes
 a 1 ms loop affordable. Backend exceptions are re-raised as BackendError.
@@ -10,6 +14,7 @@ from __future__ import annotations
 import time
 import warnings
 
+import daqp
 import numpy as np
 import osqp
 import proxsuite
@@ -26,6 +31,61 @@ TOLERANCES = {
 """Named accuracy profiles; each backend maps them to its own settings."""
 
 
+class DaqpBackend:
+    """DAQP's dual active-set solver, one workspace per problem shape: each solve starts from the working set
+    the last one ended with (the limits that bound then), which on a 1 ms loop is mostly the answer.
+
+    Active-set: it ends on an exact vertex of its working set, takes a bounded number of iterations
+    (`iter_limit`), and gives the same answer for the same inputs. It needs a positive definite Hessian.
+    """
+
+    name = "daqp"
+    tie_weight = 1e-9  # its LDL^T updates take a Hessian this far from singular
+    def __init__(self, tolerance: str = "mid", iter_limit: int = 1000):
+        self.primal_tolerance = TOLERANCES[tolerance]["eps_abs"]
+        self.iter_limit = iter_limit
+        self._models: dict[tuple, daqp.Model] = {}
+
+    def solve(self, problem: QPProblem) -> Solution:
+        t0 = time.perf_counter()
+        n_eq = problem.A.shape[0]
+        if n_eq:
+            c = np.vstack([problem.A, problem.C])
+            lower, upper = np.concatenate([problem.b, problem.lower]), np.concatenate([problem.b, problem.u])
+        else:
+            c, lower, upper = problem.C, problem.lower, problem.u
+        key = (problem.name, problem.H.shape[0], n_eq, problem.C.shape[0])
+        entry = self._models.get(key)
+        try:
+            if entry is None:
+                sense = np.r_[np.full(n_eq, 5), np.zeros(problem.C.shape[0])].astype(np.intc)  # 5: equality
+                model = daqp.Model()
+                model.setup(problem.H, problem.g, np.ascontiguousarray(c), upper, lower, sense)
+                model.settings = {"primal_tol": self.primal_tolerance, "iter_limit": self.iter_limit}
+                self._models[key] = entry = [model, problem.H]
+            else:
+                model, hessian = entry
+                if problem.H is hessian or np.array_equal(problem.H, hessian):
+                    flag = model.update(f=problem.g, A=c, bupper=upper, blower=lower)
+                else:  # a new H refactors
+                    flag = model.update(H=problem.H, f=problem.g, A=c, bupper=upper, blower=lower)
+                    entry[1] = problem.H
+                if flag < 0:
+                    raise BackendError(f"daqp could not update its workspace for {problem.name}")
+            x, _, flag, info = model.solve()
+        except BackendError:
+            raise
+        except Exception as err:  # a backend's own exception type is not ours to leak
+            raise BackendError(f"daqp failed on {problem.name}: {err}") from err
+        lam = info["lam"]
+        return Solution(x, lam[:n_eq], lam[n_eq:], "solved" if flag > 0 else _DAQP_STATUS.get(flag, "failed"),
+                        info["iterations"], (time.perf_counter() - t0) * 1e6, self.name)
+
+
+_DAQP_STATUS = {-1: "infeasible", -4: "max_iter"}
+"""DAQP's exit flags other than success, as Solution.status (the rest: failed)."""
+
+
 class ProxSuiteBackend:
     """ProxSuite's dense ProxQP, warm-started with the previous result on a short budget, retried cold.
 
@@ -37,9 +97,11 @@ class ProxSuiteBackend:
     """
 
     name = "proxsuite"
+    tie_weight = 0.0
 
     def __init__(self, tolerance: str = "mid", max_iter: int = 200, warm_max_iter: int = 20):
         self.settings = TOLERANCES[tolerance]
+        self.primal_tolerance = self.settings["eps_abs"]
         self.max_iter = max_iter
         self.warm_max_iter = warm_max_iter
         self._qps: dict[tuple, proxsuite.proxqp.dense.QP] = {}
@@ -116,9 +178,11 @@ class OSQPBackend:
     """OSQP (ADMM) with equalities stacked as l = u rows, warm-started; dense pattern kept fixed."""
 
     name = "osqp"
+    tie_weight = 0.0
 
     def __init__(self, tolerance: str = "mid", max_iter: int = 20000):
         self.settings = TOLERANCES[tolerance]
+        self.primal_tolerance = self.settings["eps_abs"]
         self.max_iter = max_iter
         self._solvers: dict[tuple, osqp.OSQP] = {}
 
@@ -172,6 +236,14 @@ class OSQPBackend:
         )
 
 
+SEMIDEFINITE_OK = ("osqp", "proxqp")
+"""Solvers, by their qpsolvers or CasADi name, that take a positive semidefinite Hessian."""
+
+DEFINITE_TIE_WEIGHT = 1e-7
+"""The tie weight (`tie_weight`) of the other solvers: some take a Hessian with weights 1 and 1e-9 beside
+each other for singular."""
+
+
 def _split_inequalities(problem: QPProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """lower <= C x <= u as G x <= h, finite sides only; returns G, h and the row and sign of each G row."""
     rows, signs = [], []
@@ -198,6 +270,8 @@ class QpsolversBackend:
             )
         self.solver = solver
         self.name = f"qpsolvers:{solver}"
+        self.primal_tolerance = TOLERANCES[tolerance]["eps_abs"]
+        self.tie_weight = 0.0 if solver in SEMIDEFINITE_OK else DEFINITE_TIE_WEIGHT
         self.settings = TOLERANCES[tolerance]
 
     def solve(self, problem: QPProblem) -> Solution:
@@ -207,7 +281,8 @@ class QpsolversBackend:
         g, h, rows, signs = _split_inequalities(problem)
         qp = qpsolvers.Problem(problem.H, problem.g, g if h.size else None, h if h.size else None,
                                problem.A if problem.n_eq else None, problem.b if problem.n_eq else None)
-        opts = {"eps_abs": self.settings["eps_abs"], "eps_rel": self.settings["eps_rel"]}
+        opts = ({"primal_tol": self.settings["eps_abs"]} if self.solver == "daqp"
+                else {"eps_abs": self.settings["eps_abs"], "eps_rel": self.settings["eps_rel"]})
         t0 = time.perf_counter()
         try:
             with warnings.catch_warnings():  # dense matrices converted for sparse solvers: expected here
@@ -236,6 +311,8 @@ class CasadiBackend:
             raise BackendError(f"CasADi has no conic plugin {plugin!r}")
         self.plugin = plugin
         self.name = f"casadi:{plugin}"
+        self.primal_tolerance = TOLERANCES[tolerance]["eps_abs"]
+        self.tie_weight = 0.0 if plugin in SEMIDEFINITE_OK else DEFINITE_TIE_WEIGHT
         self.tolerance = tolerance
         self._solvers: dict[tuple, object] = {}
 
@@ -244,6 +321,7 @@ class CasadiBackend:
         base = {"error_on_fail": False}
         plugin_opts = {
             "qpoases": {"printLevel": "none", "terminationTolerance": eps},
+            "daqp": {"daqp": {"primal_tol": eps}},
             "osqp": {"osqp": {"verbose": False, "eps_abs": eps, "eps_rel": 0.0}},
             "proxqp": {"proxqp": {"eps_abs": eps}},
             "qrqp": {"print_iter": False, "print_header": False, "print_info": False},
@@ -277,7 +355,7 @@ class CasadiBackend:
                         solve_time_us=elapsed, backend=self.name)
 
 
-BACKENDS = {"proxsuite": ProxSuiteBackend, "osqp": OSQPBackend}
+BACKENDS = {"proxsuite": ProxSuiteBackend, "osqp": OSQPBackend, "daqp": DaqpBackend}
 """The backends of the 1 ms loop; qpsolvers:NAME and casadi:PLUGIN are built by make_backend."""
 
 

@@ -9,6 +9,7 @@ an answer without trusting the backend that produced it.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -55,7 +56,8 @@ class Solution:
 
     @property
     def ok(self) -> bool:
-        return self.status == "solved" and bool(np.all(np.isfinite(self.x)))
+        """Solved, and x finite (x.x is not finite exactly when an entry is not, or x is beyond 1e154)."""
+        return self.status == "solved" and math.isfinite(self.x @ self.x)
 
 
 def kkt_residuals(problem: QPProblem, solution: Solution) -> dict[str, float]:

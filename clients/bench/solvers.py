@@ -10,7 +10,7 @@ Problem sets
 Each backend solves every problem in sequence (warm starts carry over, as in
 the loop) with the QP stages forced (no fast path). Beside them, the loop's
 default path on the same calls: the distributor's compiled fast path, and
-ProxSuite's QP where a limit binds. Times: the backends' solve time, and the wall time
+the default backend's QPs where a limit binds. Times: the backends' solve time, and the wall time
 of the whole distribution (building the stages, updating, solving).
 """
 
@@ -86,8 +86,12 @@ def generated_problems(n_arms: int, count: int, seed: int = 0) -> list[Distribut
     return problems_of(generated_calls(n_arms, count, seed))
 
 
+LOOP_BACKEND = TaskConfig.model_fields["backend"].default
+"""The loop's default backend (a task's `backend`)."""
+
+
 def default_path_times(calls: list[tuple]) -> dict:
-    """The loop's own path per call: its compiled fast path, and ProxSuite's QP when a limit binds, on a
+    """The loop's own path per call: its compiled fast path, and the default backend's QPs when a limit binds, on a
     distributor like the call's own, made fresh once per distributor and warmed with its first call; wall
     time per call [us], and the share that took the fast path. The recorded sets share one distributor, so
     their calls run in sequence as in the loop (as every backend's do); a generated call has a distributor
@@ -96,7 +100,7 @@ def default_path_times(calls: list[tuple]) -> dict:
     fresh_for: dict[int, LoadDistributor] = {}
     for dist, args in calls:
         if id(dist) not in fresh_for:
-            fresh_for[id(dist)] = LoadDistributor(list(dist.capacity_force / GRAVITY), make_backend("proxsuite"),
+            fresh_for[id(dist)] = LoadDistributor(list(dist.capacity_force / GRAVITY), make_backend(LOOP_BACKEND),
                                                   dist.friction)
             fresh_for[id(dist)].distribute(*args)  # a first call warms the backend up
         fresh = fresh_for[id(dist)]

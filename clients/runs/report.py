@@ -23,6 +23,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from clients.runs.result import RunResult  # noqa: E402
+from models.cell import CellConfig  # noqa: E402
 from models.so3 import rotation_error  # noqa: E402
 from service.cooperation.states import Phase  # noqa: E402
 from service.coordination.force_estimation import make_estimator  # noqa: E402
@@ -46,6 +47,33 @@ def steady_window(log: dict, margin: float = 0.5) -> np.ndarray:
     return move & (t >= start) & (t <= end)
 
 
+def _period(log: dict) -> float:
+    """[s] the service's period: the shortest step of its rows (a real-time service's skip ticks)."""
+    steps = np.diff(log["t"])
+    return float(np.min(steps)) if len(steps) else 0.001
+
+
+def _distribution_times(times_us: np.ndarray, period_s: float) -> dict:
+    """The distribution's wall time a cycle [us] (posing and every stage included): median, p99, max, and
+    the cycles where it alone took longer than the control period."""
+    if not len(times_us):
+        return {"median_us": 0.0, "p99_us": 0.0, "max_us": 0.0, "over_period": 0}
+    return {"median_us": float(np.median(times_us)), "p99_us": float(np.percentile(times_us, 99)),
+            "max_us": float(np.max(times_us)), "over_period": int(np.sum(times_us > period_s * 1e6))}
+
+
+def grasp_truth_summary(log: dict, move: np.ndarray) -> dict:
+    """Over the motion phase, from the true values: the largest travel of the box along any pad since the
+    move began [mm] (a pad's slip), and the largest tangential over normal force of any claw."""
+    if not move.any() or "box_in_claw" not in log:
+        return {"slip_mm": {"max": float("nan")}, "friction_ratio_max": float("nan")}
+    along_pads = log["box_in_claw"][move][:, :, :2]
+    slip = np.linalg.norm(along_pads - along_pads[0], axis=2).max() * 1e3
+    ratios = log["friction_ratio_true"][move]
+    return {"slip_mm": {"max": float(slip)},
+            "friction_ratio_max": float(np.nanmax(ratios)) if np.isfinite(ratios).any() else float("nan")}
+
+
 def summarize(result: RunResult, run_dir: str | None) -> dict:
     """The summary of the issue's JSON form, from the motion phase's true values."""
     log = result.log
@@ -57,6 +85,9 @@ def summarize(result: RunResult, run_dir: str | None) -> dict:
     summary = {
         "task": result.task.name,
         "cycles": int(result.cycles),
+        "grasp": result.task.grasp,
+        "mu": CellConfig().pad_friction if result.task.grasp == "frictional" else None,  # a weld has none
+        **grasp_truth_summary(log, move),
         # force-controlled axes have no position target: their entry is null
         "position_error_mm": {axis: (_stats(err[:, i]) if i in position_axes else None) for i, axis in enumerate(AXES)},
         "orientation_error_mrad": _stats(rot),
@@ -66,7 +97,7 @@ def summarize(result: RunResult, run_dir: str | None) -> dict:
             "failures": int(result.qp_failures),
             "fallbacks": int(result.qp_fallbacks),
             "fast_path": int(result.qp_fast),
-            "median_solve_us": float(np.median(log["qp_time_us"])) if len(log["qp_time_us"]) else 0.0,
+            **_distribution_times(log["qp_time_us"], _period(log)),
             "max_iterations": int(np.max(log["qp_iterations"])) if len(log["qp_iterations"]) else 0,
         },
         "stop_reason": result.stop_reason,
@@ -88,9 +119,8 @@ def compare_estimators(result: RunResult, kinds=("eq5", "eq6", "filtered", "obse
     along world z [N] (max, rms).
     """
     log = result.log
-    steps = np.diff(log["t"])
-    period = float(np.min(steps)) if len(steps) else 0.001  # the service's period: its shortest step
-    dt = np.concatenate([[period], steps])  # a real-time service's rows are uneven where it skipped ticks
+    period = _period(log)
+    dt = np.concatenate([[period], np.diff(log["t"])])  # a real-time service's rows are uneven where it skipped ticks
     from models.box import BoxSpec
 
     box = BoxSpec()

@@ -172,7 +172,7 @@ class TaskConfig(_Strict):
     weight_hic: float = Field(default=1.0, gt=0.0, le=1e6)
     weight_internal: float = Field(default=1.0, gt=0.0, le=1e6)
     estimator: Literal["eq5", "eq6", "filtered", "observer"] = "observer"
-    backend: Literal["proxsuite", "osqp"] = "proxsuite"
+    backend: Literal["daqp", "proxsuite", "osqp"] = "daqp"
     phases: Phases = Phases()
     limits: Limits = Limits()
     gains: Gains = Gains()

@@ -10,6 +10,7 @@ joints: it sees arm states and sends setpoints, all in task space.
 from __future__ import annotations
 
 import operator
+import time
 from collections.abc import Sequence
 from itertools import repeat
 from typing import NamedTuple
@@ -24,8 +25,9 @@ from service.cooperation.states import Phase, TaskState
 from service.cooperation.supervisor import Supervisor, TaskClock
 from service.cooperation.task import TaskConfig, task_from_dict
 from service.coordination.cycle_graph import LOGGED_SLICES, CycleGraph, logged_layout, scalar_inputs
-from service.coordination.distributor import FrictionSpec, LoadDistributor
+from service.coordination.distributor import LoadDistributor
 from service.coordination.force_estimation import make_estimator
+from service.coordination.friction import FrictionSpec
 from service.coordination.hic import HybridImpedanceController
 from service.coordination.internal_force import InternalForceController
 from service.coordination.planner import PathPlanner, rectangle_moves, waypoint_moves
@@ -82,7 +84,7 @@ class CycleRecord(NamedTuple):
     squeeze_measured: float
     qp_status: str
     qp_iterations: int
-    qp_time_us: float
+    qp_time_us: float  # [us] the whole distribution's wall time: posing, every stage, a blend's second call
     fallback: bool
 
     object_position = property(lambda self: self.object_pose[:3, 3])
@@ -388,7 +390,7 @@ class CoordinationService:
         rate, rate_dot = self.task_clock.rate() if phase == Phase.MOVE else (1.0, 0.0)
         squeeze_desired = ramp * self.task.internal_force
         last = self.distributor.last_result
-        limited = last is not None and last.internal_residual > INTERNAL_TOLERANCE
+        limited = last is not None and max(last.internal_residual, last.hic_residual) > INTERNAL_TOLERANCE
         gains = self.task.gains
         scalars = scalar_inputs(path_time=sup.path_time(elapsed), rate=rate, rate_dot=rate_dot, ramp=ramp,
                                 stopped=float(stopped), squeeze_desired=squeeze_desired, hold_integral=float(limited),
@@ -409,6 +411,7 @@ class CoordinationService:
 
         priority = self._choose_priority(states, squeeze_desired, elapsed)
         weights = (self.task.weight_hic, self.task.weight_internal)
+        started_ns = time.perf_counter_ns()
         wrenches, result, fallback = self.distributor.distribute(states, pose[:3, 3], hic_wrench, internal_target,
                                                                  priority, weights, fast=fast)
         if self._blend_from is not None:
@@ -419,6 +422,7 @@ class CoordinationService:
                 old, _, _ = self.distributor.distribute(states, pose[:3, 3], hic_wrench, internal_target,
                                                         self._blend_from, weights, secondary=True, fast=fast)
                 wrenches = (1.0 - alpha) * old + alpha * wrenches
+        distribution_us = (time.perf_counter_ns() - started_ns) * 1e-3
 
         # each setpoint's message body (the graph's motion as it travels, then the wrench): a robot's graph
         # reads that body, in process as over the network
@@ -430,6 +434,6 @@ class CoordinationService:
         record = CycleRecord(  # positional, in the fields' order: the cheapest call
             str(phase), str(priority), pose, hic_wrench, wrenches, out.logged, squeeze_desired, squeeze_measured,
             result.status if result is not None else "error", result.iterations if result is not None else 0,
-            result.solve_time_us if result is not None else 0.0, fallback)
+            distribution_us, fallback)
         self.task_clock.advance(self.period)
         return setpoint_bodies, motion, wrenches, record

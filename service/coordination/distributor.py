@@ -25,6 +25,8 @@ from models.arms import GRAVITY
 from models.grasp import grasp_matrix, squeeze_directions
 from models.so3 import cross
 from service.coordination.fast_distribution import FastDistribution
+from service.coordination.friction import FRICTION_ROWS, FrictionSpec, pad_pyramid, pad_rows_in_world
+from service.coordination.qp_posing import ARMS, QPPosing
 from service.wire.messages import ArmState
 from solvers.distribution import (
     FAST_PATH_MARGIN,
@@ -32,6 +34,7 @@ from solvers.distribution import (
     DistributionResult,
     equality_solution,
     solve_distribution,
+    solve_posed,
 )
 from solvers.errors import SolverError
 from solvers.priority import Priority
@@ -39,24 +42,15 @@ from solvers.priority import Priority
 _IDENTITY6 = np.eye(6)
 _Z, _Y = np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])
 
-FRICTION_ROWS = 11
-"""Rows of one pad's friction pyramid: minimum normal force, 4 tangential, 2 torsion, 4 tipping."""
-
 FALLBACK_HOLD = 50
 """Cycles the last good answer may stand in for failed solves."""
 
+REACHED = 1e-9
+"""[N, N m] a higher objective's residual at or below which it counts as met exactly (solve_posed tries that
+first the next cycle)."""
+
 TORQUE_LEVER = 0.1
 """[m] capacity torque per newton of capacity force, and the regulariser's torque scale."""
-
-
-@dataclass(frozen=True)
-class FrictionSpec:
-    """A frictional grasp's pads: Coulomb mu, torsional coefficient [m], pad half-size [m], minimum normal force [N]."""
-
-    mu: float
-    torsion: float
-    pad_half_size: float
-    min_normal: float
 
 
 @dataclass
@@ -89,10 +83,14 @@ class LoadDistributor:
             self._moment_rows[4 * k + 1 : 4 * k + 4, a + 3 : a + 6] = 0.5 * np.eye(3)
             self._moment_rows[4 * k + 1 : 4 * k + 4, b + 3 : b + 6] = -0.5 * np.eye(3)
         self._fast = FastDistribution(self.n, self.Q, np.array(self._capacity_flat), FAST_PATH_MARGIN)
+        # two arms: the QP posed by one compiled call (M^-1 in closed form); more arms: in numpy
+        self._posing = (QPPosing(self.Q, np.array(self._capacity_flat), FAST_PATH_MARGIN, friction)
+                        if self.n == ARMS else None)
         self.counters = DistributorCounters()
         self.last_good: np.ndarray | None = None
         self._since_good = 0
         self.last_result: DistributionResult | None = None
+        self._reached: dict[Priority, bool] = {}  # per strict mode: its higher objective met exactly last time
 
     def internal_rows(self, grasp_points: np.ndarray) -> np.ndarray:
         """A_int: per neighbouring pair, its squeeze row then its three internal-moment rows."""
@@ -135,28 +133,10 @@ class LoadDistributor:
             c[r + 6 : r + 12, cols] = state.torque_map
             lo[r + 6 : r + 12], hi[r + 6 : r + 12] = state.torque_low, state.torque_high
             if self.friction is not None:
-                rows, f_lo, f_hi = self._friction_rows(state.pose[:3, :3])
-                c[r + 12 : r + per_arm, cols] = rows
+                _, f_lo, f_hi = pad_pyramid(self.friction)
+                c[r + 12 : r + per_arm, cols] = pad_rows_in_world(self.friction, state.pose[:3, :3])
                 lo[r + 12 : r + per_arm], hi[r + 12 : r + per_arm] = f_lo, f_hi
         return c, lo, hi
-
-    def _friction_rows(self, rotation: np.ndarray):
-        """Inner friction pyramid in the grasp frame (z the pad's normal into the object)."""
-        f = self.friction
-        t1, t2, nrm = rotation[:, 0], rotation[:, 1], rotation[:, 2]
-        mu = f.mu / np.sqrt(2.0)
-        zero = np.zeros(3)
-        rows = [np.r_[nrm, zero]]
-        lo, hi = [f.min_normal], [np.inf]
-        for t in (t1, t2):
-            rows += [np.r_[t - mu * nrm, zero], np.r_[t + mu * nrm, zero]]
-            lo += [-np.inf, 0.0]
-            hi += [0.0, np.inf]
-        for axis, coef in ((nrm, f.torsion), (t1, f.pad_half_size), (t2, f.pad_half_size)):
-            rows += [np.r_[-coef * nrm, axis], np.r_[coef * nrm, axis]]
-            lo += [-np.inf, 0.0]
-            hi += [0.0, np.inf]
-        return np.array(rows), np.array(lo), np.array(hi)
 
     def distribute(self, states: list[ArmState], center: np.ndarray, wrench_target: np.ndarray,
                    internal_target: np.ndarray, priority: Priority, weights: tuple[float, float] = (1.0, 1.0),
@@ -180,10 +160,22 @@ class LoadDistributor:
                     counters.fast += 1
                     self.last_result = result
                     return self._good(x), result, False
-        if result is None:
-            points = np.array([s.pose[:3, 3] for s in states])
-            W, a_int = grasp_matrix(points, center), self.internal_rows(points)
-            data = self._data(points, states, W, a_int, wrench_target, internal_target, priority, weights)
+        x_eq = None  # the equality solution, for the last fallback
+        if result is None and self._posing is not None:
+            x_eq, fits, r_hic, r_int, posed = self._posing(states, center, wrench_target, internal_target)
+            if fits and self.allow_fast_path:
+                result = DistributionResult(x_eq, "fast", True, (), (), r_hic, r_int)
+            else:
+                try:
+                    result = solve_posed(posed, priority, weights, self.backend, self._reached.get(priority, True))
+                except SolverError:
+                    result = None
+                else:
+                    higher = result.hic_residual if priority == Priority.HIC_FIRST else result.internal_residual
+                    self._reached[priority] = higher <= REACHED  # out of reach: two stages next cycle at once
+        elif result is None:
+            data = self.problem(states, center, wrench_target, internal_target, priority, weights)
+            x_eq = equality_solution(data)
             try:
                 result = solve_distribution(data, self.backend, allow_fast_path=self.allow_fast_path)
             except SolverError:
@@ -204,7 +196,9 @@ class LoadDistributor:
         self._since_good += 1
         if self.last_good is not None and self._since_good <= FALLBACK_HOLD:
             return self.last_good.reshape(self.n, 6).copy(), result, True
-        x = equality_solution(data)
+        if x_eq is None:
+            x_eq = equality_solution(self.problem(states, center, wrench_target, internal_target, priority, weights))
+        x = x_eq
         cap = np.concatenate(self._capacity)
         x = np.clip(np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0), -cap, cap)
         return x.reshape(self.n, 6), result, True

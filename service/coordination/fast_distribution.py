@@ -111,13 +111,13 @@ def fast_distribution_function(n: int, margin: float) -> ca.Function:
     return ca.Function("fast_distribution", [packed], [output_layout(n).vertcat(*outs)])
 
 
-def _cycle_layout(n: int) -> Layout:
+def cycle_layout(n: int) -> Layout:
     """The packed input's parts the caller fills each cycle, ahead of Q and the capacities."""
     return Layout((("center", 3), ("wrench_target", 6), ("internal_target", 4 * (n - 1)),
                    *((f"states[{k}]", ARM_STATE) for k in range(n))), f"fast distribution input for {n} arms")
 
 
-def _constants_layout(n: int) -> Layout:
+def constants_layout(n: int) -> Layout:
     """The packed input's last parts, bound once: the diagonal of Q and the capacity box [N, N m]."""
     return Layout((("q_diag", 6 * n), ("capacity", 6 * n)), f"fast distribution constants for {n} arms")
 
@@ -125,7 +125,7 @@ def _constants_layout(n: int) -> Layout:
 def input_layout(n: int) -> Layout:
     """The packed input for N arms: the object's centre [m], F_o^d [N; N m], the internal target t (4 per
     pair), each arm's ArmState.vector(), then the diagonal of Q and the capacity box [N, N m] (6N each)."""
-    return _cycle_layout(n) + _constants_layout(n)
+    return cycle_layout(n) + constants_layout(n)
 
 
 def output_layout(n: int) -> Layout:
@@ -147,12 +147,12 @@ class FastDistribution:
     def __init__(self, n: int, q_diag: np.ndarray, capacity: np.ndarray, margin: float):
         self.n = n
         self.function = _function(n, float(margin))
-        self._compiled = Compiled(self.function, tail=_constants_layout(n).concatenate(q_diag, capacity))
+        self._compiled = Compiled(self.function, tail=constants_layout(n).concatenate(q_diag, capacity))
         self._run, self._out = self._compiled.run, self._compiled.outputs[0]
         # the parts are copied into the bound input through a memoryview of it: a slice assignment is a
         # memcpy, cheaper than np.concatenate(out=), whose own cost is the same whatever the parts
         self._input = memoryview(self._compiled.head)
-        cycle, out = _cycle_layout(n), output_layout(n)
+        cycle, out = cycle_layout(n), output_layout(n)
         self._target_slots = tuple(cycle[name] for name in ("center", "wrench_target", "internal_target"))
         self._state_slots = [cycle[f"states[{k}]"] for k in range(n)]
         self._x = out["x"]
@@ -185,7 +185,7 @@ class FastDistribution:
 
 def _misfit(n: int, parts: list) -> str:
     """Which input has the wrong number of numbers (for the error message)."""
-    for (name, size), value in zip(_cycle_layout(n), parts):
+    for (name, size), value in zip(cycle_layout(n), parts):
         shape = np.shape(value)
         if shape != (size,):
             return f"{name} must be {size} numbers, got shape {shape}"

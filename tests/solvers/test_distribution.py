@@ -17,10 +17,10 @@ POINTS = np.array([[-0.065, 0.0, 0.42], [0.065, 0.0, 0.42]])
 CENTER = np.array([0.0, 0.0, 0.42])
 BACKEND_NAMES = available_backends()  # every backend installed here: the loop's two, qpsolvers', CasADi's
 
-# Backends that report failure on second stages (their band holds the first stage's attained values, on
-# the limits when the objectives conflict): a finding for the benchmark, kept visible here as xfail.
+# Backends that report failure on a strict mode's second stage when the objectives conflict: a finding for
+# the benchmark, kept visible here as xfail.
 DEGENERATE_FAILS = {
-    "casadi:highs": "HiGHS runs into its time limit on the degenerate second stage",
+    "casadi:highs": "HiGHS reports failure on internal_first's second stage of the conflict problem",
 }
 CONFLICT_BACKENDS = [
     pytest.param(b, marks=pytest.mark.xfail(reason=DEGENERATE_FAILS[b], strict=False)) if b in DEGENERATE_FAILS else b
@@ -77,7 +77,7 @@ def test_rigid_body_motion_squeezes_nothing_and_load_follows_capacity():
     assert x_equal[0, 2] == pytest.approx(x_equal[1, 2])
 
 
-def _conflict(priority):
+def conflict_problem(priority):
     """Neither objective attainable, and each taking what the other needs.
 
     Capacity boxes of 1 kg (9.81 N a force axis) and a torque headroom that
@@ -110,7 +110,7 @@ def _alone_residual(rows, target, data, backend):
 @pytest.mark.parametrize("backend", CONFLICT_BACKENDS)
 def test_strict_priority_keeps_the_higher_objective_as_if_alone(backend):
     for priority, higher in ((Priority.HIC_FIRST, "hic"), (Priority.INTERNAL_FIRST, "internal")):
-        data = _conflict(priority)
+        data = conflict_problem(priority)
         both = solve_distribution(data, make_backend(backend))
         assert both.ok and not both.fast_path
         rows, target = (data.W, data.wrench_target) if higher == "hic" else (data.A_int, data.internal_target)
@@ -120,7 +120,7 @@ def test_strict_priority_keeps_the_higher_objective_as_if_alone(backend):
         assert res_both == pytest.approx(res_alone, abs=1e-3)
         # and the lower objective does worse than when it comes first
         swapped = Priority.INTERNAL_FIRST if priority == Priority.HIC_FIRST else Priority.HIC_FIRST
-        other = solve_distribution(_conflict(swapped), make_backend(backend))
+        other = solve_distribution(conflict_problem(swapped), make_backend(backend))
         lower_here = both.internal_residual if higher == "hic" else both.hic_residual
         lower_there = other.internal_residual if higher == "hic" else other.hic_residual
         assert lower_here > lower_there + 1.0
@@ -129,7 +129,7 @@ def test_strict_priority_keeps_the_higher_objective_as_if_alone(backend):
 @pytest.mark.parametrize("priority", [Priority.HIC_FIRST, Priority.INTERNAL_FIRST, Priority.WEIGHTED])
 @pytest.mark.parametrize("backend", CONFLICT_BACKENDS)
 def test_kkt_residuals_and_backends_agree(priority, backend):
-    data = _conflict(priority)
+    data = conflict_problem(priority)
     reference = solve_distribution(data, make_backend("proxsuite", "high"))
     result = solve_distribution(data, make_backend(backend))
     assert result.ok, result.status
@@ -141,7 +141,7 @@ def test_kkt_residuals_and_backends_agree(priority, backend):
 def test_switched_is_never_solved_at():
     """switched is the coordinator's choice between hic_first and internal_first: the QP refuses it."""
     with pytest.raises(ValueError, match="priority must be one of hic_first, internal_first, weighted, got 'switched'"):
-        solve_distribution(_conflict(Priority.SWITCHED), ProxSuiteBackend(), allow_fast_path=False)
+        solve_distribution(conflict_problem(Priority.SWITCHED), ProxSuiteBackend(), allow_fast_path=False)
 
 
 def test_infeasible_problem_falls_back_flagged_counted_and_finite():
@@ -164,7 +164,7 @@ def test_unknown_backend_is_refused():
 
 
 def test_kkt_residuals_detect_a_wrong_answer():
-    data = _conflict(Priority.HIC_FIRST)
+    data = conflict_problem(Priority.HIC_FIRST)
     result = solve_distribution(data, ProxSuiteBackend())
     sol = result.stages[0]
     sol.x = sol.x + 0.1

@@ -49,7 +49,7 @@ def assert_same_run(a: dict, b: dict) -> None:
 def assert_same_summary(a: dict, b: dict, path: str = "") -> None:
     assert a.keys() == b.keys(), path
     for k in a:
-        if k in ("run_dir", "median_solve_us"):
+        if k in ("run_dir", "over_period") or k.endswith("_us"):  # where it is, and wall times
             continue
         if isinstance(a[k], dict):
             assert_same_summary(a[k], b[k], f"{path}.{k}")

@@ -5,7 +5,7 @@ import numpy as np
 from models.cell import Cell, CellConfig
 from service.cooperation.task import builtin_task
 from service.coordination.coordinator import BLEND_TIME, CoordinationService
-from service.coordination.distributor import FrictionSpec
+from service.coordination.friction import FrictionSpec
 from service.wire.messages import ArmState
 from solvers.priority import Priority
 
