@@ -64,14 +64,15 @@ def _distribution_times(times_us: np.ndarray, period_s: float) -> dict:
 
 def grasp_truth_summary(log: dict, move: np.ndarray) -> dict:
     """Over the motion phase, from the true values: the largest travel of the box along any pad since the
-    move began [mm] (a pad's slip), and the largest tangential over normal force of any claw."""
+    move began [mm] (a pad's slip), and the largest tangential over normal force of any claw (None for a
+    welded grasp, or where no claw pushed)."""
     if not move.any() or "box_in_claw" not in log:
-        return {"slip_mm": {"max": float("nan")}, "friction_ratio_max": float("nan")}
+        return {"slip_mm": {"max": None}, "friction_ratio_max": None}
     along_pads = log["box_in_claw"][move][:, :, :2]
     slip = np.linalg.norm(along_pads - along_pads[0], axis=2).max() * 1e3
     ratios = log["friction_ratio_true"][move]
     return {"slip_mm": {"max": float(slip)},
-            "friction_ratio_max": float(np.nanmax(ratios)) if np.isfinite(ratios).any() else float("nan")}
+            "friction_ratio_max": float(np.nanmax(ratios)) if np.isfinite(ratios).any() else None}
 
 
 def summarize(result: RunResult, run_dir: str | None) -> dict:

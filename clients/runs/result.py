@@ -20,8 +20,10 @@ def derive_truth(log: dict[str, np.ndarray], cell: Cell) -> dict[str, np.ndarray
     squeeze_true along the grasp line [N]; ref_rotation_error [rad] between reference and true rotation;
     box_in_claw (n, arms, 3) the box's centre in each grasp frame [m] (its x, y: along the pad, where a
     slip shows); friction_ratio_true (n, arms) each claw's tangential over normal force on the box (z of the
-    grasp frame is the pad's normal into the box; NaN where it does not push).
+    grasp frame is the pad's normal into the box; NaN where it does not push, and for a welded grasp, whose
+    claws hold by the weld).
     """
+    frictional = cell.config.grasp == "frictional"
     models = cell_arm_models(cell)
     e_hash = internal_map(len(models))
     grasp, internal, squeeze, in_claw, ratio = [], [], [], [], []
@@ -33,7 +35,8 @@ def derive_truth(log: dict[str, np.ndarray], cell: Cell) -> dict[str, np.ndarray
             wrenches.append(wrench)
             where.append(model.rotation.T @ (box - model.position))
             local = model.rotation.T @ wrench[:3]  # the claw's force on the box in its grasp frame
-            ratios.append(float(np.hypot(local[0], local[1]) / local[2]) if local[2] > 0.0 else np.nan)
+            ratios.append(float(np.hypot(local[0], local[1]) / local[2]) if frictional and local[2] > 0.0
+                          else np.nan)
         ratio.append(ratios)
         wrenches = np.array(wrenches)
         e = squeeze_directions(np.array([m.position for m in models]))[0]

@@ -42,7 +42,7 @@ def assert_same_run(a: dict, b: dict) -> None:
         if name in EXACT or x.dtype.kind not in "f":
             np.testing.assert_array_equal(x, y, err_msg=name)
         else:
-            scale = max(1.0, float(np.max(np.abs(x))))
+            scale = max(1.0, float(np.nanmax(np.abs(x)))) if np.isfinite(x).any() else 1.0
             np.testing.assert_allclose(x, y, rtol=0, atol=1e-9 * scale, err_msg=name)
 
 
