@@ -5,7 +5,13 @@ Decision variables: the grasp wrenches x = F_C (6N). Objectives:
 - HIC:       W x = F_o^d                      (6 rows)
 - internal:  A_int x = t                      (the controlled internal components)
 - load share: A_free x = s                    (the internal components left free, at the values
-                                               that x^T Q x, capacity-weighted, gives them)
+                                               that minimise x^T Q x, Q = diag(1/c per force axis,
+                                               1/(c 0.1 m^2) per torque axis), c an arm's rated
+                                               payload [kg])
+
+Q weighs the grasp torques too, so the free shear is not shared in the payloads' ratio: two grasps 130 mm
+apart lifting a box at its centre, the UP6 (6 kg) takes 1.61 times what the SV3X (3 kg) does, not 2, as
+unequal lifts cost grasp torques (tests/solvers/test_distribution.py).
 
 The three row blocks together, M = [W; A_int; A_free], are square and invertible, so when no limit binds
 every mode has the same exact answer: the equality solution (the `fast path`, which skips the QPs when no

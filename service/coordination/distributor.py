@@ -6,7 +6,8 @@ of it per torque axis), the arms' joint-torque headroom, and for a frictional
 grasp the friction pyramid with a minimum normal force. The controlled
 internal components of each grasp pair are its squeeze (along the line
 between the grasps) and its three internal moments; the remaining shear is
-the load share, left to the capacity-weighted regulariser.
+the load share, left to the regulariser x^T Q x (Q per arm: 1/payload per force axis, 1/(payload 0.1 m^2)
+per torque axis; for the box at rest it gives the UP6 1.61 times the SV3X's lift, not the payloads' 2).
 
 Fallbacks, each flagged and counted: a failed second stage keeps the first
 stage's answer (it honours the higher priority within the limits); a failed

@@ -67,11 +67,11 @@ def test_rigid_body_motion_squeezes_nothing_and_load_follows_capacity():
         wrench = np.r_[1.3 * accel + [0, 0, 1.3 * 9.81], 0, 0, 0]
         x, result, _ = dist.distribute(_states(), CENTER, wrench, np.zeros(4), Priority.HIC_FIRST)
         np.testing.assert_allclose(_internal(x), 0.0, atol=1e-9)
-    # the shear left free is shared by capacity: the UP6 (6 kg) lifts more than the SV3X (3 kg); not
-    # twice as much, since unequal lifts at symmetric grasps cost grasp torques, which the regulariser weighs too
+    # the shear left free goes by the regulariser: the UP6 (6 kg) lifts 1.61 times what the SV3X (3 kg) does, not
+    # twice, since unequal lifts at symmetric grasps cost grasp torques, which it weighs too (the docs say 1.61)
     x, _, _ = dist.distribute(_states(), CENTER, np.r_[0, 0, 12.753, 0, 0, 0], np.zeros(4), Priority.HIC_FIRST)
     assert x[:, 2].sum() == pytest.approx(12.753)
-    assert 1.4 * x[0, 2] < x[1, 2] < 2.0 * x[0, 2]
+    assert x[1, 2] / x[0, 2] == pytest.approx(1.612, abs=1e-3)
     equal = _distributor(capacities=(3.0, 3.0))
     x_equal, _, _ = equal.distribute(_states(), CENTER, np.r_[0, 0, 12.753, 0, 0, 0], np.zeros(4), Priority.HIC_FIRST)
     assert x_equal[0, 2] == pytest.approx(x_equal[1, 2])
