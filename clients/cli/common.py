@@ -32,11 +32,17 @@ def exit_if_stopped(summary: dict) -> None:
 
 
 def task_config(name: str):
-    """The built-in task `name` (rectangle, wall, frictional), else the task file at `name`; bad ones fail()."""
+    """The built-in task `name` (rectangle, wall, frictional), else the task file at `name`; bad ones, and
+    ones the cell cannot hold (CoordinationService.check_task), fail()."""
+    from clients.builders import plant_config_for
+    from models.cell import Cell
     from models.errors import ConfigError
     from service.cooperation.task import builtin_task, load_task
+    from service.coordination.coordinator import CoordinationService
 
     try:
-        return builtin_task(name) if name in ("rectangle", "wall", "frictional") else load_task(name)
+        task = builtin_task(name) if name in ("rectangle", "wall", "frictional") else load_task(name)
+        CoordinationService.check_task(task, Cell(plant_config_for(task).cell))
+        return task
     except ConfigError as err:
         fail(str(err))

@@ -274,9 +274,10 @@ def builtin_task(name: str) -> TaskConfig:
     if name == "frictional":
         # the box held by friction alone: softer internal-force loop (the pads' contacts are far less stiff
         # than the rigid grasp) with the arms damping their relative motion, and a squeeze above what
-        # carrying the box needs at the distributor's friction margin
+        # carrying the box needs at the distributor's friction margin (25.7 N along this path) and below what
+        # the SV3X can push (29.43 N): CoordinationService.check_task
         return TaskConfig(
-            name="frictional", grasp="frictional", priority=Priority.SWITCHED, internal_force=30.0,
+            name="frictional", grasp="frictional", priority=Priority.SWITCHED, internal_force=28.0,
             path=RectanglePath(width=0.10, height=0.08),
             gains=Gains(internal_kp=0.0, internal_ki=50.0, relative_damping=1.0),
         )

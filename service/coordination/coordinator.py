@@ -26,6 +26,7 @@ from service.cooperation.supervisor import Supervisor, TaskClock
 from service.cooperation.task import TaskConfig, task_from_dict
 from service.coordination.cycle_graph import LOGGED_SLICES, CycleGraph, logged_layout, scalar_inputs
 from service.coordination.distributor import LoadDistributor
+from service.coordination.feasibility import check_feasible
 from service.coordination.force_estimation import make_estimator
 from service.coordination.friction import FrictionSpec
 from service.coordination.hic import HybridImpedanceController
@@ -145,6 +146,14 @@ def _in_force(priority: Priority) -> Priority:
     return Priority.HIC_FIRST if priority == Priority.SWITCHED else priority
 
 
+def _friction_of(task: TaskConfig, cell: Cell) -> FrictionSpec | None:
+    """The pads the distributor plans with (FRICTION_MARGIN of their mu), or None for a welded grasp."""
+    if task.grasp != "frictional":
+        return None
+    return FrictionSpec(mu=FRICTION_MARGIN * cell.config.pad_friction, torsion=0.01,
+                        pad_half_size=cell.specs[0].claw.pad_half_size, min_normal=2.0)
+
+
 class CoordinationService:
     """The coordination layer for one task, fed arm states and returning arm setpoints."""
 
@@ -185,14 +194,22 @@ class CoordinationService:
 
     @classmethod
     def for_cell(cls, task: TaskConfig, cell: Cell, period: float) -> CoordinationService:
-        """The service for `task` on `cell`: its grasp frames, the arms' capacities and, for pads, friction."""
-        friction = None
-        if task.grasp == "frictional":
-            claw = cell.specs[0].claw
-            friction = FrictionSpec(mu=FRICTION_MARGIN * cell.config.pad_friction, torsion=0.01,
-                                    pad_half_size=claw.pad_half_size, min_normal=2.0)
+        """The service for `task` on `cell`: its grasp frames, the arms' capacities and, for pads, friction.
+        ConfigError if the cell cannot hold the task's squeeze or load (service.coordination.feasibility)."""
+        cls.check_task(task, cell)
         return cls(task, cell.box, [cell.box_T_grasp(k) for k in range(len(cell.specs))],
-                   [s.rated_payload for s in cell.specs], period, friction)
+                   [s.rated_payload for s in cell.specs], period, _friction_of(task, cell))
+
+    @staticmethod
+    def check_task(task: TaskConfig, cell: Cell) -> None:
+        """ConfigError naming what binds, by how much, if `cell` cannot hold `task`'s squeeze or load at all
+        (service.coordination.feasibility)."""
+        path = task.path
+        moves = (rectangle_moves(path.width, path.height, path.peak_speed, path.corner_blend, path.laps)
+                 if path.kind == "rectangle" else waypoint_moves(path.points))
+        points = np.array([cell.box_T_grasp(k)[:3, 3] for k in range(len(cell.specs))])
+        check_feasible(task.internal_force, cell.box.mass, points, [s.rated_payload for s in cell.specs],
+                       [s.name for s in cell.specs], moves, _friction_of(task, cell))
 
     def start(self, states: list[ArmState], running: bool = True) -> None:
         """Take the arms' current states as the task's start; run at once, or wait for `command("start")`.

@@ -230,3 +230,12 @@ def test_a_distributed_run_says_what_it_was_not():
     assert "deadline passed 3 times" in warnings[0] and "up6 2.00%" in warnings[1]
     assert "up6's drives held it from tick 900: no torques for 20 ticks" in warnings[2]
     assert not any("deadline" in w for w in distributed_warnings(faulty, Clock.REALTIME, task_ticks=4453))
+
+
+def test_a_task_the_cell_cannot_hold_is_refused_in_one_line(tmp_path):
+    task = tmp_path / "weak.toml"
+    task.write_text('name = "weak"\ngrasp = "frictional"\ninternal_force = 20\n')
+    out = tandem("run", str(task), "--out", str(tmp_path))
+    assert out.returncode == 2 and out.stderr.count("\n") == 1, out.stderr
+    assert out.stderr.startswith("tandem: internal_force 20 N: the pads hold") and "at least" in out.stderr
+    assert not any(tmp_path.glob("weak-*")), "a run folder for a task refused"

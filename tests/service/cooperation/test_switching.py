@@ -59,7 +59,7 @@ def test_near_slip_switches_to_internal_first_and_blends():
     service.start(safe)
     commands, priorities = [], []
     for k in range(1200):
-        states = safe if k < 700 else near_slip  # the squeeze phase is over by then: desired 30 N
+        states = safe if k < 700 else near_slip  # the squeeze phase is over by then: desired 28 N
         _, rec = service.cycle(states)
         commands.append(rec.grasp_command[0, 0])
         priorities.append(rec.priority)
