@@ -31,17 +31,23 @@ TOLERANCES = {
 """Named accuracy profiles; each backend maps them to its own settings."""
 
 
+DAQP_ITERATION_BUDGET = 200
+"""Iterations a DAQP solve may take (a whole distribution of the recorded sets took at most 35; an iteration of the
+two-arm QP costs about a microsecond here): the bound on a cycle's QP work."""
+
+
 class DaqpBackend:
     """DAQP's dual active-set solver, one workspace per problem shape: each solve starts from the working set
     the last one ended with (the limits that bound then), which on a 1 ms loop is mostly the answer.
 
     Active-set: it ends on an exact vertex of its working set, takes a bounded number of iterations
-    (`iter_limit`), and gives the same answer for the same inputs. It needs a positive definite Hessian.
+    (`iter_limit`: a QP that runs out of it is a failure, which the distributor counts and answers with its
+    fallback), and gives the same answer for the same inputs. It needs a positive definite Hessian.
     """
 
     name = "daqp"
     tie_weight = 1e-9  # its LDL^T updates take a Hessian this far from singular
-    def __init__(self, tolerance: str = "mid", iter_limit: int = 1000):
+    def __init__(self, tolerance: str = "mid", iter_limit: int = DAQP_ITERATION_BUDGET):
         self.primal_tolerance = TOLERANCES[tolerance]["eps_abs"]
         self.iter_limit = iter_limit
         self._models: dict[tuple, daqp.Model] = {}

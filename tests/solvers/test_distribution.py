@@ -203,3 +203,13 @@ def test_the_fast_path_gives_way_to_the_solver_when_a_limit_would_bind(limit):
     assert not result.fast_path and result.ok
     c, lo, hi = dist.limits(states)
     assert np.all(c @ x.ravel() <= hi + 1e-6) and np.all(c @ x.ravel() >= lo - 1e-6)
+
+
+def test_a_qp_past_daqps_iteration_budget_fails_flagged_never_late():
+    """The budget bounds a cycle's QP work: out of it, the result says so (the distributor then falls back)."""
+    from solvers.backends import DaqpBackend
+
+    for priority in (Priority.HIC_FIRST, Priority.INTERNAL_FIRST, Priority.WEIGHTED):
+        result = solve_distribution(conflict_problem(priority), DaqpBackend(iter_limit=1))
+        assert not result.ok and "max_iter" in result.status, result.status
+        assert solve_distribution(conflict_problem(priority), DaqpBackend()).ok
