@@ -156,22 +156,30 @@ def test_a_client_from_the_doc_reads_a_live_cell_as_its_records_say(tmp_path):
     from clients.runs.records import merge_records, plant_truth
     from service.cooperation.clock import Clock
     from service.network.node import ServeConfig
+    from service.network.transport import query
     from service.recording.row_file import read_rows
-    from tests.clients.runs.test_distributed import SHORT
+    from tests.clients.runs.test_distributed import SHORT, status_of, wait_until
 
     captured: list[tuple[str, bytes]] = []
-    cell = DistributedCell(SHORT, tmp_path, cell="doclive", clock=Clock.PIPELINED)
+    per_tick = ("/plant/sensors/", "/state", "/service/setpoint/", "/torques")  # service.wire.protocol.key
+    cell = DistributedCell(SHORT, tmp_path, cell="doclive", clock=Clock.PIPELINED, autostart=False)
     with cell, cell.session() as session:
         sub = session.declare_subscriber(f"tandem/{cell.cell}/*/**", zenoh.handlers.Callback(
             lambda sample: captured.append((str(sample.key_expr), sample.payload.to_bytes())), indirect=True))
         try:
+            # the task starts once the capture has every stream of a tick: the cell holds the box meanwhile
+            wait_until(lambda: (s := status_of(session, cell, "service")) and s["state"] == "waiting", 60.0,
+                       "the service to see the arms")
+            wait_until(lambda: all(any(kind in k for k, _ in captured[-400:]) for kind in per_tick), 60.0,
+                       "the capture to see every stream of a tick")
+            query(session, f"tandem/{cell.cell}/service/query/command", {"command": "start"})
             assert follow(cell, session, 300.0) == "done"
         finally:
             sub.undeclare()
         assert set(cell.stop().values()) == {0}
     wire = [(k, m) for k, m in captured if "/alive/" not in k and "/query/" not in k and "/who" not in k]
-    # best effort: the capture begins once the launcher's session has its links, and a publisher drops what a
-    # slow subscriber's link cannot take (Zenoh's congestion control); every message captured is checked
+    # a publisher may still drop what a slow subscriber's link cannot take (Zenoh's congestion control);
+    # every message captured is checked
     assert len(wire) > 300, len(wire)
 
     decoder, seen = Decoder(), {}
