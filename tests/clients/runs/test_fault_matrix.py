@@ -204,7 +204,8 @@ def test_a_stalled_service_in_real_time_holds_the_arms_within_50_ticks(tmp_path)
 
 @real_time
 def test_a_stalled_robot_controller_in_real_time_is_held_by_the_drives_and_the_other_arm_alone(tmp_path):
-    """The stalled arm's drives take it after 20 ticks and the other arm holds alone; resumed, the stalled
+    """The stalled arm's drives take it after 20 ticks and the other arm holds alone (on the plant's held
+    token, or on its stale-setpoint rule, whichever comes first); resumed, the stalled
     controller drops the frames that waited (all of them: every real-time frame is stamped) instead of
     answering them on a core the other arm needs. Should the other arm's torques still come late past their
     limit, its drives hold it too, and the two drive holds keep the squeeze until the launcher stops the
@@ -213,7 +214,10 @@ def test_a_stalled_robot_controller_in_real_time_is_held_by_the_drives_and_the_o
     assert run["codes"] == {"service": 0, "robot/sv3x": 0, "robot/up6": 0, "plant": 0}
     braked = run["plant"]["braked"]
     assert braked["up6"]["reason"] == "no torques for 20 ticks", braked
-    assert run["robot-sv3x"]["hold_reason"].startswith("the plant's drives hold the up6"), run["robot-sv3x"]
+    # the other arm holds alone on the plant's word, or, should that come later than 50 ticks, on its own
+    # stale-setpoint rule (the service, without the UP6's states, sends it none)
+    assert run["robot-sv3x"]["hold_reason"].startswith(("the plant's drives hold the up6",
+                                                        "no setpoint for 50 ticks")), run["robot-sv3x"]
     assert run["robot-up6"]["stale_frames"] >= 0.8 * STALL_S * _rate(run), run["robot-up6"]
     _assert_box_kept(tmp_path, braked["up6"]["tick"], until_tokens_go=True)
 
