@@ -47,6 +47,7 @@ class DaqpBackend:
 
     name = "daqp"
     tie_weight = 1e-9  # its LDL^T updates take a Hessian this far from singular
+
     def __init__(self, tolerance: str = "mid", iter_limit: int = DAQP_ITERATION_BUDGET):
         self.primal_tolerance = TOLERANCES[tolerance]["eps_abs"]
         self.iter_limit = iter_limit

@@ -139,14 +139,14 @@ def within_limits(data: DistributionData, x: np.ndarray) -> bool:
 class ObjectiveCoordinates:
     """The QP's data in r = M x: x = to_wrenches r; the limits lower <= limit_rows r <= upper (C M^-1, each row
     scaled to unit length with its bounds, so that every backend's tolerance means the same on every row);
-    the target of r (F_o^d, t, s); and the blocks of r (hic, internal, share), as index arrays."""
+    the target of r (F_o^d, t, s), r's blocks in that order; `internal`, the size k of its middle block."""
 
     to_wrenches: np.ndarray
     limit_rows: np.ndarray
     lower: np.ndarray
     upper: np.ndarray
     target: np.ndarray
-    blocks: dict[str, np.ndarray]
+    internal: int
     direct: dict | None = None
     """Per strict priority, its direct try already posed (stage 2 with the higher block at its target): the
     QP's (-weights * target, rows, lower, upper), or None (solve_posed poses it)."""
@@ -165,18 +165,9 @@ def objective_coordinates(data: DistributionData, share_target: np.ndarray) -> O
     if not np.all(np.isfinite(to_wrenches)):
         raise SolverError("the objectives' rows are singular: their inverse is not finite")
     target = np.concatenate([data.wrench_target, data.internal_target, share_target])
-    blocks = {"hic": np.arange(6), "internal": np.arange(6, 6 + k), "share": np.arange(6 + k, n)}
     rows = data.C @ to_wrenches
     scale = 1.0 / np.maximum(np.sqrt(np.einsum("ij,ij->i", rows, rows)), 1e-300)
-    return ObjectiveCoordinates(to_wrenches, rows * scale[:, None], data.lower * scale, data.u * scale, target,
-                                blocks)
-
-
-def _qp(name: str, weights: np.ndarray, target: np.ndarray, rows: np.ndarray, lower: np.ndarray,
-        upper: np.ndarray) -> QPProblem:
-    """minimise sum weights (r - target)^2 / 2 subject to lower <= rows r <= upper."""
-    hessian, no_rows, no_values = _diagonal(tuple(weights.tolist()))
-    return QPProblem(hessian, -weights * target, no_rows, no_values, rows, lower, upper, name=name)
+    return ObjectiveCoordinates(to_wrenches, rows * scale[:, None], data.lower * scale, data.u * scale, target, k)
 
 
 @lru_cache(maxsize=64)
@@ -213,6 +204,15 @@ class _Plan:
     rest: slice | np.ndarray | None = None  # stage 2's columns of r
 
 
+def second_stage_of(n: int, k: int, priority: Priority) -> tuple[slice, slice | np.ndarray, np.ndarray]:
+    """A strict priority's higher block of r (n numbers, k internal), the columns of r its second stage
+    solves for, and their weights (the lower objective's 1, the share's SHARE_WEIGHT)."""
+    hic, internal = slice(0, 6), slice(6, 6 + k)
+    first, second = (hic, internal) if priority == Priority.HIC_FIRST else (internal, hic)
+    rest = slice(6, n) if priority == Priority.HIC_FIRST else np.r_[0:6, 6 + k : n]
+    return first, rest, np.r_[np.ones(second.stop - second.start), np.full(n - 6 - k, SHARE_WEIGHT)]
+
+
 @lru_cache(maxsize=64)
 def _plan(n: int, k: int, priority: Priority, weights: tuple[float, float], tie: float) -> _Plan:
     hic, internal, share = slice(0, 6), slice(6, 6 + k), slice(6 + k, n)
@@ -220,10 +220,8 @@ def _plan(n: int, k: int, priority: Priority, weights: tuple[float, float], tie:
     if priority == Priority.WEIGHTED:
         w[hic], w[internal], w[share] = weights[0], weights[1], SHARE_WEIGHT
         return _Plan((str(priority),), (_diagonal(tuple(w.tolist()))[0],), (-w,))
-    first, second = (hic, internal) if priority == Priority.HIC_FIRST else (internal, hic)
-    w[first], w[second], w[share] = 1.0, tie, tie
-    rest = slice(6, n) if priority == Priority.HIC_FIRST else np.r_[0:6, 6 + k : n]
-    w2 = np.r_[np.ones(second.stop - second.start), np.full(n - 6 - k, SHARE_WEIGHT)]
+    first, rest, w2 = second_stage_of(n, k, priority)
+    w[:], w[first] = tie, 1.0
     hessians = (_diagonal(tuple(w.tolist()))[0], _diagonal(tuple(w2.tolist()))[0])
     return _Plan((f"{priority}_1", f"{priority}_2"), hessians, (-w, -w2), first, rest)
 
@@ -241,7 +239,7 @@ def solve_posed(oc: ObjectiveCoordinates, priority: Priority, weights: tuple[flo
     tolerance of them, is then feasible in stage 2, which can never be infeasible for it."""
     _check_priority(priority)
     g, lo, hi, target = oc.limit_rows, oc.lower, oc.upper, oc.target
-    n, k = target.size, oc.blocks["internal"].size
+    n, k = target.size, oc.internal
     # the lower objectives at the backend's tie weight (0 where it takes a semidefinite Hessian): the higher
     # one then gives up a few times that, relative, to them
     plan = _plan(n, k, priority, tuple(weights), getattr(backend, "tie_weight", DEFINITE_TIE_WEIGHT))

@@ -146,6 +146,14 @@ def _in_force(priority: Priority) -> Priority:
     return Priority.HIC_FIRST if priority == Priority.SWITCHED else priority
 
 
+def _moves_of(task: TaskConfig) -> list:
+    """The task's path as the planner's minimum-jerk moves."""
+    path = task.path
+    if path.kind == "rectangle":
+        return rectangle_moves(path.width, path.height, path.peak_speed, path.corner_blend, path.laps)
+    return waypoint_moves(path.points)
+
+
 def _friction_of(task: TaskConfig, cell: Cell) -> FrictionSpec | None:
     """The pads the distributor plans with (FRICTION_MARGIN of their mu), or None for a welded grasp."""
     if task.grasp != "frictional":
@@ -185,11 +193,7 @@ class CoordinationService:
         self.max_cycle_ticks = stable_cycle_ticks(imp.mass, imp.damping, imp.stiffness, period)
         self.lost_ticks = 0  # ticks beyond max_cycle_ticks that the task clock did not count
         self.last_errors = (0.0, 0.0, 0.0)  # position [m], orientation [rad], internal force [N], measured
-        path = task.path
-        if path.kind == "rectangle":
-            self.moves = rectangle_moves(path.width, path.height, path.peak_speed, path.corner_blend, path.laps)
-        else:
-            self.moves = waypoint_moves(path.points)
+        self.moves = _moves_of(task)
         self.graph = CycleGraph(self)
 
     @classmethod
@@ -204,9 +208,7 @@ class CoordinationService:
     def check_task(task: TaskConfig, cell: Cell) -> None:
         """ConfigError naming what binds, by how much, if `cell` cannot hold `task`'s squeeze or load at all
         (service.coordination.feasibility)."""
-        path = task.path
-        moves = (rectangle_moves(path.width, path.height, path.peak_speed, path.corner_blend, path.laps)
-                 if path.kind == "rectangle" else waypoint_moves(path.points))
+        moves = _moves_of(task)
         points = np.array([cell.box_T_grasp(k)[:3, 3] for k in range(len(cell.specs))])
         check_feasible(task.internal_force, cell.box.mass, points, [s.rated_payload for s in cell.specs],
                        [s.name for s in cell.specs], moves, _friction_of(task, cell))

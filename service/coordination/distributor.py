@@ -161,8 +161,7 @@ class LoadDistributor:
                     counters.fast += 1
                     self.last_result = result
                     return self._good(x), result, False
-        x_eq = None  # the equality solution, for the last fallback
-        if result is None and self._posing is not None:
+        if result is None and self._posing is not None:  # (x_eq: the equality solution, for the last fallback)
             x_eq, fits, r_hic, r_int, posed = self._posing(states, center, wrench_target, internal_target)
             if fits and self.allow_fast_path:
                 result = DistributionResult(x_eq, "fast", True, (), (), r_hic, r_int)
@@ -197,11 +196,8 @@ class LoadDistributor:
         self._since_good += 1
         if self.last_good is not None and self._since_good <= FALLBACK_HOLD:
             return self.last_good.reshape(self.n, 6).copy(), result, True
-        if x_eq is None:
-            x_eq = equality_solution(self.problem(states, center, wrench_target, internal_target, priority, weights))
-        x = x_eq
         cap = np.concatenate(self._capacity)
-        x = np.clip(np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0), -cap, cap)
+        x = np.clip(np.nan_to_num(x_eq, nan=0.0, posinf=0.0, neginf=0.0), -cap, cap)
         return x.reshape(self.n, 6), result, True
 
     def problem(self, states: list[ArmState], center: np.ndarray, wrench_target: np.ndarray,

@@ -11,7 +11,8 @@ One C call a cycle poses what numpy would pose in some sixty calls.
 
 Input: fast_distribution.input_layout(2). Output (`output_layout`): x_eq (12), fits (1), |W x_eq - F_o^d|,
 |A_int x_eq - t|, M^-1 (12 x 12 row by row), the limits' rows (m x 12 row by row), their lower and upper
-bounds (m each), the target of r (12).
+bounds (m each), the target of r (12), then per strict priority its direct try (solvers.distribution
+solve_posed): -weights * target, rows and bounds of its second stage with the higher block at its target.
 """
 
 from __future__ import annotations
@@ -26,13 +27,13 @@ from service.codegen.symbolic import Compiled, cross, native, pose_sx, skew
 from service.coordination.fast_distribution import constants_layout, cycle_layout, fast_distribution_sx, input_layout
 from service.coordination.friction import FRICTION_ROWS, FrictionSpec, pad_pyramid
 from service.wire.messages import ARM_STATE, ArmState
-from solvers.distribution import SHARE_WEIGHT, ObjectiveCoordinates
+from solvers.distribution import ObjectiveCoordinates, second_stage_of
 from solvers.priority import Priority
 
 ARMS = 2
 """The closed form of M^-1 is the two-arm one; more arms pose the QP in numpy (solvers.distribution)."""
-BLOCKS = {"hic": np.arange(6), "internal": np.arange(6, 10), "share": np.arange(10, 12)}
-"""The objectives' blocks of r for two arms."""
+INTERNAL = 4
+"""Controlled internal components of two arms: the squeeze and three moments."""
 
 
 def limit_count(friction_rows: int) -> int:
@@ -40,20 +41,23 @@ def limit_count(friction_rows: int) -> int:
     return ARMS * (12 + friction_rows)
 
 
-DIRECT = {Priority.HIC_FIRST: (slice(0, 6), np.arange(6, 12)),
-          Priority.INTERNAL_FIRST: (slice(6, 10), np.r_[0:6, 10:12])}
-"""Per strict priority: its higher block of r, and the columns its direct try solves for (solve_posed)."""
+DIRECT = {p: second_stage_of(12, INTERNAL, p) for p in (Priority.HIC_FIRST, Priority.INTERNAL_FIRST)}
+"""Per strict priority: its higher block of r, the columns its direct try solves for, and their weights."""
 
 
 def output_layout(friction_rows: int) -> Layout:
     m = limit_count(friction_rows)
     direct = []
-    for priority, (_, rest) in DIRECT.items():
-        direct += [(f"{priority}_f", rest.size), (f"{priority}_rows", m * rest.size), (f"{priority}_lower", m),
+    for priority, (_, rest, _) in DIRECT.items():
+        direct += [(f"{priority}_f", _size(rest)), (f"{priority}_rows", m * _size(rest)), (f"{priority}_lower", m),
                    (f"{priority}_upper", m)]
     return Layout((("x", 12), ("fits", 1), ("hic_residual", 1), ("internal_residual", 1), ("to_wrenches", 144),
                    ("limit_rows", 12 * m), ("lower", m), ("upper", m), ("target", 12), *direct),
                   f"distribution posing output, {m} limit rows")
+
+
+def _size(columns: slice | np.ndarray) -> int:
+    return len(np.arange(12)[columns])
 
 
 def _unit(v):
@@ -108,11 +112,11 @@ def qp_posing_function(friction: FrictionSpec | None, margin: float) -> ca.Funct
     rows = rows * ca.repmat(scale, 1, 12)
     lower, upper = lower * scale, upper * scale
     direct = []
-    for first, rest in DIRECT.values():  # stage 2 with the higher block at its target (solvers.distribution)
+    for first, rest, weights in DIRECT.values():  # stage 2 with the higher block at its target
         held = rows[:, first] @ target[first]
-        weights = ca.DM([1.0 if j < 10 else SHARE_WEIGHT for j in rest])
+        rest = np.arange(12)[rest].tolist()
         columns = ca.horzcat(*[rows[:, j] for j in rest])
-        direct += [-weights * target[rest.tolist()], ca.reshape(columns.T, columns.numel(), 1), lower - held,
+        direct += [-ca.DM(weights) * target[rest], ca.reshape(columns.T, columns.numel(), 1), lower - held,
                    upper - held]
     out = output_layout(_friction_rows(friction)).vertcat(
         x_eq, ca.mmin(ca.vertcat(*fits)), r_hic, r_int, ca.reshape(to_wrenches.T, 144, 1),
@@ -145,7 +149,7 @@ class QPPosing:
         self._slices = [layout[name] for name in ("x", "to_wrenches", "limit_rows", "lower", "upper", "target")]
         self._direct = {priority: [layout[f"{priority}_{part}"] for part in ("f", "rows", "lower", "upper")]
                         for priority in DIRECT}
-        self._direct_columns = {priority: rest.size for priority, (_, rest) in DIRECT.items()}
+        self._direct_columns = {priority: _size(rest) for priority, (_, rest, _) in DIRECT.items()}
         self._scalars = [layout.offset(name) for name in ("fits", "hic_residual", "internal_residual")]
 
     def __call__(self, states: list[ArmState], center: np.ndarray, wrench_target: np.ndarray,
@@ -170,6 +174,6 @@ class QPPosing:
         for priority, (f, d_rows, d_lower, d_upper) in self._direct.items():
             direct[priority] = (out[f], out[d_rows].reshape(m, self._direct_columns[priority]), out[d_lower],
                                 out[d_upper])
-        oc = ObjectiveCoordinates(to_wrenches.reshape(12, 12), rows.reshape(m, 12), lower, upper, target, BLOCKS,
+        oc = ObjectiveCoordinates(to_wrenches.reshape(12, 12), rows.reshape(m, 12), lower, upper, target, INTERNAL,
                                   direct)
         return x, bool(fits >= 1.0), float(r_hic), float(r_int), oc
